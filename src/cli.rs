@@ -1,0 +1,139 @@
+//! Command-line arguments: one args struct per command.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+/// CAMAL visual place recognition on robot drive logs: for every query frame, find the
+/// reference frame taken at the same place.
+#[derive(Debug, Parser)]
+#[command(name = "camal", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run a pipeline file end to end: codebook, reference database, matching,
+    /// evaluation, report.
+    Run(RunArgs),
+    /// Encode a reference traverse into a database file.
+    Index(IndexArgs),
+    /// Match a query traverse against a database; write matches.csv and summary.json.
+    Match(MatchArgs),
+    /// Train a VLAD codebook (k-means) on the regional features of a set of images.
+    Vocab(VocabArgs),
+    /// Inspect models.
+    #[command(subcommand)]
+    Model(ModelCommand),
+}
+
+/// Overrides shared by the commands that read a pipeline file.
+#[derive(Debug, Args, Clone, Default)]
+pub struct PipelineOverrides {
+    /// Reference traverse (an image folder), instead of the pipeline's.
+    #[arg(long, value_name = "PATH")]
+    pub reference: Option<PathBuf>,
+    /// Query traverse (an image folder), instead of the pipeline's.
+    #[arg(long, value_name = "PATH")]
+    pub query: Option<PathBuf>,
+    /// Ground truth CSV (`query_index,reference_indices`).
+    #[arg(long, value_name = "CSV", conflicts_with = "tolerance")]
+    pub ground_truth: Option<PathBuf>,
+    /// Ground truth for aligned traverses: query i matches reference j when |i - j| <= T.
+    #[arg(long, value_name = "T")]
+    pub tolerance: Option<usize>,
+    /// Output directory (created if missing).
+    #[arg(long, short, value_name = "DIR")]
+    pub output: Option<PathBuf>,
+    /// Model: "default" (embedded) or a camal model file, instead of the pipeline's.
+    #[arg(long, value_name = "MODEL")]
+    pub model: Option<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// The pipeline file (TOML); relative paths in it are relative to the file.
+    pub pipeline: PathBuf,
+    #[command(flatten)]
+    pub overrides: PipelineOverrides,
+    /// Print the summary as JSON on stdout instead of the report.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct IndexArgs {
+    /// The pipeline file (its model, layers, regions and codebook settings are used).
+    pub pipeline: PathBuf,
+    #[command(flatten)]
+    pub overrides: PipelineOverrides,
+    /// Database file to write (default: OUTPUT/reference.camaldb).
+    #[arg(long, value_name = "FILE")]
+    pub database: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct MatchArgs {
+    /// The pipeline file that built the database.
+    pub pipeline: PathBuf,
+    #[command(flatten)]
+    pub overrides: PipelineOverrides,
+    /// Database file from `camal index` (default: OUTPUT/reference.camaldb).
+    #[arg(long, value_name = "FILE")]
+    pub database: Option<PathBuf>,
+    /// Print the summary as JSON on stdout instead of the report.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct VocabArgs {
+    /// The pipeline file (model, layers, N, words and k-means settings).
+    pub pipeline: PathBuf,
+    #[command(flatten)]
+    pub overrides: PipelineOverrides,
+    /// Images to train on (default: the pipeline's reference traverse).
+    #[arg(long, value_name = "DIR")]
+    pub images: Option<PathBuf>,
+    /// Codebook file to write.
+    #[arg(long, value_name = "FILE")]
+    pub codebook: PathBuf,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ModelCommand {
+    /// List a model's layers with output shapes, parameters and FLOPs.
+    Inspect(InspectArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// "default" (the embedded model) or a camal model file.
+    #[arg(default_value = "default")]
+    pub model: String,
+    /// Input size HxW (default: the model's own), e.g. 224x224.
+    #[arg(long, value_name = "HxW")]
+    pub input_size: Option<String>,
+    /// Mark the layers this pipeline file uses.
+    #[arg(long, value_name = "TOML")]
+    pub pipeline: Option<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl PipelineOverrides {
+    /// Converts to the library's override set.
+    pub fn to_config(&self) -> crate::config::Overrides {
+        crate::config::Overrides {
+            reference: self.reference.clone(),
+            query: self.query.clone(),
+            ground_truth: self.ground_truth.clone(),
+            tolerance: self.tolerance,
+            output: self.output.clone(),
+            model: self.model.clone(),
+        }
+    }
+}

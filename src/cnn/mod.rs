@@ -1,0 +1,370 @@
+//! The CNN stage: a small inference engine for the convolutional trunks CAMAL uses.
+//!
+//! A [`Network`] is built from a [`NetworkSpec`] plus weights, for one input size and
+//! cut after the deepest layer a pipeline reads. [`Network::forward`] runs it into a
+//! [`Workspace`] that holds every intermediate buffer, so after the first frame a
+//! forward pass allocates nothing.
+
+pub mod model;
+pub mod ops;
+pub mod preprocess;
+pub mod spec;
+
+use std::collections::HashMap;
+
+pub use model::Model;
+pub use ops::Shape;
+pub use spec::{Activation, NetworkSpec};
+
+use crate::error::{Error, Result};
+use ops::{Conv, Lrn, Pool};
+use spec::{Op, Padding};
+
+/// Where a value comes from: the network input, or a node's output.
+type ValueId = usize;
+
+#[derive(Debug, Clone)]
+enum Kernel {
+    Conv(Conv),
+    MaxPool(Pool),
+    AvgPool(Pool),
+    Lrn(Lrn),
+    Act(Activation),
+    Add,
+    Concat,
+}
+
+#[derive(Debug, Clone)]
+struct Node {
+    name: String,
+    kind: &'static str,
+    inputs: Vec<ValueId>,
+    kernel: Kernel,
+    shape: Shape,
+}
+
+/// Weights for a layer, looked up by the checkpoint's names (`NAME.weight`, `NAME.bias`,
+/// `NAME.bn.weight`, ...).
+pub trait WeightSource {
+    /// Returns the named tensor's shape and data, or None when absent.
+    fn get(&mut self, name: &str) -> Option<(Vec<usize>, Vec<f32>)>;
+}
+
+/// A network ready to run at one input size.
+#[derive(Debug, Clone)]
+pub struct Network {
+    name: String,
+    input: Shape,
+    nodes: Vec<Node>,
+    by_name: HashMap<String, ValueId>,
+    scratch: usize,
+}
+
+/// What one layer of a built network is, for `camal model inspect` style listings.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LayerInfo {
+    pub name: String,
+    pub kind: &'static str,
+    pub shape: Shape,
+    pub params: usize,
+    pub flops: u64,
+}
+
+/// TensorFlow "same" padding for one dimension: `[before, after]`.
+fn same_padding(n: usize, k: usize, s: usize) -> [usize; 2] {
+    let out = n.div_ceil(s);
+    let total = ((out - 1) * s + k).saturating_sub(n);
+    [total / 2, total - total / 2]
+}
+
+impl Network {
+    /// Builds the layers of `spec` needed to compute `outputs` (all layers when empty),
+    /// for an input of `height` x `width`, folding batch norm into the convolutions.
+    pub fn build(
+        spec: &NetworkSpec,
+        weights: &mut dyn WeightSource,
+        height: usize,
+        width: usize,
+        outputs: &[String],
+    ) -> Result<Network> {
+        let mut index: HashMap<&str, usize> = HashMap::new();
+        for (i, l) in spec.layers.iter().enumerate() {
+            index.insert(l.name.as_str(), i);
+        }
+        // Keep only the ancestors of the requested outputs.
+        let mut needed = vec![outputs.is_empty(); spec.layers.len()];
+        let mut stack = Vec::new();
+        for o in outputs {
+            let i = *index.get(o.as_str()).ok_or_else(|| Error::UnknownLayer {
+                name: o.clone(),
+                known: spec.layers.iter().map(|l| l.name.as_str()).collect::<Vec<_>>().join(", "),
+            })?;
+            stack.push(i);
+        }
+        while let Some(i) = stack.pop() {
+            if needed[i] {
+                continue;
+            }
+            needed[i] = true;
+            for inp in &spec.layers[i].inputs {
+                if let Some(&j) = index.get(inp.as_str()) {
+                    stack.push(j);
+                }
+            }
+        }
+
+        let input = Shape { c: 3, h: height, w: width };
+        let mut shapes: Vec<Shape> = vec![input];
+        let mut by_name = HashMap::new();
+        by_name.insert("input".to_string(), 0);
+        let mut nodes = Vec::new();
+        let mut scratch = 0;
+        for (i, l) in spec.layers.iter().enumerate() {
+            if !needed[i] {
+                continue;
+            }
+            let bad = |reason: String| Error::Invalid(format!("layer {:?}: {reason}", l.name));
+            let mut inputs = Vec::new();
+            for name in &l.inputs {
+                let id = *by_name
+                    .get(name)
+                    .ok_or_else(|| bad(format!("input {name:?} is not an earlier layer")))?;
+                inputs.push(id);
+            }
+            if inputs.is_empty() {
+                return Err(bad("has no inputs".into()));
+            }
+            let x = shapes[inputs[0]];
+            let (kernel, shape) = match &l.op {
+                Op::Conv { out_channels, kernel, stride, padding, groups, bias, batch_norm, activation } => {
+                    let conv = build_conv(&l.name, x, *out_channels, *kernel, *stride, padding, *groups, *bias, *batch_norm, *activation, weights)
+                        .map_err(bad)?;
+                    scratch = scratch.max(conv.scratch_len(x));
+                    let s = conv.out_shape(x);
+                    (Kernel::Conv(conv), s)
+                }
+                Op::MaxPool { kernel, stride, padding, ceil_mode } | Op::AvgPool { kernel, stride, padding, ceil_mode } => {
+                    let p = Pool { kh: kernel[0], kw: kernel[1], sh: stride[0].max(1), sw: stride[1].max(1), ph: padding[0], pw: padding[1], ceil: *ceil_mode };
+                    if p.kh > x.h + 2 * p.ph || p.kw > x.w + 2 * p.pw {
+                        return Err(bad(format!("pooling window {}x{} larger than its input {x}", p.kh, p.kw)));
+                    }
+                    let s = p.out_shape(x);
+                    let k = if matches!(l.op, Op::MaxPool { .. }) { Kernel::MaxPool(p) } else { Kernel::AvgPool(p) };
+                    (k, s)
+                }
+                Op::Lrn { local_size, alpha, beta, k } => {
+                    (Kernel::Lrn(Lrn { size: (*local_size).max(1), alpha: *alpha, beta: *beta, k: *k }), x)
+                }
+                Op::Activation { activation } => (Kernel::Act(*activation), x),
+                Op::Add => {
+                    for &id in &inputs[1..] {
+                        if shapes[id] != x {
+                            return Err(bad(format!("adds {} to {x}", shapes[id])));
+                        }
+                    }
+                    (Kernel::Add, x)
+                }
+                Op::Concat => {
+                    let mut s = x;
+                    for &id in &inputs[1..] {
+                        let t = shapes[id];
+                        if (t.h, t.w) != (x.h, x.w) {
+                            return Err(bad(format!("concatenates {t} with {x}")));
+                        }
+                        s.c += t.c;
+                    }
+                    (Kernel::Concat, s)
+                }
+            };
+            if shape.is_empty() {
+                return Err(bad(format!("output is empty for input {x}")));
+            }
+            shapes.push(shape);
+            by_name.insert(l.name.clone(), shapes.len() - 1);
+            nodes.push(Node { name: l.name.clone(), kind: l.kind(), inputs, kernel, shape });
+        }
+        Ok(Network {
+            name: spec.name.clone(),
+            input,
+            nodes,
+            by_name,
+            scratch,
+        })
+    }
+
+    /// The network's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The input shape (3 x H x W).
+    pub fn input_shape(&self) -> Shape {
+        self.input
+    }
+
+    /// The value id of a named layer's output.
+    pub fn layer_id(&self, name: &str) -> Result<usize> {
+        self.by_name.get(name).copied().ok_or_else(|| Error::UnknownLayer {
+            name: name.to_string(),
+            known: self.nodes.iter().map(|n| n.name.as_str()).collect::<Vec<_>>().join(", "),
+        })
+    }
+
+    /// The output shape of a value.
+    pub fn shape_of(&self, id: usize) -> Shape {
+        if id == 0 {
+            self.input
+        } else {
+            self.nodes[id - 1].shape
+        }
+    }
+
+    /// Per-layer shapes, parameter counts and FLOPs (2 per multiply-accumulate).
+    pub fn layers(&self) -> Vec<LayerInfo> {
+        self.nodes
+            .iter()
+            .map(|n| {
+                let x = self.shape_of(n.inputs[0]);
+                let (params, flops) = match &n.kernel {
+                    Kernel::Conv(c) => (c.weight.len() + c.bias.len(), 2 * c.macs(x)),
+                    _ => (0, n.shape.len() as u64),
+                };
+                LayerInfo { name: n.name.clone(), kind: n.kind, shape: n.shape, params, flops }
+            })
+            .collect()
+    }
+
+    /// Total FLOPs of one forward pass.
+    pub fn flops(&self) -> u64 {
+        self.layers().iter().map(|l| l.flops).sum()
+    }
+
+    /// A workspace sized for this network.
+    pub fn workspace(&self) -> Workspace {
+        let mut values = vec![vec![0.0; self.input.len()]];
+        values.extend(self.nodes.iter().map(|n| vec![0.0; n.shape.len()]));
+        Workspace { values, col: vec![0.0; self.scratch] }
+    }
+
+    /// Runs the network on the input already written to `ws.input_mut()`, using up to
+    /// `threads` threads inside each convolution.
+    pub fn forward(&self, ws: &mut Workspace, threads: usize) {
+        for (i, node) in self.nodes.iter().enumerate() {
+            let (before, after) = ws.values.split_at_mut(i + 1);
+            let out = &mut after[0];
+            let x = &before[node.inputs[0]];
+            let xs = self.shape_of(node.inputs[0]);
+            match &node.kernel {
+                Kernel::Conv(c) => c.forward(x, xs, out, &mut ws.col, threads),
+                Kernel::MaxPool(p) => p.max(x, xs, out),
+                Kernel::AvgPool(p) => p.avg(x, xs, out),
+                Kernel::Lrn(l) => l.forward(x, xs, out),
+                Kernel::Act(a) => {
+                    out.copy_from_slice(x);
+                    ops::apply(out, 0.0, *a);
+                }
+                Kernel::Add => {
+                    out.copy_from_slice(x);
+                    for &id in &node.inputs[1..] {
+                        out.iter_mut().zip(&before[id]).for_each(|(o, v)| *o += v);
+                    }
+                }
+                Kernel::Concat => {
+                    let mut at = 0;
+                    for &id in &node.inputs {
+                        let v = &before[id];
+                        out[at..at + v.len()].copy_from_slice(v);
+                        at += v.len();
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn build_conv(
+    name: &str,
+    x: Shape,
+    out_c: usize,
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    padding: &Padding,
+    groups: usize,
+    bias: bool,
+    batch_norm: Option<spec::BatchNorm>,
+    act: Activation,
+    weights: &mut dyn WeightSource,
+) -> std::result::Result<Conv, String> {
+    let [kh, kw] = kernel;
+    let [sh, sw] = [stride[0].max(1), stride[1].max(1)];
+    if groups == 0 || x.c % groups != 0 || out_c % groups != 0 {
+        return Err(format!("{} input and {out_c} output channels do not split into {groups} groups", x.c));
+    }
+    let pad = match padding {
+        Padding::Explicit(p) => *p,
+        Padding::Named(s) if s == "same" => {
+            let [t, b] = same_padding(x.h, kh, sh);
+            let [l, r] = same_padding(x.w, kw, sw);
+            [t, l, b, r]
+        }
+        Padding::Named(s) => return Err(format!("unknown padding {s:?} (use \"same\" or [top, left, bottom, right])")),
+    };
+    if x.h + pad[0] + pad[2] < kh || x.w + pad[1] + pad[3] < kw {
+        return Err(format!("kernel {kh}x{kw} larger than its padded input {x}"));
+    }
+    let expect = vec![out_c, x.c / groups, kh, kw];
+    let (shape, mut weight) = weights
+        .get(&format!("{name}.weight"))
+        .ok_or_else(|| format!("missing weights {name}.weight"))?;
+    if shape != expect {
+        return Err(format!("{name}.weight has shape {shape:?}, the network needs {expect:?}"));
+    }
+    let mut b = vec![0.0f32; out_c];
+    if bias {
+        let (shape, data) = weights.get(&format!("{name}.bias")).ok_or_else(|| format!("missing weights {name}.bias"))?;
+        if shape != [out_c] {
+            return Err(format!("{name}.bias has shape {shape:?}, the network needs [{out_c}]"));
+        }
+        b = data;
+    }
+    if let Some(bn) = batch_norm {
+        let mut get = |suffix: &str| -> std::result::Result<Vec<f32>, String> {
+            let key = format!("{name}.bn.{suffix}");
+            let (shape, data) = weights.get(&key).ok_or_else(|| format!("missing weights {key}"))?;
+            if shape != [out_c] {
+                return Err(format!("{key} has shape {shape:?}, the network needs [{out_c}]"));
+            }
+            Ok(data)
+        };
+        let (gamma, beta, mean, var) = (get("weight")?, get("bias")?, get("running_mean")?, get("running_var")?);
+        // bn(Wx + b) = g * (Wx + b - m) / sqrt(v + eps) + beta
+        let per = weight.len() / out_c;
+        for o in 0..out_c {
+            let s = gamma[o] / (var[o] + bn.eps).sqrt();
+            weight[o * per..(o + 1) * per].iter_mut().for_each(|w| *w *= s);
+            b[o] = (b[o] - mean[o]) * s + beta[o];
+        }
+    }
+    Ok(Conv { in_c: x.c, out_c, kh, kw, sh, sw, pad, groups, weight, bias: b, act })
+}
+
+/// Every buffer one forward pass writes: the input, each layer's output, the im2col
+/// scratch. One per worker thread; reused frame after frame.
+#[derive(Debug, Clone)]
+pub struct Workspace {
+    values: Vec<Vec<f32>>,
+    col: Vec<f32>,
+}
+
+impl Workspace {
+    /// The input tensor (3 x H x W) to fill before [`Network::forward`].
+    pub fn input_mut(&mut self) -> &mut [f32] {
+        &mut self.values[0]
+    }
+
+    /// A value computed by the last forward pass (id from [`Network::layer_id`]).
+    pub fn value(&self, id: usize) -> &[f32] {
+        &self.values[id]
+    }
+}

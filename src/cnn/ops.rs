@@ -1,0 +1,369 @@
+//! The numeric kernels: convolution (im2col + GEMM, or a direct depthwise loop),
+//! pooling, LRN, activations. All work on one CHW image and write into buffers the
+//! caller owns, so a forward pass allocates nothing.
+
+use rayon::prelude::*;
+
+use super::spec::Activation;
+
+/// A CHW shape.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct Shape {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+}
+
+impl Shape {
+    pub fn len(&self) -> usize {
+        self.c * self.h * self.w
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn plane(&self) -> usize {
+        self.h * self.w
+    }
+}
+
+impl std::fmt::Display for Shape {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}x{}", self.c, self.h, self.w)
+    }
+}
+
+/// A convolution with its (batch-norm folded) weights.
+#[derive(Debug, Clone)]
+pub struct Conv {
+    pub in_c: usize,
+    pub out_c: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub sh: usize,
+    pub sw: usize,
+    /// top, left, bottom, right
+    pub pad: [usize; 4],
+    pub groups: usize,
+    /// `[out_c, in_c / groups, kh, kw]`, row-major: each output channel's filter is one
+    /// GEMM row.
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub act: Activation,
+}
+
+impl Conv {
+    pub fn out_shape(&self, x: Shape) -> Shape {
+        Shape {
+            c: self.out_c,
+            h: (x.h + self.pad[0] + self.pad[2] - self.kh) / self.sh + 1,
+            w: (x.w + self.pad[1] + self.pad[3] - self.kw) / self.sw + 1,
+        }
+    }
+
+    fn is_depthwise(&self) -> bool {
+        self.groups > 1 && self.groups == self.in_c && self.groups == self.out_c
+    }
+
+    fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.sh == 1 && self.sw == 1 && self.pad == [0; 4]
+    }
+
+    /// Scratch (im2col) floats this convolution needs for input shape `x`.
+    pub fn scratch_len(&self, x: Shape) -> usize {
+        if self.is_depthwise() || self.is_pointwise() {
+            0
+        } else {
+            let o = self.out_shape(x);
+            (self.in_c / self.groups) * self.kh * self.kw * o.plane()
+        }
+    }
+
+    /// Multiply-accumulates of one forward pass.
+    pub fn macs(&self, x: Shape) -> u64 {
+        let o = self.out_shape(x);
+        (o.len() * (self.in_c / self.groups) * self.kh * self.kw) as u64
+    }
+
+    /// Runs the convolution; `threads` > 1 parallelises the GEMM and the channel loops.
+    pub fn forward(&self, x: &[f32], xs: Shape, out: &mut [f32], col: &mut [f32], threads: usize) {
+        let os = self.out_shape(xs);
+        if self.is_depthwise() {
+            self.depthwise(x, xs, out, os, threads);
+        } else {
+            let icg = self.in_c / self.groups;
+            let ocg = self.out_c / self.groups;
+            let k = icg * self.kh * self.kw;
+            let n = os.plane();
+            for g in 0..self.groups {
+                let xg = &x[g * icg * xs.plane()..(g + 1) * icg * xs.plane()];
+                let rhs: &[f32] = if self.is_pointwise() {
+                    xg
+                } else {
+                    let col = &mut col[..k * n];
+                    self.im2col(xg, xs, icg, os, col);
+                    col
+                };
+                let w = &self.weight[g * ocg * k..(g + 1) * ocg * k];
+                let dst = &mut out[g * ocg * n..(g + 1) * ocg * n];
+                sgemm(ocg, n, k, w, rhs, dst, threads);
+            }
+            let bias_act = |(c, plane): (usize, &mut [f32])| {
+                let b = self.bias[c];
+                apply(plane, b, self.act);
+            };
+            if threads > 1 && os.len() > 1 << 15 {
+                out.par_chunks_mut(n).enumerate().for_each(bias_act);
+            } else {
+                out.chunks_mut(n).enumerate().for_each(bias_act);
+            }
+        }
+    }
+
+    fn im2col(&self, x: &[f32], xs: Shape, icg: usize, os: Shape, col: &mut [f32]) {
+        let n = os.plane();
+        let (pt, pl) = (self.pad[0] as isize, self.pad[1] as isize);
+        for ci in 0..icg {
+            let plane = &x[ci * xs.plane()..(ci + 1) * xs.plane()];
+            for ky in 0..self.kh {
+                for kx in 0..self.kw {
+                    let row = (ci * self.kh + ky) * self.kw + kx;
+                    let dst = &mut col[row * n..(row + 1) * n];
+                    for oy in 0..os.h {
+                        let iy = (oy * self.sh) as isize - pt + ky as isize;
+                        let d = &mut dst[oy * os.w..(oy + 1) * os.w];
+                        if iy < 0 || iy >= xs.h as isize {
+                            d.fill(0.0);
+                            continue;
+                        }
+                        let src = &plane[iy as usize * xs.w..(iy as usize + 1) * xs.w];
+                        let (lo, hi) = valid_range(os.w, self.sw, pl - kx as isize, xs.w);
+                        d[..lo].fill(0.0);
+                        d[hi..].fill(0.0);
+                        if self.sw == 1 {
+                            let start = (lo as isize - pl + kx as isize) as usize;
+                            d[lo..hi].copy_from_slice(&src[start..start + hi - lo]);
+                        } else {
+                            for (ox, v) in d.iter_mut().enumerate().take(hi).skip(lo) {
+                                *v = src[(ox as isize * self.sw as isize - pl + kx as isize) as usize];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn depthwise(&self, x: &[f32], xs: Shape, out: &mut [f32], os: Shape, threads: usize) {
+        let kk = self.kh * self.kw;
+        let (pt, pl) = (self.pad[0] as isize, self.pad[1] as isize);
+        let per_channel = |(c, o): (usize, &mut [f32])| {
+            let plane = &x[c * xs.plane()..(c + 1) * xs.plane()];
+            let w = &self.weight[c * kk..(c + 1) * kk];
+            o.fill(self.bias[c]);
+            for oy in 0..os.h {
+                let orow = &mut o[oy * os.w..(oy + 1) * os.w];
+                for ky in 0..self.kh {
+                    let iy = (oy * self.sh) as isize - pt + ky as isize;
+                    if iy < 0 || iy >= xs.h as isize {
+                        continue;
+                    }
+                    let src = &plane[iy as usize * xs.w..(iy as usize + 1) * xs.w];
+                    for kx in 0..self.kw {
+                        let wv = w[ky * self.kw + kx];
+                        let off = kx as isize - pl;
+                        let (lo, hi) = valid_range(os.w, self.sw, off, xs.w);
+                        if lo >= hi {
+                            continue;
+                        }
+                        if self.sw == 1 {
+                            let s = (lo as isize + off) as usize;
+                            for (d, s) in orow[lo..hi].iter_mut().zip(&src[s..s + hi - lo]) {
+                                *d += wv * s;
+                            }
+                        } else {
+                            for (ox, d) in orow.iter_mut().enumerate().take(hi).skip(lo) {
+                                *d += wv * src[(ox as isize * self.sw as isize + off) as usize];
+                            }
+                        }
+                    }
+                }
+            }
+            apply(o, 0.0, self.act);
+        };
+        if threads > 1 {
+            out.par_chunks_mut(os.plane()).enumerate().for_each(per_channel);
+        } else {
+            out.chunks_mut(os.plane()).enumerate().for_each(per_channel);
+        }
+    }
+}
+
+/// The output columns `lo..hi` whose input column `ox * stride + off` lies in `0..w`.
+fn valid_range(ow: usize, stride: usize, off: isize, w: usize) -> (usize, usize) {
+    let s = stride as isize;
+    let lo = if off >= 0 { 0 } else { ((-off) + s - 1) / s };
+    let hi = if (w as isize - off) <= 0 {
+        0
+    } else {
+        ((w as isize - off - 1) / s + 1).min(ow as isize)
+    };
+    let lo = (lo as usize).min(ow);
+    let hi = (hi.max(0) as usize).max(lo);
+    (lo, hi)
+}
+
+/// Adds a bias and applies an activation in place.
+pub fn apply(v: &mut [f32], bias: f32, act: Activation) {
+    match act {
+        Activation::None => {
+            if bias != 0.0 {
+                v.iter_mut().for_each(|x| *x += bias)
+            }
+        }
+        Activation::Relu => v.iter_mut().for_each(|x| *x = (*x + bias).max(0.0)),
+        Activation::Relu6 => v.iter_mut().for_each(|x| *x = (*x + bias).clamp(0.0, 6.0)),
+    }
+}
+
+/// Row-major `dst[m x n] = a[m x k] * b[k x n]` on the `gemm` crate's kernels.
+pub fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f32], threads: usize) {
+    assert!(a.len() >= m * k && b.len() >= k * n && dst.len() >= m * n);
+    let par = if threads > 1 && m * n * k > 1 << 18 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the asserts above bound every index the kernel touches for these
+    // dimensions and row-major strides; dst does not alias a or b (&mut).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            1,
+            n as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// Pooling window geometry shared by max and average pooling.
+#[derive(Debug, Clone, Copy)]
+pub struct Pool {
+    pub kh: usize,
+    pub kw: usize,
+    pub sh: usize,
+    pub sw: usize,
+    pub ph: usize,
+    pub pw: usize,
+    pub ceil: bool,
+}
+
+fn pooled(len: usize, k: usize, s: usize, p: usize, ceil: bool) -> usize {
+    let span = len + 2 * p - k;
+    let mut out = if ceil { span.div_ceil(s) + 1 } else { span / s + 1 };
+    // Caffe: the last window must start inside the image (or its leading padding).
+    if p > 0 && (out - 1) * s >= len + p {
+        out -= 1;
+    }
+    out
+}
+
+impl Pool {
+    pub fn out_shape(&self, x: Shape) -> Shape {
+        Shape {
+            c: x.c,
+            h: pooled(x.h, self.kh, self.sh, self.ph, self.ceil),
+            w: pooled(x.w, self.kw, self.sw, self.pw, self.ceil),
+        }
+    }
+
+    /// Max over each window, ignoring padding (Caffe).
+    pub fn max(&self, x: &[f32], xs: Shape, out: &mut [f32]) {
+        let os = self.out_shape(xs);
+        out.par_chunks_mut(os.plane()).enumerate().for_each(|(c, o)| {
+            let plane = &x[c * xs.plane()..(c + 1) * xs.plane()];
+            for oy in 0..os.h {
+                let y0 = (oy * self.sh).saturating_sub(self.ph);
+                let y1 = (oy * self.sh + self.kh - self.ph).min(xs.h);
+                for ox in 0..os.w {
+                    let x0 = (ox * self.sw).saturating_sub(self.pw);
+                    let x1 = (ox * self.sw + self.kw - self.pw).min(xs.w);
+                    let mut m = f32::NEG_INFINITY;
+                    for y in y0..y1 {
+                        for v in &plane[y * xs.w + x0..y * xs.w + x1] {
+                            m = m.max(*v);
+                        }
+                    }
+                    o[oy * os.w + ox] = m;
+                }
+            }
+        });
+    }
+
+    /// Mean over each window, dividing by the window clipped to the padded input (Caffe).
+    pub fn avg(&self, x: &[f32], xs: Shape, out: &mut [f32]) {
+        let os = self.out_shape(xs);
+        out.par_chunks_mut(os.plane()).enumerate().for_each(|(c, o)| {
+            let plane = &x[c * xs.plane()..(c + 1) * xs.plane()];
+            for oy in 0..os.h {
+                let ys = (oy * self.sh) as isize - self.ph as isize;
+                let ye = (ys + self.kh as isize).min((xs.h + self.ph) as isize);
+                for ox in 0..os.w {
+                    let xs0 = (ox * self.sw) as isize - self.pw as isize;
+                    let xe = (xs0 + self.kw as isize).min((xs.w + self.pw) as isize);
+                    let size = ((ye - ys) * (xe - xs0)) as f32;
+                    let (y0, y1) = (ys.max(0) as usize, (ye as usize).min(xs.h));
+                    let (x0, x1) = (xs0.max(0) as usize, (xe as usize).min(xs.w));
+                    let mut s = 0.0;
+                    for y in y0..y1 {
+                        s += plane[y * xs.w + x0..y * xs.w + x1].iter().sum::<f32>();
+                    }
+                    o[oy * os.w + ox] = s / size;
+                }
+            }
+        });
+    }
+}
+
+/// Caffe's cross-channel LRN.
+#[derive(Debug, Clone, Copy)]
+pub struct Lrn {
+    pub size: usize,
+    pub alpha: f32,
+    pub beta: f32,
+    pub k: f32,
+}
+
+impl Lrn {
+    pub fn forward(&self, x: &[f32], xs: Shape, out: &mut [f32]) {
+        let pre = (self.size - 1) / 2;
+        let n = xs.plane();
+        let a = self.alpha / self.size as f32;
+        out.par_chunks_mut(n).enumerate().for_each(|(c, o)| {
+            let lo = c.saturating_sub(pre);
+            let hi = (c + self.size - pre).min(xs.c);
+            for (i, ov) in o.iter_mut().enumerate() {
+                let mut s = 0.0f32;
+                for cc in lo..hi {
+                    let v = x[cc * n + i];
+                    s += v * v;
+                }
+                *ov = x[c * n + i] * (self.k + a * s).powf(-self.beta);
+            }
+        });
+    }
+}

@@ -1,0 +1,25 @@
+//! `camal index`: encode a reference traverse into a database file.
+
+use std::sync::Arc;
+
+use super::Job;
+use crate::cli::IndexArgs;
+use crate::error::Result;
+
+/// Runs the command.
+pub fn run(args: &IndexArgs) -> Result<()> {
+    let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
+    let out = job.output_dir()?;
+    let path = args.database.clone().unwrap_or_else(|| out.join("reference.camaldb"));
+    let cb = Arc::new(job.codebook()?);
+    let (db, times) = job.build_database(&cb)?;
+    db.save(&path)?;
+    println!(
+        "indexed {} references ({} floats each) in {:.1} s into {}",
+        db.len(),
+        db.dim,
+        times.wall_s,
+        path.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,252 @@
+//! The CLI's jobs, one module each, built from the stage modules. `Job` holds what
+//! they share: the resolved pipeline, the model and the encoder settings.
+
+pub mod index;
+pub mod inspect;
+pub mod match_;
+pub mod run;
+pub mod vocab;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::index::sample;
+use rand::SeedableRng;
+use sha2::{Digest, Sha256};
+
+use crate::cnn::Model;
+use crate::config::{Overrides, Pipeline};
+use crate::database::Database;
+use crate::encoder::{EncoderSpec, StageTimes};
+use crate::error::{Error, Result};
+use crate::pipeline::{self, Options, Product};
+use crate::source::ImageFolder;
+use crate::vlad::{Codebook, KMeans};
+
+/// A progress bar on stderr; hidden when stderr is not a terminal.
+pub fn progress(len: usize, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len as u64);
+    if let Ok(style) = ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} {per_sec} eta {eta}") {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// What the commands share.
+pub struct Job {
+    pub pipeline: Pipeline,
+    pub model: Model,
+    pub spec: Arc<EncoderSpec>,
+}
+
+/// Per-frame stage times of one pass.
+#[derive(Debug, Default, Clone)]
+pub struct Times {
+    pub decode: Vec<f64>,
+    pub cnn: Vec<f64>,
+    pub regions: Vec<f64>,
+    pub vlad: Vec<f64>,
+    pub wall_s: f64,
+}
+
+impl Times {
+    fn push(&mut self, t: &StageTimes) {
+        self.decode.push(t.decode);
+        self.cnn.push(t.cnn);
+        self.regions.push(t.regions);
+        self.vlad.push(t.vlad);
+    }
+}
+
+impl Job {
+    /// Loads a pipeline file with overrides, its model, and builds the encoder.
+    pub fn open(path: &Path, ov: &Overrides) -> Result<Job> {
+        let pipeline = Pipeline::load(path, ov)?;
+        let model = Model::open(&pipeline.model, &pipeline.base)?;
+        let spec = EncoderSpec::new(&model, &pipeline.layers, pipeline.n, pipeline.input_size)?;
+        Ok(Job { pipeline, model, spec: Arc::new(spec) })
+    }
+
+    fn options(&self) -> Options {
+        Options { decoders: self.pipeline.decoders, workers: self.pipeline.workers }
+    }
+
+    /// The reference traverse, or an error saying how to name one.
+    pub fn reference(&self) -> Result<ImageFolder> {
+        let p = self.pipeline.reference.as_ref().ok_or_else(|| Error::Config {
+            path: self.pipeline.source.clone(),
+            reason: "no reference traverse: set [input] reference or pass --reference".into(),
+        })?;
+        ImageFolder::open(p)
+    }
+
+    /// The query traverse, or an error saying how to name one.
+    pub fn query(&self) -> Result<ImageFolder> {
+        let p = self.pipeline.query.as_ref().ok_or_else(|| Error::Config {
+            path: self.pipeline.source.clone(),
+            reason: "no query traverse: set [input] query or pass --query".into(),
+        })?;
+        ImageFolder::open(p)
+    }
+
+    /// Creates the output directory.
+    pub fn output_dir(&self) -> Result<PathBuf> {
+        let d = &self.pipeline.output;
+        std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+        Ok(d.clone())
+    }
+
+    /// The key of a codebook trained on `images` with these settings.
+    fn training_key(&self, images: &ImageFolder) -> String {
+        let v = &self.pipeline.vlad;
+        let settings = self.spec.settings(v.words, "");
+        let key = format!(
+            "{}|{}|seed {}|iterations {}|frames {}|rows {}",
+            settings.json(),
+            images.fingerprint(),
+            v.seed,
+            v.iterations,
+            v.train_frames,
+            v.train_rows
+        );
+        format!("sha256:{:x}", Sha256::digest(key.as_bytes()))
+    }
+
+    /// Trains a codebook on the regional features of (up to `train_frames` evenly
+    /// spaced) images of `images`.
+    pub fn train_codebook(&self, images: &ImageFolder) -> Result<Codebook> {
+        let v = &self.pipeline.vlad;
+        let n = images.len();
+        let take = v.train_frames.clamp(1, n);
+        let frames: Vec<usize> = (0..take).map(|i| i * n / take).collect();
+        let dim = self.spec.dim;
+        let mut rows: Vec<f32> = Vec::new();
+        let pb = progress(frames.len(), "features");
+        pipeline::run(images, &frames, self.spec.clone(), Product::Rows, self.options(), &pb, |e| {
+            // Zero rows are padding for layers with fewer than N regions: they carry no
+            // appearance and would only pull a word to the origin.
+            for r in e.data.chunks(dim) {
+                if r.iter().any(|&x| x != 0.0) {
+                    rows.extend_from_slice(r);
+                }
+            }
+            Ok(())
+        })
+        .map_err(|e| annotate(e, "while extracting codebook training features"))?;
+        pb.finish_and_clear();
+        let count = rows.len() / dim;
+        if count > v.train_rows {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(v.seed);
+            let mut keep = sample(&mut rng, count, v.train_rows).into_vec();
+            keep.sort_unstable();
+            let mut sub = Vec::with_capacity(v.train_rows * dim);
+            for i in keep {
+                sub.extend_from_slice(&rows[i * dim..(i + 1) * dim]);
+            }
+            rows = sub;
+        }
+        let km = KMeans { words: v.words, max_iterations: v.iterations, seed: v.seed, ..KMeans::default() };
+        let t = Instant::now();
+        let (cb, rep) = km.train(&rows, dim, self.training_key(images))?;
+        eprintln!(
+            "codebook: {} words from {} regional features of {} images, {} k-means iterations{} in {:.1} s",
+            v.words,
+            rows.len() / dim,
+            frames.len(),
+            rep.iterations,
+            if rep.converged { " (converged)" } else { "" },
+            t.elapsed().as_secs_f64()
+        );
+        Ok(cb)
+    }
+
+    /// The pipeline's codebook: the named file, or one trained on the reference
+    /// traverse and cached in the output directory (reused while inputs and settings
+    /// are unchanged).
+    pub fn codebook(&self) -> Result<Codebook> {
+        let cb = match &self.pipeline.codebook {
+            Some(path) => Codebook::load(path)?,
+            None => {
+                let reference = self.reference()?;
+                let cache = self.output_dir()?.join("codebook.safetensors");
+                let key = self.training_key(&reference);
+                match Codebook::load(&cache) {
+                    Ok(cb) if cb.identity == key => cb,
+                    _ => {
+                        let cb = self.train_codebook(&reference)?;
+                        cb.save(&cache)?;
+                        cb
+                    }
+                }
+            }
+        };
+        let path = self.pipeline.codebook.clone().unwrap_or_else(|| PathBuf::from("codebook"));
+        if cb.dim != self.spec.dim {
+            return Err(Error::Codebook {
+                path,
+                reason: format!("its words have {} dimensions but the pipeline's layers have {} channels", cb.dim, self.spec.dim),
+            });
+        }
+        if cb.words != self.pipeline.vlad.words {
+            return Err(Error::Codebook { path, reason: format!("it has {} words but the pipeline asks for {}", cb.words, self.pipeline.vlad.words) });
+        }
+        Ok(cb)
+    }
+
+    /// The identity a database built with `cb` carries.
+    pub fn database_identity(&self, cb: &Codebook) -> String {
+        self.spec.settings(cb.words, &cb.identity).identity()
+    }
+
+    /// Encodes every frame of `images` to descriptors, in order.
+    pub fn encode(&self, images: &ImageFolder, cb: &Arc<Codebook>, what: &str, mut each: impl FnMut(&pipeline::Encoded)) -> Result<Times> {
+        let frames: Vec<usize> = (0..images.len()).collect();
+        let mut times = Times::default();
+        let pb = progress(frames.len(), what);
+        let stats = pipeline::run(images, &frames, self.spec.clone(), Product::Descriptor(cb.clone()), self.options(), &pb, |e| {
+            times.push(&e.times);
+            each(e);
+            Ok(())
+        })?;
+        pb.finish_and_clear();
+        times.wall_s = stats.wall_s;
+        Ok(times)
+    }
+
+    /// Encodes the reference traverse into a database.
+    pub fn build_database(&self, cb: &Arc<Codebook>) -> Result<(Database, Times)> {
+        let reference = self.reference()?;
+        let settings = self.spec.settings(cb.words, &cb.identity);
+        let mut db = Database::new(cb.descriptor_len(), settings.identity(), settings.json());
+        db.source = reference.fingerprint();
+        let times = self.encode(&reference, cb, "reference", |e| db.push(&e.data, e.frame_index as i64, e.stamp_ns, &e.name))?;
+        Ok((db, times))
+    }
+
+    /// The cached database in `path` if it was built from the same reference with the
+    /// same settings, else a freshly built (and saved) one.
+    pub fn database(&self, cb: &Arc<Codebook>, path: &Path) -> Result<Database> {
+        let reference = self.reference()?;
+        if let Ok(db) = Database::load(path) {
+            if db.identity == self.database_identity(cb) && db.source == reference.fingerprint() {
+                eprintln!("database: reusing {} ({} references)", path.display(), db.len());
+                return Ok(db);
+            }
+        }
+        let (db, times) = self.build_database(cb)?;
+        db.save(path)?;
+        eprintln!("database: {} references encoded in {:.1} s, saved to {}", db.len(), times.wall_s, path.display());
+        Ok(db)
+    }
+}
+
+/// Adds what the program was doing to an error's message.
+fn annotate(e: Error, doing: &str) -> Error {
+    match e {
+        Error::Invalid(m) => Error::Invalid(format!("{m} ({doing})")),
+        e => e,
+    }
+}

@@ -1,0 +1,23 @@
+//! `camal run`: the main job. Codebook (trained on the reference traverse unless the
+//! pipeline names one), reference database, then `match`.
+
+use std::sync::Arc;
+
+use super::match_::{match_and_report, print_summary};
+use super::Job;
+use crate::cli::RunArgs;
+use crate::error::Result;
+
+/// Runs the command.
+pub fn run(args: &RunArgs) -> Result<()> {
+    let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
+    let out = job.output_dir()?;
+    let cb = Arc::new(job.codebook()?);
+    let db = job.database(&cb, &out.join("reference.camaldb"))?;
+    let summary = match_and_report(&job, &db, &cb)?;
+    print_summary(&summary, args.json);
+    if !args.json {
+        println!("wrote {} and {}", out.join("matches.csv").display(), out.join("summary.json").display());
+    }
+    Ok(())
+}

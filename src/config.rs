@@ -1,0 +1,337 @@
+//! Pipeline files: the declarative TOML that `camal run` executes.
+//!
+//! Raw file contents ([`PipelineFile`]) are kept apart from the resolved [`Pipeline`]
+//! (paths made absolute relative to the file, overrides applied, values checked).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::error::{Error, Result};
+use crate::eval::GroundTruth;
+
+/// A pipeline file as written.
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineFile {
+    #[serde(default)]
+    pub input: InputSection,
+    #[serde(default)]
+    pub model: ModelSection,
+    #[serde(default)]
+    pub layers: Vec<LayerSetting>,
+    #[serde(default)]
+    pub regions: RegionsSection,
+    #[serde(default)]
+    pub vlad: VladSection,
+    #[serde(default)]
+    pub ground_truth: GroundTruthSection,
+    #[serde(default, rename = "match")]
+    pub matching: MatchSection,
+    #[serde(default)]
+    pub output: OutputSection,
+    #[serde(default)]
+    pub runtime: RuntimeSection,
+}
+
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct InputSection {
+    pub reference: Option<PathBuf>,
+    pub query: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// "default" (the embedded model) or a path to a camal model file.
+    #[serde(default = "default_model")]
+    pub path: String,
+    /// Input size `[height, width]`; the model's own when absent.
+    pub input_size: Option<[usize; 2]>,
+}
+
+impl Default for ModelSection {
+    fn default() -> Self {
+        ModelSection { path: default_model(), input_size: None }
+    }
+}
+
+fn default_model() -> String {
+    crate::cnn::model::DEFAULT_MODEL_NAME.to_string()
+}
+
+/// One layer a pipeline reads regions from.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LayerSetting {
+    pub name: String,
+    /// Activation scale before the integer quantisation (1.0 for Caffe models).
+    #[serde(default = "one")]
+    pub scale: f32,
+}
+
+fn one() -> f32 {
+    1.0
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegionsSection {
+    /// Regions kept per layer.
+    #[serde(default = "default_n")]
+    pub n: usize,
+}
+
+impl Default for RegionsSection {
+    fn default() -> Self {
+        RegionsSection { n: default_n() }
+    }
+}
+
+fn default_n() -> usize {
+    300
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VladSection {
+    #[serde(default = "default_words")]
+    pub words: usize,
+    /// "train" (on the reference traverse, cached in the output directory) or a
+    /// codebook file.
+    #[serde(default = "default_codebook")]
+    pub codebook: String,
+    #[serde(default = "default_iterations")]
+    pub iterations: usize,
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// At most this many reference frames feed k-means (evenly spaced).
+    #[serde(default = "default_train_frames")]
+    pub train_frames: usize,
+    /// At most this many regional rows feed k-means (a seeded sample).
+    #[serde(default = "default_train_rows")]
+    pub train_rows: usize,
+}
+
+impl Default for VladSection {
+    fn default() -> Self {
+        VladSection {
+            words: default_words(),
+            codebook: default_codebook(),
+            iterations: default_iterations(),
+            seed: default_seed(),
+            train_frames: default_train_frames(),
+            train_rows: default_train_rows(),
+        }
+    }
+}
+
+fn default_words() -> usize {
+    128
+}
+fn default_codebook() -> String {
+    "train".into()
+}
+fn default_iterations() -> usize {
+    50
+}
+fn default_seed() -> u64 {
+    7
+}
+fn default_train_frames() -> usize {
+    400
+}
+fn default_train_rows() -> usize {
+    120_000
+}
+
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct GroundTruthSection {
+    /// Aligned traverses: query i matches reference j when |i - j| <= tolerance.
+    pub tolerance: Option<usize>,
+    /// A CSV `query_index,reference_indices`.
+    pub file: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MatchSection {
+    #[serde(default = "default_k")]
+    pub top_k: usize,
+}
+
+impl Default for MatchSection {
+    fn default() -> Self {
+        MatchSection { top_k: default_k() }
+    }
+}
+
+fn default_k() -> usize {
+    10
+}
+
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct OutputSection {
+    pub dir: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeSection {
+    /// Encoder workers running side by side (0: one per two cores, at least one).
+    #[serde(default)]
+    pub workers: usize,
+    /// Image decoding workers.
+    #[serde(default)]
+    pub decoders: usize,
+}
+
+/// Command-line overrides of a pipeline file.
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    pub reference: Option<PathBuf>,
+    pub query: Option<PathBuf>,
+    pub ground_truth: Option<PathBuf>,
+    pub tolerance: Option<usize>,
+    pub output: Option<PathBuf>,
+    pub model: Option<String>,
+}
+
+/// A resolved, checked pipeline.
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    /// The file it came from (for messages), or a placeholder.
+    pub source: PathBuf,
+    pub reference: Option<PathBuf>,
+    pub query: Option<PathBuf>,
+    pub model: String,
+    /// Directory model paths are relative to.
+    pub base: PathBuf,
+    pub input_size: Option<[usize; 2]>,
+    pub layers: Vec<LayerSetting>,
+    pub n: usize,
+    pub vlad: VladSection,
+    /// Resolved codebook path when not "train".
+    pub codebook: Option<PathBuf>,
+    pub ground_truth: Option<GroundTruthSpec>,
+    pub top_k: usize,
+    pub output: PathBuf,
+    pub workers: usize,
+    pub decoders: usize,
+}
+
+/// Where ground truth comes from.
+#[derive(Debug, Clone)]
+pub enum GroundTruthSpec {
+    Tolerance(usize),
+    File(PathBuf),
+}
+
+impl GroundTruthSpec {
+    pub fn load(&self) -> Result<GroundTruth> {
+        match self {
+            GroundTruthSpec::Tolerance(t) => Ok(GroundTruth::Tolerance(*t)),
+            GroundTruthSpec::File(p) => GroundTruth::from_csv(p),
+        }
+    }
+}
+
+/// The settings that determine descriptors; hashed into the pipeline identity.
+#[derive(Debug, Serialize)]
+pub struct EncoderSettings<'a> {
+    pub model_identity: &'a str,
+    pub input_size: [usize; 2],
+    pub layers: &'a [LayerSetting],
+    pub n: usize,
+    pub words: usize,
+    pub codebook_identity: &'a str,
+}
+
+impl EncoderSettings<'_> {
+    pub fn json(&self) -> String {
+        serde_json::to_string(self).unwrap_or_default()
+    }
+    pub fn identity(&self) -> String {
+        format!("sha256:{:x}", Sha256::digest(self.json().as_bytes()))
+    }
+}
+
+impl Pipeline {
+    /// Reads and resolves a pipeline file.
+    pub fn load(path: &Path, ov: &Overrides) -> Result<Pipeline> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let file: PipelineFile = toml::from_str(&text).map_err(|e| Error::Config { path: path.to_path_buf(), reason: e.to_string() })?;
+        let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let base = if base.as_os_str().is_empty() { PathBuf::from(".") } else { base };
+        Self::resolve(file, path, &base, ov)
+    }
+
+    /// Resolves parsed contents: file paths relative to `base`, overrides as given
+    /// (relative to the working directory).
+    pub fn resolve(file: PipelineFile, source: &Path, base: &Path, ov: &Overrides) -> Result<Pipeline> {
+        let bad = |reason: String| Error::Config { path: source.to_path_buf(), reason };
+        let rel = |p: &PathBuf| if p.is_absolute() { p.clone() } else { base.join(p) };
+        if file.layers.is_empty() {
+            return Err(bad("no [[layers]]: name at least one layer to take regions from".into()));
+        }
+        for l in &file.layers {
+            if !(l.scale.is_finite() && l.scale > 0.0) {
+                return Err(bad(format!("layer {:?}: scale must be a positive number, got {}", l.name, l.scale)));
+            }
+        }
+        if file.regions.n == 0 {
+            return Err(bad("[regions] n must be at least 1".into()));
+        }
+        if file.vlad.words == 0 {
+            return Err(bad("[vlad] words must be at least 1".into()));
+        }
+        if file.matching.top_k == 0 {
+            return Err(bad("[match] top_k must be at least 1".into()));
+        }
+        if let Some([h, w]) = file.model.input_size {
+            if h < 16 || w < 16 || h > 4096 || w > 4096 {
+                return Err(bad(format!("[model] input_size {h}x{w} is outside 16..4096")));
+            }
+        }
+        let ground_truth = match (ov.ground_truth.as_ref(), ov.tolerance, &file.ground_truth) {
+            (Some(p), _, _) => Some(GroundTruthSpec::File(p.clone())),
+            (None, Some(t), _) => Some(GroundTruthSpec::Tolerance(t)),
+            (None, None, GroundTruthSection { file: Some(_), tolerance: Some(_) }) => {
+                return Err(bad("[ground_truth] has both file and tolerance; keep one".into()))
+            }
+            (None, None, GroundTruthSection { file: Some(p), .. }) => Some(GroundTruthSpec::File(rel(p))),
+            (None, None, GroundTruthSection { tolerance: Some(t), .. }) => Some(GroundTruthSpec::Tolerance(*t)),
+            _ => None,
+        };
+        let codebook = match file.vlad.codebook.as_str() {
+            "train" => None,
+            p => Some(rel(&PathBuf::from(p))),
+        };
+        let (model, model_base) = match &ov.model {
+            Some(m) => (m.clone(), PathBuf::from(".")),
+            None => (file.model.path.clone(), base.to_path_buf()),
+        };
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        Ok(Pipeline {
+            source: source.to_path_buf(),
+            reference: ov.reference.clone().or_else(|| file.input.reference.as_ref().map(rel)),
+            query: ov.query.clone().or_else(|| file.input.query.as_ref().map(rel)),
+            model,
+            base: model_base,
+            input_size: file.model.input_size,
+            layers: file.layers,
+            n: file.regions.n,
+            vlad: file.vlad,
+            codebook,
+            ground_truth,
+            top_k: file.matching.top_k,
+            output: ov.output.clone().or_else(|| file.output.dir.as_ref().map(rel)).unwrap_or_else(|| base.join("camal-out")),
+            workers: if file.runtime.workers == 0 { cores.div_ceil(2).max(1) } else { file.runtime.workers },
+            decoders: if file.runtime.decoders == 0 { 1 } else { file.runtime.decoders },
+        })
+    }
+}

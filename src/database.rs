@@ -1,0 +1,104 @@
+//! The reference database: every reference frame's descriptor plus where it came from,
+//! and the identity of the pipeline that produced them, in one tensor file.
+
+use std::path::Path;
+
+use crate::error::Result;
+use crate::tensorfile::{Kind, Tensor, TensorFile};
+
+/// Descriptors of a reference traverse, in reference order.
+#[derive(Debug, Clone, Default)]
+pub struct Database {
+    pub dim: usize,
+    /// `len x dim`, row-major, unit rows.
+    pub descriptors: Vec<f32>,
+    /// The frame index in its source (after any time range and stride).
+    pub frame_indices: Vec<i64>,
+    pub stamps_ns: Vec<i64>,
+    /// Source names (file names, or `topic` for logs).
+    pub names: Vec<String>,
+    /// Pipeline identity (see `config::Pipeline::identity`); matching refuses another.
+    pub identity: String,
+    /// The settings that produced it, as JSON, for people reading the file.
+    pub settings: String,
+    /// Fingerprint of the reference input it was built from (cache check).
+    pub source: String,
+}
+
+impl Database {
+    /// An empty database for descriptors of `dim` floats.
+    pub fn new(dim: usize, identity: String, settings: String) -> Self {
+        Database { dim, identity, settings, ..Default::default() }
+    }
+
+    /// How many references.
+    pub fn len(&self) -> usize {
+        self.frame_indices.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Appends one reference.
+    pub fn push(&mut self, descriptor: &[f32], frame_index: i64, stamp_ns: i64, name: &str) {
+        assert_eq!(descriptor.len(), self.dim);
+        self.descriptors.extend_from_slice(descriptor);
+        self.frame_indices.push(frame_index);
+        self.stamps_ns.push(stamp_ns);
+        self.names.push(name.to_string());
+    }
+
+    /// One reference's descriptor.
+    pub fn descriptor(&self, i: usize) -> &[f32] {
+        &self.descriptors[i * self.dim..(i + 1) * self.dim]
+    }
+
+    /// Writes the database file (atomically).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let n = self.len();
+        let mut f = TensorFile::default();
+        f.tensors.insert("descriptors".into(), Tensor::F32 { shape: vec![n, self.dim], data: self.descriptors.clone() });
+        f.tensors.insert("frame_indices".into(), Tensor::I64 { shape: vec![n], data: self.frame_indices.clone() });
+        f.tensors.insert("stamps_ns".into(), Tensor::I64 { shape: vec![n], data: self.stamps_ns.clone() });
+        let names = self.names.join("\n").into_bytes();
+        f.tensors.insert("names".into(), Tensor::U8 { shape: vec![names.len()], data: names });
+        f.metadata.insert("camal.kind".into(), "database".into());
+        f.metadata.insert("camal.identity".into(), self.identity.clone());
+        f.metadata.insert("camal.settings".into(), self.settings.clone());
+        f.metadata.insert("camal.source".into(), self.source.clone());
+        f.metadata.insert("camal.version".into(), env!("CARGO_PKG_VERSION").into());
+        f.write(path)
+    }
+
+    /// Loads a database file, checking it is internally consistent.
+    pub fn load(path: &Path) -> Result<Database> {
+        let kind = Kind::Database;
+        let mut f = TensorFile::read(path, kind)?;
+        if f.metadata.get("camal.kind").map(String::as_str) != Some("database") {
+            return Err(kind.error(path, "not a camal reference database (metadata camal.kind is not \"database\")"));
+        }
+        let (shape, descriptors) = f.take_f32("descriptors", 2, path, kind)?;
+        let frame_indices = f.take_i64("frame_indices", path, kind)?;
+        let stamps_ns = f.take_i64("stamps_ns", path, kind)?;
+        let names = match f.tensors.remove("names") {
+            Some(Tensor::U8 { data, .. }) => String::from_utf8(data).map_err(|_| kind.error(path, "names are not UTF-8"))?,
+            _ => return Err(kind.error(path, "missing tensor \"names\"")),
+        };
+        let names: Vec<String> = if shape[0] == 0 { Vec::new() } else { names.split('\n').map(str::to_string).collect() };
+        let n = shape[0];
+        if frame_indices.len() != n || stamps_ns.len() != n || names.len() != n {
+            return Err(kind.error(path, format!("{n} descriptors but {} frame indices, {} stamps, {} names", frame_indices.len(), stamps_ns.len(), names.len())));
+        }
+        Ok(Database {
+            dim: shape[1],
+            descriptors,
+            frame_indices,
+            stamps_ns,
+            names,
+            identity: f.meta("camal.identity", path, kind)?.to_string(),
+            settings: f.metadata.get("camal.settings").cloned().unwrap_or_default(),
+            source: f.metadata.get("camal.source").cloned().unwrap_or_default(),
+        })
+    }
+}

@@ -1,0 +1,46 @@
+//! The library's error type: each variant carries the facts a user needs to fix the
+//! problem (which file, what was expected, what was found).
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong inside the camal library.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: cannot decode image: {reason}")]
+    Image { path: PathBuf, reason: String },
+    #[error("{path}: no images (.png, .jpg, .jpeg) in this folder")]
+    EmptyFolder { path: PathBuf },
+    #[error("{path}: not a valid model file: {reason}")]
+    Model { path: PathBuf, reason: String },
+    #[error("model has no layer named {name:?}; layers are: {known}")]
+    UnknownLayer { name: String, known: String },
+    #[error("{path}: not a valid codebook: {reason}")]
+    Codebook { path: PathBuf, reason: String },
+    #[error("{path}: not a valid reference database: {reason}")]
+    Database { path: PathBuf, reason: String },
+    #[error("{path}: {reason}")]
+    Config { path: PathBuf, reason: String },
+    #[error("{path}: bad ground truth: {reason}")]
+    GroundTruth { path: PathBuf, reason: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// The library's result alias.
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    /// Wraps an I/O error with the path it happened on.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

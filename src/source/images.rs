@@ -1,0 +1,95 @@
+//! Image folders: every .png/.jpg/.jpeg in a folder, sorted by file name; the frame
+//! index is that order and, having no clock, a frame's stamp is its index.
+
+use std::path::{Path, PathBuf};
+
+use super::Frame;
+use crate::error::{Error, Result};
+
+/// A folder of images, listed.
+#[derive(Debug, Clone)]
+pub struct ImageFolder {
+    pub root: PathBuf,
+    pub files: Vec<PathBuf>,
+}
+
+fn is_image(p: &Path) -> bool {
+    matches!(
+        p.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref(),
+        Some("png" | "jpg" | "jpeg")
+    )
+}
+
+impl ImageFolder {
+    /// Lists the images of a folder (not recursive).
+    pub fn open(root: &Path) -> Result<ImageFolder> {
+        if !root.is_dir() {
+            let reason = if root.exists() { "is not a folder of images" } else { "does not exist" };
+            return Err(Error::Invalid(format!("{}: {reason}", root.display())));
+        }
+        let mut files = Vec::new();
+        for entry in std::fs::read_dir(root).map_err(|e| Error::io(root, e))? {
+            let p = entry.map_err(|e| Error::io(root, e))?.path();
+            if p.is_file() && is_image(&p) {
+                files.push(p);
+            }
+        }
+        if files.is_empty() {
+            return Err(Error::EmptyFolder { path: root.to_path_buf() });
+        }
+        files.sort_by(|a, b| a.file_name().cmp(&b.file_name()));
+        Ok(ImageFolder { root: root.to_path_buf(), files })
+    }
+
+    pub fn len(&self) -> usize {
+        self.files.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.files.is_empty()
+    }
+
+    /// Reads and decodes frame `i` into `frame`, reusing its pixel buffer.
+    pub fn load(&self, i: usize, frame: &mut Frame) -> Result<()> {
+        let path = &self.files[i];
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        decode_into(&bytes, path, frame)?;
+        frame.index = i;
+        frame.stamp_ns = i as i64;
+        frame.name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        Ok(())
+    }
+
+    /// A fingerprint of the listing (names, sizes, modification times), so cached
+    /// codebooks and databases are reused only for unchanged inputs.
+    pub fn fingerprint(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        for f in &self.files {
+            h.update(f.to_string_lossy().as_bytes());
+            if let Ok(m) = std::fs::metadata(f) {
+                h.update(m.len().to_le_bytes());
+                if let Ok(t) = m.modified() {
+                    if let Ok(d) = t.duration_since(std::time::UNIX_EPOCH) {
+                        h.update(d.as_nanos().to_le_bytes());
+                    }
+                }
+            }
+        }
+        format!("sha256:{:x}", h.finalize())
+    }
+}
+
+/// Decodes PNG or JPEG bytes to RGB8 in `frame.rgb`.
+pub fn decode_into(bytes: &[u8], path: &Path, frame: &mut Frame) -> Result<()> {
+    let img = image::load_from_memory(bytes).map_err(|e| Error::Image { path: path.to_path_buf(), reason: e.to_string() })?;
+    let rgb = img.into_rgb8();
+    frame.width = rgb.width() as usize;
+    frame.height = rgb.height() as usize;
+    if frame.width == 0 || frame.height == 0 {
+        return Err(Error::Image { path: path.to_path_buf(), reason: "image has no pixels".into() });
+    }
+    frame.rgb.clear();
+    frame.rgb.extend_from_slice(rgb.as_raw());
+    Ok(())
+}

@@ -1,0 +1,283 @@
+//! The VLAD stage (METHOD.md 1.5): hard-assign each regional descriptor to its nearest
+//! codeword, sum residuals per codeword, signed square root, global L2 normalisation.
+//! Also the codebook: its file format and its k-means training.
+
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::error::Result;
+use crate::tensorfile::{Kind, Tensor, TensorFile};
+
+/// A V x K codebook of visual words.
+#[derive(Debug, Clone)]
+pub struct Codebook {
+    pub words: usize,
+    pub dim: usize,
+    /// `words x dim`, row-major.
+    pub centers: Vec<f32>,
+    norms: Vec<f32>,
+    /// Settings that produced it (pipeline identity), checked before reuse.
+    pub identity: String,
+}
+
+impl Codebook {
+    pub fn new(words: usize, dim: usize, centers: Vec<f32>, identity: String) -> Self {
+        assert_eq!(centers.len(), words * dim);
+        let norms = centers.chunks(dim).map(|c| c.iter().map(|v| v * v).sum()).collect();
+        Codebook { words, dim, centers, norms, identity }
+    }
+
+    /// Descriptor length: `words * dim`.
+    pub fn descriptor_len(&self) -> usize {
+        self.words * self.dim
+    }
+
+    /// Saves as a tensor file (`centers` [V, K], metadata `camal.identity`).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut f = TensorFile::default();
+        f.tensors.insert("centers".into(), Tensor::F32 { shape: vec![self.words, self.dim], data: self.centers.clone() });
+        f.metadata.insert("camal.kind".into(), "codebook".into());
+        f.metadata.insert("camal.identity".into(), self.identity.clone());
+        f.write(path)
+    }
+
+    /// Loads a codebook file.
+    pub fn load(path: &Path) -> Result<Codebook> {
+        let mut f = TensorFile::read(path, Kind::Codebook)?;
+        if f.metadata.get("camal.kind").map(String::as_str) != Some("codebook") {
+            return Err(Kind::Codebook.error(path, "not a camal codebook (metadata camal.kind is not \"codebook\")"));
+        }
+        let (shape, centers) = f.take_f32("centers", 2, path, Kind::Codebook)?;
+        if shape[0] == 0 || shape[1] == 0 {
+            return Err(Kind::Codebook.error(path, "codebook is empty"));
+        }
+        if centers.iter().any(|v| !v.is_finite()) {
+            return Err(Kind::Codebook.error(path, "codebook holds non-finite values"));
+        }
+        let identity = f.metadata.get("camal.identity").cloned().unwrap_or_default();
+        Ok(Codebook::new(shape[0], shape[1], centers, identity))
+    }
+
+    /// Nearest codeword of each row of `rows` (`n x dim`), Euclidean, lowest index on
+    /// ties. `dots` is scratch of `n * words`.
+    pub fn assign(&self, rows: &[f32], dots: &mut Vec<f32>, out: &mut Vec<u32>) {
+        let n = rows.len() / self.dim;
+        dots.resize(n * self.words, 0.0);
+        gemm_nt(n, self.words, self.dim, rows, &self.centers, dots);
+        out.clear();
+        for (i, d) in dots.chunks(self.words).enumerate() {
+            // |x - c|^2 = |x|^2 - 2 x.c + |c|^2; |x|^2 is the same for every c.
+            let (mut best, mut bv, mut second) = (0usize, f32::INFINITY, f32::INFINITY);
+            for (j, (&dot, &nc)) in d.iter().zip(&self.norms).enumerate() {
+                let v = nc - 2.0 * dot;
+                if v < bv {
+                    second = bv;
+                    bv = v;
+                    best = j;
+                } else if v < second {
+                    second = v;
+                }
+            }
+            // The GEMM form loses a few ulps; when two words are that close, decide
+            // exactly so assignments match a direct computation.
+            let row = &rows[i * self.dim..(i + 1) * self.dim];
+            let xn: f32 = row.iter().map(|v| v * v).sum();
+            if second - bv <= 1e-4 * (xn + bv.abs() + 1.0) {
+                best = self.exact_nearest(row);
+            }
+            out.push(best as u32);
+        }
+    }
+
+    fn exact_nearest(&self, row: &[f32]) -> usize {
+        let mut best = (0, f64::INFINITY);
+        for (j, c) in self.centers.chunks(self.dim).enumerate() {
+            let d: f64 = row.iter().zip(c).map(|(a, b)| ((*a as f64) - (*b as f64)).powi(2)).sum();
+            if d < best.1 {
+                best = (j, d);
+            }
+        }
+        best.0
+    }
+}
+
+/// Reusable buffers for VLAD encoding.
+#[derive(Debug, Default, Clone)]
+pub struct VladEncoder {
+    dots: Vec<f32>,
+    assignment: Vec<u32>,
+}
+
+impl VladEncoder {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Encodes `rows` (`T x K`) into `out` (`V * K`), unit length (or all zero).
+    pub fn encode(&mut self, cb: &Codebook, rows: &[f32], out: &mut [f32]) {
+        assert_eq!(out.len(), cb.descriptor_len());
+        assert_eq!(rows.len() % cb.dim, 0);
+        cb.assign(rows, &mut self.dots, &mut self.assignment);
+        out.fill(0.0);
+        for (row, &a) in rows.chunks(cb.dim).zip(&self.assignment) {
+            let a = a as usize;
+            let acc = &mut out[a * cb.dim..(a + 1) * cb.dim];
+            let c = &cb.centers[a * cb.dim..(a + 1) * cb.dim];
+            for ((o, x), c) in acc.iter_mut().zip(row).zip(c) {
+                *o += x - c;
+            }
+        }
+        let mut norm = 0.0f64;
+        for v in out.iter_mut() {
+            *v = v.signum() * v.abs().sqrt();
+            norm += (*v as f64) * (*v as f64);
+        }
+        if norm > 0.0 {
+            let inv = (1.0 / norm.sqrt()) as f32;
+            out.iter_mut().for_each(|v| *v *= inv);
+        }
+    }
+
+    /// The assignment of the last encoded rows.
+    pub fn assignment(&self) -> &[u32] {
+        &self.assignment
+    }
+}
+
+/// `dst[m x n] = a[m x k] * b[n x k]^T`, all row-major.
+pub fn gemm_nt(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f32]) {
+    assert!(a.len() >= m * k && b.len() >= n * k && dst.len() >= m * n);
+    let threads = rayon::current_num_threads();
+    let par = if threads > 1 && m * n * k > 1 << 20 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: bounds asserted above; b^T is read with row stride 1 and column stride k.
+    unsafe {
+        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), 1, k as isize, b.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false, par)
+    }
+}
+
+/// k-means settings.
+#[derive(Debug, Clone, Copy)]
+pub struct KMeans {
+    pub words: usize,
+    pub max_iterations: usize,
+    /// Stop when the centres move less than `tolerance` times the data's mean variance
+    /// (scikit-learn's criterion).
+    pub tolerance: f64,
+    pub seed: u64,
+}
+
+impl Default for KMeans {
+    fn default() -> Self {
+        KMeans { words: 128, max_iterations: 100, tolerance: 1e-4, seed: 0x5eed }
+    }
+}
+
+/// What training did.
+#[derive(Debug, Clone, Copy)]
+pub struct KMeansReport {
+    pub iterations: usize,
+    pub inertia: f64,
+    pub converged: bool,
+}
+
+impl KMeans {
+    /// Trains a codebook on `rows` (`n x dim`): k-means++ seeding, then Lloyd
+    /// iterations with parallel assignment.
+    pub fn train(&self, rows: &[f32], dim: usize, identity: String) -> Result<(Codebook, KMeansReport)> {
+        let n = rows.len() / dim;
+        let v = self.words;
+        if n < v {
+            return Err(crate::Error::Invalid(format!(
+                "k-means needs at least {v} training rows for {v} words, got {n} (use more images, or fewer words)"
+            )));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+        let row = |i: usize| &rows[i * dim..(i + 1) * dim];
+        let sq = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>();
+
+        // k-means++: each next centre drawn with probability proportional to its
+        // squared distance from the nearest centre so far.
+        let mut centers = Vec::with_capacity(v * dim);
+        let first = rng.random_range(0..n);
+        centers.extend_from_slice(row(first));
+        let mut d2: Vec<f32> = (0..n).into_par_iter().map(|i| sq(row(i), row(first))).collect();
+        for _ in 1..v {
+            let total: f64 = d2.iter().map(|&x| x as f64).sum();
+            let pick = if total > 0.0 {
+                let mut t = rng.random::<f64>() * total;
+                let mut pick = n - 1;
+                for (i, &x) in d2.iter().enumerate() {
+                    t -= x as f64;
+                    if t <= 0.0 {
+                        pick = i;
+                        break;
+                    }
+                }
+                pick
+            } else {
+                rng.random_range(0..n)
+            };
+            let c = row(pick).to_vec();
+            d2.par_iter_mut().enumerate().for_each(|(i, d)| *d = d.min(sq(row(i), &c)));
+            centers.extend_from_slice(&c);
+        }
+
+        let mean_var = {
+            let mut mean = vec![0.0f64; dim];
+            for i in 0..n {
+                row(i).iter().zip(&mut mean).for_each(|(x, m)| *m += *x as f64);
+            }
+            mean.iter_mut().for_each(|m| *m /= n as f64);
+            let var: f64 = (0..n).map(|i| row(i).iter().zip(&mean).map(|(x, m)| (*x as f64 - m).powi(2)).sum::<f64>()).sum();
+            var / (n * dim) as f64
+        };
+
+        let mut cb = Codebook::new(v, dim, centers, identity.clone());
+        let mut dots = Vec::new();
+        let mut assign = Vec::new();
+        let mut report = KMeansReport { iterations: 0, inertia: 0.0, converged: false };
+        for it in 0..self.max_iterations {
+            cb.assign(rows, &mut dots, &mut assign);
+            let mut sums = vec![0.0f64; v * dim];
+            let mut counts = vec![0usize; v];
+            for (i, &a) in assign.iter().enumerate() {
+                let a = a as usize;
+                counts[a] += 1;
+                sums[a * dim..(a + 1) * dim].iter_mut().zip(row(i)).for_each(|(s, x)| *s += *x as f64);
+            }
+            let mut new = vec![0.0f32; v * dim];
+            for j in 0..v {
+                if counts[j] == 0 {
+                    // An empty word takes the row farthest from its centre.
+                    let far = (0..n)
+                        .map(|i| (i, sq(row(i), &cb.centers[assign[i] as usize * dim..(assign[i] as usize + 1) * dim])))
+                        .max_by(|a, b| a.1.total_cmp(&b.1))
+                        .map(|p| p.0)
+                        .unwrap_or(0);
+                    new[j * dim..(j + 1) * dim].copy_from_slice(row(far));
+                } else {
+                    for d in 0..dim {
+                        new[j * dim + d] = (sums[j * dim + d] / counts[j] as f64) as f32;
+                    }
+                }
+            }
+            let shift: f64 = new.iter().zip(&cb.centers).map(|(a, b)| ((a - b) as f64).powi(2)).sum();
+            cb = Codebook::new(v, dim, new, identity.clone());
+            report.iterations = it + 1;
+            if shift <= self.tolerance * mean_var {
+                report.converged = true;
+                break;
+            }
+        }
+        cb.assign(rows, &mut dots, &mut assign);
+        report.inertia = assign
+            .par_iter()
+            .enumerate()
+            .map(|(i, &a)| sq(row(i), &cb.centers[a as usize * dim..(a as usize + 1) * dim]) as f64)
+            .sum();
+        Ok((cb, report))
+    }
+}
