@@ -59,8 +59,8 @@ SEED = 20250601
 # Output image and camera (final-resolution pixel units).
 W, H = 224, 168
 SS = 2  # supersampling factor used while rendering
-F = 194.0  # focal length in px (about 60 deg horizontal field of view)
-CX, CY = W / 2.0, 100.0  # principal point; CY is the horizon row
+F = 0.866 * W  # focal length in px (60 deg horizontal field of view)
+CX, CY = W / 2.0, 0.595 * H  # principal point; CY is the horizon row
 HC = 1.6  # camera height above the ground [m]
 JPEG_QUALITY = 85
 
@@ -449,7 +449,7 @@ def build_world(rng):
         since_street += bw
 
     # Grain and weathering over the whole facade strip.
-    grain = fbm(rng, nrow, ncol, [3, 11, 60], [0.5, 0.3, 0.6])
+    grain = fbm(rng, nrow, ncol, [3, 11, 60], [0.15, 0.3, 0.6])
     tex *= (0.86 + 0.28 * grain)[:, :, None]
     np.clip(tex, 0, 1, out=tex)
     wd.tex, wd.emis, wd.heights = tex, emis, heights
@@ -487,7 +487,7 @@ def build_world(rng):
     wd.cloud_off = 700.0
     wd.clouds = fbm(rng, 300, int(WORLD_LEN + 2 * wd.cloud_off), [40, 14, 5], [0.6, 0.3, 0.1])
     wd.ground_noise = fbm(rng, int(40 * GROUND_RES), int(WORLD_LEN * GROUND_RES) + 2,
-                          [2, 7, 30], [0.4, 0.3, 0.4])
+                          [2, 7, 30], [0.15, 0.3, 0.4])
 
     # Road surface features.
     wd.patches = []

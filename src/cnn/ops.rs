@@ -136,7 +136,7 @@ impl Conv {
                             continue;
                         }
                         let src = &plane[iy as usize * xs.w..(iy as usize + 1) * xs.w];
-                        let (lo, hi) = valid_range(os.w, self.sw, pl - kx as isize, xs.w);
+                        let (lo, hi) = valid_range(os.w, self.sw, kx as isize - pl, xs.w);
                         d[..lo].fill(0.0);
                         d[hi..].fill(0.0);
                         if self.sw == 1 {

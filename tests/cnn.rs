@@ -1,0 +1,281 @@
+//! CNN numerics against independent implementations: the numpy float64 forward of
+//! tools/reference_forward.py (fixture) for the embedded model, and a naive
+//! direct-loop implementation (below) for every operation and option.
+
+mod common;
+
+use std::collections::HashMap;
+
+use camal::cnn::preprocess::rgb_to_tensor;
+use camal::cnn::spec::{Activation, ChannelOrder, InputSpec, LayerSpec, NetworkSpec, Op, Padding};
+use camal::cnn::{Model, Network, WeightSource};
+use common::*;
+use rand::{Rng, SeedableRng};
+
+fn fixture_image() -> Vec<u8> {
+    let mut img = vec![0u8; 224 * 224 * 3];
+    for h in 0..224usize {
+        for w in 0..224usize {
+            for c in 0..3usize {
+                img[(h * 224 + w) * 3 + c] = ((h * 7 + w * 13 + c * 31 + (h * w) % 17) % 256) as u8;
+            }
+        }
+    }
+    img
+}
+
+#[test]
+fn embedded_model_matches_numpy_reference() {
+    let fx = json(&std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cnn_reference.json"));
+    let model = Model::embedded().unwrap();
+    let layers = &fx["models"]["efficientnet-lite0"]["layers"];
+    let names: Vec<String> = layers.as_object().unwrap().keys().cloned().collect();
+    let net = model.network(224, 224, &names).unwrap();
+    let mut ws = net.workspace();
+    rgb_to_tensor(&fixture_image(), 224, 224, &model.spec.input, ws.input_mut());
+    net.forward(&mut ws, 2);
+    for name in &names {
+        let l = &layers[name];
+        let id = net.layer_id(name).unwrap();
+        let s = net.shape_of(id);
+        let shape: Vec<usize> = l["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+        assert_eq!(vec![s.c, s.h, s.w], shape, "{name} shape");
+        let got = ws.value(id);
+        let stored = l["stored_channels"].as_u64().unwrap() as usize;
+        let expect = f32s(&l["channels"]);
+        let scale = expect.iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
+        for (i, (a, b)) in got[..stored * s.plane()].iter().zip(&expect).enumerate() {
+            assert!((a - b).abs() <= 1e-4 * scale, "{name}[{i}]: {a} vs {b}");
+        }
+        let means = f32s(&l["channel_mean"]);
+        for c in 0..s.c {
+            let m: f32 = got[c * s.plane()..(c + 1) * s.plane()].iter().sum::<f32>() / s.plane() as f32;
+            assert!((m - means[c]).abs() <= 1e-4 * means[c].abs().max(1.0), "{name} channel {c} mean {m} vs {}", means[c]);
+        }
+    }
+}
+
+struct MapWeights(HashMap<String, (Vec<usize>, Vec<f32>)>);
+
+impl WeightSource for MapWeights {
+    fn get(&mut self, name: &str) -> Option<(Vec<usize>, Vec<f32>)> {
+        self.0.get(name).cloned()
+    }
+}
+
+fn conv(name: &str, input: &str, out: usize, k: usize, s: usize, pad: Padding, groups: usize, bias: bool, bn: bool, act: Activation) -> LayerSpec {
+    LayerSpec {
+        name: name.into(),
+        inputs: vec![input.into()],
+        op: Op::Conv {
+            out_channels: out,
+            kernel: [k, k],
+            stride: [s, s],
+            padding: pad,
+            groups,
+            bias,
+            batch_norm: bn.then_some(camal::cnn::spec::BatchNorm { eps: 1e-3 }),
+            activation: act,
+        },
+    }
+}
+
+/// Naive reference of one convolution (+ optional unfolded BN, activation).
+#[allow(clippy::too_many_arguments)]
+fn naive_conv(x: &[f32], (c, h, w): (usize, usize, usize), wt: &[f32], b: Option<&[f32]>, out: usize, k: usize, s: usize, p: [usize; 4], g: usize) -> (Vec<f32>, (usize, usize, usize)) {
+    let oh = (h + p[0] + p[2] - k) / s + 1;
+    let ow = (w + p[1] + p[3] - k) / s + 1;
+    let (icg, ocg) = (c / g, out / g);
+    let mut y = vec![0f64; out * oh * ow];
+    for o in 0..out {
+        let gi = o / ocg;
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let mut acc = b.map(|b| b[o] as f64).unwrap_or(0.0);
+                for ci in 0..icg {
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let iy = (oy * s + ky) as isize - p[0] as isize;
+                            let ix = (ox * s + kx) as isize - p[1] as isize;
+                            if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                                continue;
+                            }
+                            let xv = x[((gi * icg + ci) * h + iy as usize) * w + ix as usize] as f64;
+                            acc += xv * wt[((o * icg + ci) * k + ky) * k + kx] as f64;
+                        }
+                    }
+                }
+                y[(o * oh + oy) * ow + ox] = acc;
+            }
+        }
+    }
+    (y.into_iter().map(|v| v as f32).collect(), (out, oh, ow))
+}
+
+fn rand_vec(rng: &mut impl Rng, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(lo..hi)).collect()
+}
+
+#[test]
+fn every_operation_matches_a_naive_implementation() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let (h, w) = (21, 19);
+    let mut weights = HashMap::new();
+    let mut add = |name: &str, shape: Vec<usize>, lo: f32, hi: f32, rng: &mut rand_chacha::ChaCha8Rng| {
+        let n = shape.iter().product();
+        let v = rand_vec(rng, n, lo, hi);
+        weights.insert(name.to_string(), (shape, v.clone()));
+        v
+    };
+    // c1: 8 out, k5 s2, asymmetric padding, bias, relu.
+    let w1 = add("c1.weight", vec![8, 3, 5, 5], -0.3, 0.3, &mut rng);
+    let b1 = add("c1.bias", vec![8], -0.5, 0.5, &mut rng);
+    // c2: grouped (2), k3 s1 "same", BN, relu6.
+    let w2 = add("c2.weight", vec![12, 4, 3, 3], -0.3, 0.3, &mut rng);
+    let g2 = add("c2.bn.weight", vec![12], 0.5, 1.5, &mut rng);
+    let be2 = add("c2.bn.bias", vec![12], -0.5, 0.5, &mut rng);
+    let m2 = add("c2.bn.running_mean", vec![12], -0.5, 0.5, &mut rng);
+    let v2 = add("c2.bn.running_var", vec![12], 0.5, 2.0, &mut rng);
+    // c3: depthwise k3 s2 same (asymmetric on even sizes), no activation.
+    let w3 = add("c3.weight", vec![12, 1, 3, 3], -0.5, 0.5, &mut rng);
+    // c4: pointwise 1x1.
+    let w4 = add("c4.weight", vec![12, 12, 1, 1], -0.3, 0.3, &mut rng);
+    let spec = NetworkSpec {
+        name: "test".into(),
+        input: InputSpec { height: h, width: w, channel_order: ChannelOrder::Bgr, mean: [100.0, 110.0, 120.0], std: [50.0, 60.0, 70.0] },
+        layers: vec![
+            conv("c1", "input", 8, 5, 2, Padding::Explicit([2, 1, 0, 2]), 1, true, false, Activation::Relu),
+            conv("c2", "c1", 12, 3, 1, Padding::Named("same".into()), 2, false, true, Activation::Relu6),
+            conv("c3", "c2", 12, 3, 2, Padding::Named("same".into()), 12, false, false, Activation::None),
+            conv("c4", "c3", 12, 1, 1, Padding::Explicit([0; 4]), 1, false, false, Activation::None),
+            LayerSpec { name: "sum".into(), inputs: vec!["c3".into(), "c4".into()], op: Op::Add },
+            LayerSpec { name: "cat".into(), inputs: vec!["c3".into(), "sum".into()], op: Op::Concat },
+            LayerSpec { name: "lrn".into(), inputs: vec!["cat".into()], op: Op::Lrn { local_size: 5, alpha: 1e-2, beta: 0.75, k: 1.0 } },
+            LayerSpec { name: "maxp".into(), inputs: vec!["lrn".into()], op: Op::MaxPool { kernel: [3, 3], stride: [2, 2], padding: [0, 0], ceil_mode: true } },
+            LayerSpec { name: "avgp".into(), inputs: vec!["lrn".into()], op: Op::AvgPool { kernel: [3, 3], stride: [2, 2], padding: [1, 1], ceil_mode: true } },
+            LayerSpec { name: "relu".into(), inputs: vec!["c4".into()], op: Op::Activation { activation: Activation::Relu } },
+        ],
+    };
+    let net = Network::build(&spec, &mut MapWeights(weights), h, w, &[]).unwrap();
+    let rgb: Vec<u8> = (0..h * w * 3).map(|_| rng.random::<u8>()).collect();
+    let mut ws = net.workspace();
+    rgb_to_tensor(&rgb, w, h, &spec.input, ws.input_mut());
+    let x0 = ws.input_mut().to_vec();
+    // Preprocessing: no resize at the same size, BGR, (p - mean) / std.
+    for y in 0..h {
+        for xx in 0..w {
+            for c in 0..3 {
+                let p = rgb[(y * w + xx) * 3 + (2 - c)] as f32;
+                let e = (p - spec.input.mean[c]) / spec.input.std[c];
+                assert!((x0[(c * h + y) * w + xx] - e).abs() < 1e-5);
+            }
+        }
+    }
+    for threads in [1, 2] {
+        net.forward(&mut ws, threads);
+        let get = |n: &str| ws.value(net.layer_id(n).unwrap()).to_vec();
+        let (mut r1, s1) = naive_conv(&x0, (3, h, w), &w1, Some(&b1), 8, 5, 2, [2, 1, 0, 2], 1);
+        r1.iter_mut().for_each(|v| *v = v.max(0.0));
+        assert_close(&get("c1"), &r1, 1e-4, "c1");
+        // "same" for k3 s1 is [1,1,1,1].
+        let (mut r2, s2) = naive_conv(&r1, s1, &w2, None, 12, 3, 1, [1, 1, 1, 1], 2);
+        let p2 = s2.1 * s2.2;
+        for o in 0..12 {
+            for v in &mut r2[o * p2..(o + 1) * p2] {
+                *v = ((*v - m2[o]) / (v2[o] + 1e-3).sqrt() * g2[o] + be2[o]).clamp(0.0, 6.0);
+            }
+        }
+        assert_close(&get("c2"), &r2, 1e-4, "c2");
+        // s1 = (12, 10, 9): same k3 s2 -> out ceil(10/2)=5: total pad (4*2+3-10)=1 -> [0,1]; w: ceil(9/2)=5: (4*2+3-9)=2 -> [1,1].
+        let (r3, s3) = naive_conv(&r2, s2, &w3, None, 12, 3, 2, [0, 1, 1, 1], 12);
+        assert_eq!(s3, (12, 5, 5));
+        assert_close(&get("c3"), &r3, 1e-4, "c3");
+        let (r4, _) = naive_conv(&r3, s3, &w4, None, 12, 1, 1, [0; 4], 1);
+        assert_close(&get("c4"), &r4, 1e-4, "c4");
+        let sum: Vec<f32> = r3.iter().zip(&r4).map(|(a, b)| a + b).collect();
+        assert_close(&get("sum"), &sum, 1e-4, "sum");
+        let cat: Vec<f32> = r3.iter().chain(&sum).copied().collect();
+        // Caffe LRN: window c-2..=c+2, alpha / n.
+        let (cc, pl) = (24, 25);
+        let mut lrn = vec![0f32; cc * pl];
+        for c in 0..cc {
+            for i in 0..pl {
+                let mut s = 0f64;
+                for j in c.saturating_sub(2)..(c + 3).min(cc) {
+                    s += (cat[j * pl + i] as f64).powi(2);
+                }
+                lrn[c * pl + i] = (cat[c * pl + i] as f64 / (1.0 + 1e-2 / 5.0 * s).powf(0.75)) as f32;
+            }
+        }
+        assert_close(&get("lrn"), &lrn, 1e-4, "lrn");
+        // Max pool k3 s2 on 5x5, ceil: out 2x2 (windows 0..3, 2..5).
+        let mp = get("maxp");
+        assert_eq!(mp.len(), cc * 4);
+        for c in 0..cc {
+            for (oy, ox) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                let mut m = f32::MIN;
+                for y in oy * 2..(oy * 2 + 3).min(5) {
+                    for x in ox * 2..(ox * 2 + 3).min(5) {
+                        m = m.max(lrn[c * pl + y * 5 + x]);
+                    }
+                }
+                assert!((mp[c * 4 + oy * 2 + ox] - m).abs() <= 1e-5 * m.abs().max(1.0));
+            }
+        }
+        // Avg pool k3 s2 p1 on 5x5, ceil: out ceil((5+2-3)/2)+1 = 3; divisor counts padding
+        // inside the padded extent (Caffe).
+        let ap = get("avgp");
+        assert_eq!(ap.len(), cc * 9);
+        for c in 0..cc {
+            for oy in 0..3 {
+                for ox in 0..3 {
+                    let (ys, xs) = (oy as isize * 2 - 1, ox as isize * 2 - 1);
+                    let (ye, xe) = ((ys + 3).min(6), (xs + 3).min(6));
+                    let size = ((ye - ys) * (xe - xs)) as f32;
+                    let mut s = 0f32;
+                    for y in ys.max(0)..ye.min(5) {
+                        for x in xs.max(0)..xe.min(5) {
+                            s += lrn[c * pl + (y * 5 + x) as usize];
+                        }
+                    }
+                    assert!((ap[c * 9 + oy * 3 + ox] - s / size).abs() < 1e-5);
+                }
+            }
+        }
+        let relu: Vec<f32> = r4.iter().map(|v| v.max(0.0)).collect();
+        assert_close(&get("relu"), &relu, 1e-4, "relu");
+    }
+}
+
+#[test]
+fn forward_allocates_nothing_new_and_is_repeatable() {
+    let model = Model::embedded().unwrap();
+    let net = model.network(224, 224, &["b10.dw".to_string()]).unwrap();
+    let mut ws = net.workspace();
+    rgb_to_tensor(&fixture_image(), 224, 224, &model.spec.input, ws.input_mut());
+    let id = net.layer_id("b10.dw").unwrap();
+    net.forward(&mut ws, 2);
+    let first = ws.value(id).to_vec();
+    let ptr = ws.value(id).as_ptr();
+    net.forward(&mut ws, 1);
+    assert_eq!(ws.value(id).as_ptr(), ptr, "buffers are reused between frames");
+    assert_close(ws.value(id), &first, 1e-5, "one thread vs two");
+}
+
+#[test]
+fn unknown_layer_and_bad_weights_are_clear_errors() {
+    let model = Model::embedded().unwrap();
+    let e = model.network(224, 224, &["conv9".to_string()]).unwrap_err().to_string();
+    assert!(e.contains("conv9") && e.contains("b9.dw"), "{e}");
+    let spec = NetworkSpec {
+        name: "t".into(),
+        input: InputSpec { height: 8, width: 8, channel_order: ChannelOrder::Rgb, mean: [0.0; 3], std: [1.0; 3] },
+        layers: vec![conv("c", "input", 4, 3, 1, Padding::Explicit([1; 4]), 1, false, false, Activation::None)],
+    };
+    let mut w = HashMap::new();
+    w.insert("c.weight".to_string(), (vec![4, 3, 5, 5], vec![0.0; 300]));
+    let e = Network::build(&spec, &mut MapWeights(w), 8, 8, &[]).unwrap_err().to_string();
+    assert!(e.contains("c.weight") && e.contains("[4, 3, 3, 3]"), "{e}");
+    let e = Network::build(&spec, &mut MapWeights(HashMap::new()), 8, 8, &[]).unwrap_err().to_string();
+    assert!(e.contains("missing weights c.weight"), "{e}");
+}
