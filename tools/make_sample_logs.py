@@ -26,8 +26,8 @@ principal-point shift, ~6 % focal-length change).
 
 Outputs (relative to the repository root)
 -----------------------------------------
-sample_logs/reference/frame-NNNNN.jpg   reference traverse, 200 JPEGs
-sample_logs/query/frame-NNNNN.jpg       query traverse, 200 JPEGs
+sample_logs/reference/frame-NNNNN.jpg   reference traverse, 200 JPEGs, 192x144, q85
+sample_logs/query/frame-NNNNN.jpg       query traverse, 200 JPEGs (query i = place of ref i)
 sample_logs/ground_truth.csv            query_index,reference_indices
 sample_logs/reference.mcap              same JPEGs as ROS 2 CompressedImage
 sample_logs/query.mcap                  (topic /camera/image/compressed)
@@ -36,10 +36,12 @@ How to rerun
 ------------
     python3 -m venv /tmp/genvenv
     /tmp/genvenv/bin/pip install numpy pillow mcap mcap-ros2-support
-    /tmp/genvenv/bin/python tools/make_sample_logs.py
+    /tmp/genvenv/bin/python tools/make_sample_logs.py      # from the repository root
 
-Everything is driven by ``numpy.random.default_rng(SEED)``; rerunning with the
-same numpy/Pillow/mcap versions gives byte-identical files.  After writing,
+(``--out DIR`` writes elsewhere.)  The run takes about 20 s.  Everything is driven by ``numpy.random.default_rng(SEED)``; rerunning with the
+same numpy/Pillow/mcap versions gives byte-identical files (made with numpy 2.4.6,
+Pillow 13.0.0, mcap 1.6.0, mcap-ros2-support 0.6.0; other versions may differ in
+JPEG or float details, not in content).  After writing,
 the script reads the MCAP files back and prints a cheap distinctiveness
 self-check (normalised cross-correlation of 16x12 grey thumbnails).
 """
@@ -57,7 +59,7 @@ from PIL import Image
 SEED = 20250601
 
 # Output image and camera (final-resolution pixel units).
-W, H = 224, 168
+W, H = 192, 144
 SS = 2  # supersampling factor used while rendering
 F = 0.866 * W  # focal length in px (60 deg horizontal field of view)
 CX, CY = W / 2.0, 0.595 * H  # principal point; CY is the horizon row
@@ -606,8 +608,8 @@ def facade_albedo(wd, xw, z):
     return bilinear(wd.tex, r, c), bilinear(wd.emis, r, c)
 
 
-def render_sprite(s, u, v, cam_x, f, cx, cy):
-    """Evaluate one sprite on pixel coordinates (u, v); returns mask, colour, local X, Z."""
+def render_sprite(s, u, v, cam_x, f, cx, cy, tree_noise):
+    """Evaluate one sprite on pixel coordinates (u, v); returns (mask, colour)."""
     sc = f / s["d"]
     X = (u - cx) / sc + cam_x - s["x"]
     Z = HC - (v - cy) / sc
@@ -620,7 +622,7 @@ def render_sprite(s, u, v, cam_x, f, cx, cy):
         col[trunk] = (0.30, 0.22, 0.15)
         mask |= trunk
         zc = s["trunk"] + s["rz"] * 0.85
-        nz = bilinear(s["_noise"], np.clip((Z - zc + 4) * 30, 0, 255),
+        nz = bilinear(tree_noise, np.clip((Z - zc + 4) * 30, 0, 255),
                       np.mod((X + 4) * 30 + s["noff"], 1000))
         r = (X / s["rx"]) ** 2 + ((Z - zc) / s["rz"]) ** 2
         can = r < 1.0 - 0.45 * (nz - 0.3)
@@ -692,7 +694,7 @@ def render_sprite(s, u, v, cam_x, f, cx, cy):
     return mask, col
 
 
-SPRITE_EXTENT = {"tree": (-2.6, 2.6, 0.0, 9.0), "lamp": (-0.8, 0.2, 0.0, 6.1),
+SPRITE_EXTENT = {"tree": (-3.0, 3.0, 0.0, 9.5), "lamp": (-0.8, 0.2, 0.0, 6.1),
                  "sign": (-0.75, 0.75, 0.0, 3.3), "car": (-2.6, 2.6, 0.0, 1.7)}
 
 
@@ -816,9 +818,8 @@ def render_scene(wd, cam_x, f, cx, cy):
         v0, v1 = max(v0, 0), min(v1, hs)
         if u1 <= u0 or v1 <= v0:
             continue
-        s["_noise"] = wd.tree_noise
         uu, vv = u[v0:v1, u0:u1], v[v0:v1, u0:u1]
-        m, c = render_sprite(s, uu, vv, cam_x, f, cx, cy)
+        m, c = render_sprite(s, uu, vv, cam_x, f, cx, cy, wd.tree_noise)
         if not m.any():
             continue
         sub = alb[v0:v1, u0:u1]
@@ -895,7 +896,7 @@ def render_night(wd, cam_x, rng):
 def encode_jpeg(img):
     arr = np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)
     buf = io.BytesIO()
-    Image.fromarray(arr, "RGB").save(buf, format="JPEG", quality=JPEG_QUALITY)
+    Image.fromarray(arr, "RGB").save(buf, format="JPEG", quality=JPEG_QUALITY, optimize=True)
     return buf.getvalue()
 
 
@@ -973,7 +974,7 @@ def self_check(ref_jpegs, qry_jpegs, geom_jpegs):
     far = np.abs(ii - jj) > 5
     i_max, j_max = np.unravel_index(np.where(far, rr, -np.inf).argmax(), rr.shape)
     adj = np.array([rr[i, i + 1] for i in range(n - 1)])
-    print(f"self-check (16x12 grey thumbnails, per-image standardised NCC):")
+    print("self-check (16x12 grey thumbnails, per-image standardised NCC):")
     print(f"  query->reference R@1 (within +-{GT_RADIUS}): {hits.mean():.3f} ({hits.sum()}/{n})")
     print(f"  same, query camera but daylight (no condition change): {hits_geom.mean():.3f} "
           f"({hits_geom.sum()}/{n})")

@@ -249,7 +249,15 @@ impl Network {
     /// Runs the network on the input already written to `ws.input_mut()`, using up to
     /// `threads` threads inside each convolution.
     pub fn forward(&self, ws: &mut Workspace, threads: usize) {
-        for (i, node) in self.nodes.iter().enumerate() {
+        for i in 0..self.nodes.len() {
+            self.forward_layer(ws, i, threads);
+        }
+    }
+
+    /// Runs only layer `i` (its inputs must be computed): for profiling.
+    pub fn forward_layer(&self, ws: &mut Workspace, i: usize, threads: usize) {
+        let node = &self.nodes[i];
+        {
             let (before, after) = ws.values.split_at_mut(i + 1);
             let out = &mut after[0];
             let x = &before[node.inputs[0]];

@@ -70,7 +70,9 @@ impl Conv {
 
     /// Scratch (im2col) floats this convolution needs for input shape `x`.
     pub fn scratch_len(&self, x: Shape) -> usize {
-        if self.is_depthwise() || self.is_pointwise() {
+        if self.is_depthwise() {
+            self.depthwise_scratch(x) * x.c
+        } else if self.is_pointwise() {
             0
         } else {
             let o = self.out_shape(x);
@@ -88,7 +90,7 @@ impl Conv {
     pub fn forward(&self, x: &[f32], xs: Shape, out: &mut [f32], col: &mut [f32], threads: usize) {
         let os = self.out_shape(xs);
         if self.is_depthwise() {
-            self.depthwise(x, xs, out, os, threads);
+            self.depthwise(x, xs, out, os, col, threads);
         } else {
             let icg = self.in_c / self.groups;
             let ocg = self.out_c / self.groups;
@@ -153,47 +155,77 @@ impl Conv {
         }
     }
 
-    fn depthwise(&self, x: &[f32], xs: Shape, out: &mut [f32], os: Shape, threads: usize) {
+    /// Geometry of the padded, phase-split copy of one input channel that the
+    /// depthwise kernel reads: `(phase rows, phase cols)`; `sh * sw` phases.
+    fn depthwise_layout(&self, x: Shape) -> (usize, usize) {
+        let o = self.out_shape(x);
+        let rows = ((o.h - 1) * self.sh + self.kh).max(x.h + self.pad[0]);
+        let cols = ((o.w - 1) * self.sw + self.kw).max(x.w + self.pad[1]);
+        // One spare phase row: a tap's sweep runs over whole padded rows.
+        (rows.div_ceil(self.sh) + 1, cols.div_ceil(self.sw))
+    }
+
+    fn depthwise_scratch(&self, x: Shape) -> usize {
+        let (qh, qw) = self.depthwise_layout(x);
+        let o = self.out_shape(x);
+        self.sh * self.sw * qh * qw + o.h * qw
+    }
+
+    /// Depthwise convolution. Each channel is copied into a zero-padded buffer split
+    /// into stride phases (`row % sh`, `col % sw`), so a kernel tap reads one
+    /// contiguous run for all outputs at once: the inner loop is a single long
+    /// vectorisable `acc += w * in` over `oh` padded rows, with no bounds checks.
+    fn depthwise(&self, x: &[f32], xs: Shape, out: &mut [f32], os: Shape, scratch: &mut [f32], threads: usize) {
+        let (qh, qw) = self.depthwise_layout(xs);
+        let (sh, sw) = (self.sh, self.sw);
+        let phase = qh * qw;
+        let per = self.depthwise_scratch(xs);
+        let (pt, pl) = (self.pad[0], self.pad[1]);
         let kk = self.kh * self.kw;
-        let (pt, pl) = (self.pad[0] as isize, self.pad[1] as isize);
-        let per_channel = |(c, o): (usize, &mut [f32])| {
-            let plane = &x[c * xs.plane()..(c + 1) * xs.plane()];
-            let w = &self.weight[c * kk..(c + 1) * kk];
-            o.fill(self.bias[c]);
-            for oy in 0..os.h {
-                let orow = &mut o[oy * os.w..(oy + 1) * os.w];
-                for ky in 0..self.kh {
-                    let iy = (oy * self.sh) as isize - pt + ky as isize;
-                    if iy < 0 || iy >= xs.h as isize {
+        let span = os.h * qw;
+        let compute = |((c, o), buf): ((usize, &mut [f32]), &mut [f32])| {
+            let (planes, acc) = buf.split_at_mut(sh * sw * phase);
+            planes.fill(0.0);
+            let src = &x[c * xs.plane()..(c + 1) * xs.plane()];
+            for y in 0..xs.h {
+                let py = y + pt;
+                let row = &src[y * xs.w..(y + 1) * xs.w];
+                for cp in 0..sw {
+                    // Input columns landing in column phase cp: (ix + pl) % sw == cp.
+                    let first = (cp + sw - pl % sw) % sw;
+                    if first >= xs.w {
                         continue;
                     }
-                    let src = &plane[iy as usize * xs.w..(iy as usize + 1) * xs.w];
-                    for kx in 0..self.kw {
-                        let wv = w[ky * self.kw + kx];
-                        let off = kx as isize - pl;
-                        let (lo, hi) = valid_range(os.w, self.sw, off, xs.w);
-                        if lo >= hi {
-                            continue;
-                        }
-                        if self.sw == 1 {
-                            let s = (lo as isize + off) as usize;
-                            for (d, s) in orow[lo..hi].iter_mut().zip(&src[s..s + hi - lo]) {
-                                *d += wv * s;
-                            }
-                        } else {
-                            for (ox, d) in orow.iter_mut().enumerate().take(hi).skip(lo) {
-                                *d += wv * src[(ox as isize * self.sw as isize + off) as usize];
-                            }
-                        }
+                    let base = ((py % sh) * sw + cp) * phase + (py / sh) * qw + (first + pl) / sw;
+                    let dst = &mut planes[base..];
+                    for (d, v) in dst.iter_mut().zip(row[first..].iter().step_by(sw)) {
+                        *d = *v;
                     }
                 }
             }
-            apply(o, 0.0, self.act);
+            let acc = &mut acc[..span];
+            acc.fill(0.0);
+            let w = &self.weight[c * kk..(c + 1) * kk];
+            for ky in 0..self.kh {
+                for kx in 0..self.kw {
+                    let wv = w[ky * self.kw + kx];
+                    let start = ((ky % sh) * sw + kx % sw) * phase + (ky / sh) * qw + kx / sw;
+                    for (a, v) in acc.iter_mut().zip(&planes[start..start + span]) {
+                        *a += wv * v;
+                    }
+                }
+            }
+            for oy in 0..os.h {
+                let orow = &mut o[oy * os.w..(oy + 1) * os.w];
+                orow.copy_from_slice(&acc[oy * qw..oy * qw + os.w]);
+                apply(orow, self.bias[c], self.act);
+            }
         };
+        let scratch = &mut scratch[..per * xs.c];
         if threads > 1 {
-            out.par_chunks_mut(os.plane()).enumerate().for_each(per_channel);
+            out.par_chunks_mut(os.plane()).enumerate().zip(scratch.par_chunks_mut(per)).for_each(compute);
         } else {
-            out.chunks_mut(os.plane()).enumerate().for_each(per_channel);
+            out.chunks_mut(os.plane()).enumerate().zip(scratch.chunks_mut(per)).for_each(compute);
         }
     }
 }
