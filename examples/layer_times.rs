@@ -3,7 +3,9 @@ use std::time::Instant;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let model = camal::cnn::Model::open(args.get(1).map(String::as_str).unwrap_or("default"), std::path::Path::new(".")).unwrap();
+    let model =
+        camal::cnn::Model::open(args.get(1).map(String::as_str).unwrap_or("default"), std::path::Path::new("."))
+            .unwrap();
     let threads: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(2);
     let net = model.network(model.spec.input.height, model.spec.input.width, &[]).unwrap();
     let mut ws = net.workspace();
@@ -23,6 +25,13 @@ fn main() {
             net.forward_layer(&mut ws, i, threads);
         }
         let ms = t.elapsed().as_secs_f64() * 1e3 / n as f64;
-        println!("{:<12} {:<16} {:>12} {:>8.3} ms {:>7.1} GFLOP/s", l.name, l.kind, l.shape.to_string(), ms, l.flops as f64 / ms / 1e6);
+        println!(
+            "{:<12} {:<16} {:>12} {:>8.3} ms {:>7.1} GFLOP/s",
+            l.name,
+            l.kind,
+            l.shape.to_string(),
+            ms,
+            l.flops as f64 / ms / 1e6
+        );
     }
 }

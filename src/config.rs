@@ -264,7 +264,8 @@ impl Pipeline {
     /// Reads and resolves a pipeline file.
     pub fn load(path: &Path, ov: &Overrides) -> Result<Pipeline> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let file: PipelineFile = toml::from_str(&text).map_err(|e| Error::Config { path: path.to_path_buf(), reason: e.to_string() })?;
+        let file: PipelineFile =
+            toml::from_str(&text).map_err(|e| Error::Config { path: path.to_path_buf(), reason: e.to_string() })?;
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
         let base = if base.as_os_str().is_empty() { PathBuf::from(".") } else { base };
         Self::resolve(file, path, &base, ov)
@@ -329,7 +330,11 @@ impl Pipeline {
             codebook,
             ground_truth,
             top_k: file.matching.top_k,
-            output: ov.output.clone().or_else(|| file.output.dir.as_ref().map(rel)).unwrap_or_else(|| base.join("camal-out")),
+            output: ov
+                .output
+                .clone()
+                .or_else(|| file.output.dir.as_ref().map(rel))
+                .unwrap_or_else(|| base.join("camal-out")),
             workers: if file.runtime.workers == 0 { cores.div_ceil(2).max(1) } else { file.runtime.workers },
             decoders: if file.runtime.decoders == 0 { 1 } else { file.runtime.decoders },
         })

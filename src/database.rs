@@ -58,7 +58,8 @@ impl Database {
     pub fn save(&self, path: &Path) -> Result<()> {
         let n = self.len();
         let mut f = TensorFile::default();
-        f.tensors.insert("descriptors".into(), Tensor::F32 { shape: vec![n, self.dim], data: self.descriptors.clone() });
+        f.tensors
+            .insert("descriptors".into(), Tensor::F32 { shape: vec![n, self.dim], data: self.descriptors.clone() });
         f.tensors.insert("frame_indices".into(), Tensor::I64 { shape: vec![n], data: self.frame_indices.clone() });
         f.tensors.insert("stamps_ns".into(), Tensor::I64 { shape: vec![n], data: self.stamps_ns.clone() });
         let names = self.names.join("\n").into_bytes();
@@ -82,13 +83,24 @@ impl Database {
         let frame_indices = f.take_i64("frame_indices", path, kind)?;
         let stamps_ns = f.take_i64("stamps_ns", path, kind)?;
         let names = match f.tensors.remove("names") {
-            Some(Tensor::U8 { data, .. }) => String::from_utf8(data).map_err(|_| kind.error(path, "names are not UTF-8"))?,
+            Some(Tensor::U8 { data, .. }) => {
+                String::from_utf8(data).map_err(|_| kind.error(path, "names are not UTF-8"))?
+            }
             _ => return Err(kind.error(path, "missing tensor \"names\"")),
         };
-        let names: Vec<String> = if shape[0] == 0 { Vec::new() } else { names.split('\n').map(str::to_string).collect() };
+        let names: Vec<String> =
+            if shape[0] == 0 { Vec::new() } else { names.split('\n').map(str::to_string).collect() };
         let n = shape[0];
         if frame_indices.len() != n || stamps_ns.len() != n || names.len() != n {
-            return Err(kind.error(path, format!("{n} descriptors but {} frame indices, {} stamps, {} names", frame_indices.len(), stamps_ns.len(), names.len())));
+            return Err(kind.error(
+                path,
+                format!(
+                    "{n} descriptors but {} frame indices, {} stamps, {} names",
+                    frame_indices.len(),
+                    stamps_ns.len(),
+                    names.len()
+                ),
+            ));
         }
         Ok(Database {
             dim: shape[1],

@@ -29,7 +29,12 @@ pub struct EncoderSpec {
 
 impl EncoderSpec {
     /// Builds the network for `layers` at `input_size` (the model's own if None).
-    pub fn new(model: &Model, layers: &[LayerSetting], n: usize, input_size: Option<[usize; 2]>) -> Result<EncoderSpec> {
+    pub fn new(
+        model: &Model,
+        layers: &[LayerSetting],
+        n: usize,
+        input_size: Option<[usize; 2]>,
+    ) -> Result<EncoderSpec> {
         let mut input = model.spec.input.clone();
         if let Some([h, w]) = input_size {
             input.height = h;
@@ -46,7 +51,15 @@ impl EncoderSpec {
                 l.name, s.c, layers[0].name
             )));
         }
-        Ok(EncoderSpec { network, input, layers: layers.to_vec(), layer_ids, n, dim, model_identity: model.identity.clone() })
+        Ok(EncoderSpec {
+            network,
+            input,
+            layers: layers.to_vec(),
+            layer_ids,
+            n,
+            dim,
+            model_identity: model.identity.clone(),
+        })
     }
 
     /// Rows per frame: N per layer.
@@ -101,7 +114,15 @@ impl Encoder {
     pub fn new(spec: Arc<EncoderSpec>) -> Encoder {
         let ws = spec.network.workspace();
         let layers = vec![LayerRegions::default(); spec.layers.len()];
-        Encoder { spec, ws, extractor: RegionExtractor::new(), layers, rows: Vec::new(), vlad: VladEncoder::new(), threads: rayon::current_num_threads() }
+        Encoder {
+            spec,
+            ws,
+            extractor: RegionExtractor::new(),
+            layers,
+            rows: Vec::new(),
+            vlad: VladEncoder::new(),
+            threads: rayon::current_num_threads(),
+        }
     }
 
     /// Sets how many threads this encoder's CNN may use (fewer when several encoders
@@ -149,7 +170,15 @@ impl Encoder {
     }
 
     /// Encodes an RGB8 image to its VLAD descriptor in `out` (`codebook.descriptor_len()`).
-    pub fn encode(&mut self, rgb: &[u8], width: usize, height: usize, codebook: &Codebook, out: &mut [f32], times: &mut StageTimes) {
+    pub fn encode(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        codebook: &Codebook,
+        out: &mut [f32],
+        times: &mut StageTimes,
+    ) {
         self.regions(rgb, width, height, times);
         let t = Instant::now();
         self.vlad.encode(codebook, &self.rows, out);

@@ -18,7 +18,10 @@ impl GroundTruth {
     /// Reads a CSV with header `query_index,reference_indices` (`;`-separated lists).
     pub fn from_csv(path: &Path) -> Result<GroundTruth> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let bad = |line: usize, reason: String| Error::GroundTruth { path: path.to_path_buf(), reason: format!("line {line}: {reason}") };
+        let bad = |line: usize, reason: String| Error::GroundTruth {
+            path: path.to_path_buf(),
+            reason: format!("line {line}: {reason}"),
+        };
         let mut lines = text.lines().enumerate();
         match lines.next() {
             Some((_, h)) if h.trim() == "query_index,reference_indices" => {}
@@ -30,13 +33,18 @@ impl GroundTruth {
             if line.is_empty() {
                 continue;
             }
-            let (q, refs) = line.split_once(',').ok_or_else(|| bad(i + 1, format!("expected two fields, got {line:?}")))?;
-            let q: usize = q.trim().parse().map_err(|_| bad(i + 1, format!("query index {q:?} is not a non-negative integer")))?;
+            let (q, refs) =
+                line.split_once(',').ok_or_else(|| bad(i + 1, format!("expected two fields, got {line:?}")))?;
+            let q: usize =
+                q.trim().parse().map_err(|_| bad(i + 1, format!("query index {q:?} is not a non-negative integer")))?;
             let refs = refs
                 .split(';')
                 .map(str::trim)
                 .filter(|s| !s.is_empty())
-                .map(|s| s.parse::<usize>().map_err(|_| bad(i + 1, format!("reference index {s:?} is not a non-negative integer"))))
+                .map(|s| {
+                    s.parse::<usize>()
+                        .map_err(|_| bad(i + 1, format!("reference index {s:?} is not a non-negative integer")))
+                })
                 .collect::<Result<Vec<_>>>()?;
             if lists.len() <= q {
                 lists.resize(q + 1, None);
@@ -62,10 +70,16 @@ impl GroundTruth {
     pub fn check(&self, queries: usize, references: usize, path: &Path) -> Result<()> {
         if let GroundTruth::Lists(l) = self {
             if l.len() > queries {
-                return Err(Error::GroundTruth { path: path.to_path_buf(), reason: format!("names query {} but there are only {queries} queries", l.len() - 1) });
+                return Err(Error::GroundTruth {
+                    path: path.to_path_buf(),
+                    reason: format!("names query {} but there are only {queries} queries", l.len() - 1),
+                });
             }
             if let Some(r) = l.iter().flatten().find(|&&r| r >= references) {
-                return Err(Error::GroundTruth { path: path.to_path_buf(), reason: format!("names reference {r} but there are only {references} references") });
+                return Err(Error::GroundTruth {
+                    path: path.to_path_buf(),
+                    reason: format!("names reference {r} but there are only {references} references"),
+                });
             }
         }
         Ok(())
@@ -103,7 +117,8 @@ pub fn precision_recall_curve(matches: &[bool], scores: &[f64]) -> PrCurve {
         }
     }
     let total_tp = tp;
-    let mut precision: Vec<f64> = tps.iter().zip(&fps).map(|(t, f)| if t + f > 0.0 { t / (t + f) } else { 0.0 }).collect();
+    let mut precision: Vec<f64> =
+        tps.iter().zip(&fps).map(|(t, f)| if t + f > 0.0 { t / (t + f) } else { 0.0 }).collect();
     let mut recall: Vec<f64> = tps.iter().map(|t| if total_tp > 0.0 { t / total_tp } else { 1.0 }).collect();
     precision.reverse();
     recall.reverse();
@@ -166,7 +181,8 @@ pub fn evaluate(top: &[Vec<usize>], best_scores: &[f64], references: usize, gt: 
             (n, if q > 0 { hits as f64 / q as f64 } else { 0.0 })
         })
         .collect();
-    let matches: Vec<bool> = top.iter().enumerate().map(|(i, t)| t.first().is_some_and(|&r| gt.is_correct(i, r))).collect();
+    let matches: Vec<bool> =
+        top.iter().enumerate().map(|(i, t)| t.first().is_some_and(|&r| gt.is_correct(i, r))).collect();
     let curve = precision_recall_curve(&matches, best_scores);
     let auc_pr = auc(&curve.recall, &curve.precision);
     Metrics { queries: q, references, recall_at, auc_pr, extended_precision: extended_precision(&curve), curve }

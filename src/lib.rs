@@ -22,6 +22,7 @@ pub mod matcher;
 pub mod output;
 pub mod pipeline;
 pub mod regions;
+pub mod simd;
 pub mod source;
 pub mod tensorfile;
 pub mod vlad;

@@ -22,7 +22,8 @@ pub fn write_matches_csv(path: &Path, results: &[QueryResult], reference_stamps:
     let f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
     let mut w = std::io::BufWriter::new(f);
     let io = |e| Error::io(path, e);
-    writeln!(w, "query_index,query_stamp_ns,reference_index,reference_stamp_ns,score,top_references,top_scores").map_err(io)?;
+    writeln!(w, "query_index,query_stamp_ns,reference_index,reference_stamp_ns,score,top_references,top_scores")
+        .map_err(io)?;
     for r in results {
         let best = r.top[0];
         let refs: Vec<String> = r.top.iter().map(|c| c.reference.to_string()).collect();

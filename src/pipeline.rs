@@ -208,7 +208,12 @@ pub fn run<S: FrameSource>(
     Ok(Stats { frames: delivered, wall_s: start.elapsed().as_secs_f64() })
 }
 
-fn decode_worker<S: FrameSource>(source: &S, jobs: Receiver<(usize, usize)>, out: Sender<Decoded>, pool: Receiver<Frame>) {
+fn decode_worker<S: FrameSource>(
+    source: &S,
+    jobs: Receiver<(usize, usize)>,
+    out: Sender<Decoded>,
+    pool: Receiver<Frame>,
+) {
     for (seq, i) in jobs {
         let mut frame = pool.try_recv().unwrap_or_default();
         let t = Instant::now();

@@ -66,9 +66,7 @@ impl RegionExtractor {
 
         // Rank by (energy desc, pre-sort order asc): a total order equal to the stable
         // sort the reference uses. Select the top n first so ranking is O(regions).
-        let key = |a: &Region, b: &Region| {
-            b.energy.total_cmp(&a.energy).then(a.order.cmp(&b.order))
-        };
+        let key = |a: &Region, b: &Region| b.energy.total_cmp(&a.energy).then(a.order.cmp(&b.order));
         let keep = n.min(self.all.len());
         if keep < self.all.len() && keep > 0 {
             self.all.select_nth_unstable_by(keep - 1, key);

@@ -88,42 +88,21 @@ impl TensorFile {
     /// Parses a tensor file already in memory; `path` names it in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path, kind: Kind) -> Result<Self> {
         let st = SafeTensors::deserialize(bytes).map_err(|e| kind.error(path, e.to_string()))?;
-        let (_, meta) =
-            SafeTensors::read_metadata(bytes).map_err(|e| kind.error(path, e.to_string()))?;
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| kind.error(path, e.to_string()))?;
         let mut tensors = HashMap::new();
         for (name, view) in st.iter() {
             let shape = view.shape().to_vec();
             let raw = view.data();
             let tensor = match view.dtype() {
-                Dtype::F32 => Tensor::F32 {
-                    shape,
-                    data: bytemuck::pod_collect_to_vec(raw),
-                },
-                Dtype::F16 => Tensor::F16 {
-                    shape,
-                    data: bytemuck::pod_collect_to_vec(raw),
-                },
-                Dtype::I64 => Tensor::I64 {
-                    shape,
-                    data: bytemuck::pod_collect_to_vec(raw),
-                },
-                Dtype::U8 => Tensor::U8 {
-                    shape,
-                    data: raw.to_vec(),
-                },
-                other => {
-                    return Err(kind.error(
-                        path,
-                        format!("tensor {name:?} has unsupported dtype {other:?}"),
-                    ))
-                }
+                Dtype::F32 => Tensor::F32 { shape, data: bytemuck::pod_collect_to_vec(raw) },
+                Dtype::F16 => Tensor::F16 { shape, data: bytemuck::pod_collect_to_vec(raw) },
+                Dtype::I64 => Tensor::I64 { shape, data: bytemuck::pod_collect_to_vec(raw) },
+                Dtype::U8 => Tensor::U8 { shape, data: raw.to_vec() },
+                other => return Err(kind.error(path, format!("tensor {name:?} has unsupported dtype {other:?}"))),
             };
             tensors.insert(name.to_string(), tensor);
         }
-        Ok(TensorFile {
-            tensors,
-            metadata: meta.metadata().clone().unwrap_or_default(),
-        })
+        Ok(TensorFile { tensors, metadata: meta.metadata().clone().unwrap_or_default() })
     }
 
     /// Serialises to safetensors bytes.
@@ -134,8 +113,7 @@ impl TensorFile {
                 .map_err(|e| Error::Invalid(format!("tensor {name}: {e}")))?;
             views.push((name.clone(), view));
         }
-        safetensors::serialize(views, Some(self.metadata.clone()))
-            .map_err(|e| Error::Invalid(e.to_string()))
+        safetensors::serialize(views, Some(self.metadata.clone())).map_err(|e| Error::Invalid(e.to_string()))
     }
 
     /// Writes atomically (temporary file then rename), so an interrupted write never
@@ -152,10 +130,10 @@ impl TensorFile {
     pub fn take_f32(&mut self, name: &str, rank: usize, path: &Path, kind: Kind) -> Result<(Vec<usize>, Vec<f32>)> {
         match self.tensors.remove(name) {
             Some(Tensor::F32 { shape, data }) if shape.len() == rank => Ok((shape, data)),
-            Some(t) => Err(kind.error(
-                path,
-                format!("tensor {name:?} should be f32 of rank {rank}, found shape {:?}", t.shape()),
-            )),
+            Some(t) => {
+                Err(kind
+                    .error(path, format!("tensor {name:?} should be f32 of rank {rank}, found shape {:?}", t.shape())))
+            }
             None => Err(kind.error(path, format!("missing tensor {name:?}"))),
         }
     }

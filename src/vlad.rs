@@ -26,7 +26,7 @@ pub struct Codebook {
 impl Codebook {
     pub fn new(words: usize, dim: usize, centers: Vec<f32>, identity: String) -> Self {
         assert_eq!(centers.len(), words * dim);
-        let norms = centers.chunks(dim).map(|c| c.iter().map(|v| v * v).sum()).collect();
+        let norms = centers.chunks(dim).map(|c| crate::simd::dot(c, c)).collect();
         Codebook { words, dim, centers, norms, identity }
     }
 
@@ -38,7 +38,8 @@ impl Codebook {
     /// Saves as a tensor file (`centers` [V, K], metadata `camal.identity`).
     pub fn save(&self, path: &Path) -> Result<()> {
         let mut f = TensorFile::default();
-        f.tensors.insert("centers".into(), Tensor::F32 { shape: vec![self.words, self.dim], data: self.centers.clone() });
+        f.tensors
+            .insert("centers".into(), Tensor::F32 { shape: vec![self.words, self.dim], data: self.centers.clone() });
         f.metadata.insert("camal.kind".into(), "codebook".into());
         f.metadata.insert("camal.identity".into(), self.identity.clone());
         f.write(path)
@@ -84,7 +85,7 @@ impl Codebook {
             // The GEMM form loses a few ulps; when two words are that close, decide
             // exactly so assignments match a direct computation.
             let row = &rows[i * self.dim..(i + 1) * self.dim];
-            let xn: f32 = row.iter().map(|v| v * v).sum();
+            let xn = crate::simd::dot(row, row);
             if second - bv <= 1e-4 * (xn + bv.abs() + 1.0) {
                 best = self.exact_nearest(row);
             }
@@ -151,10 +152,31 @@ impl VladEncoder {
 pub fn gemm_nt(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f32]) {
     assert!(a.len() >= m * k && b.len() >= n * k && dst.len() >= m * n);
     let threads = rayon::current_num_threads();
-    let par = if threads > 1 && m * n * k > 1 << 20 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    let par =
+        if threads > 1 && m * n * k > 1 << 20 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
     // SAFETY: bounds asserted above; b^T is read with row stride 1 and column stride k.
     unsafe {
-        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), 1, k as isize, b.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false, par)
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            k as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
     }
 }
 
@@ -196,7 +218,7 @@ impl KMeans {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         let row = |i: usize| &rows[i * dim..(i + 1) * dim];
-        let sq = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>();
+        let sq = crate::simd::sq_dist;
 
         // k-means++: each next centre drawn with probability proportional to its
         // squared distance from the nearest centre so far.
@@ -231,7 +253,8 @@ impl KMeans {
                 row(i).iter().zip(&mut mean).for_each(|(x, m)| *m += *x as f64);
             }
             mean.iter_mut().for_each(|m| *m /= n as f64);
-            let var: f64 = (0..n).map(|i| row(i).iter().zip(&mean).map(|(x, m)| (*x as f64 - m).powi(2)).sum::<f64>()).sum();
+            let var: f64 =
+                (0..n).map(|i| row(i).iter().zip(&mean).map(|(x, m)| (*x as f64 - m).powi(2)).sum::<f64>()).sum();
             var / (n * dim) as f64
         };
 
@@ -243,11 +266,17 @@ impl KMeans {
             cb.assign(rows, &mut dots, &mut assign);
             let mut sums = vec![0.0f64; v * dim];
             let mut counts = vec![0usize; v];
-            for (i, &a) in assign.iter().enumerate() {
-                let a = a as usize;
-                counts[a] += 1;
-                sums[a * dim..(a + 1) * dim].iter_mut().zip(row(i)).for_each(|(s, x)| *s += *x as f64);
+            for &a in &assign {
+                counts[a as usize] += 1;
             }
+            // Each word's sum is owned by one task: parallel without locks.
+            sums.par_chunks_mut(dim).enumerate().for_each(|(j, s)| {
+                for (i, &a) in assign.iter().enumerate() {
+                    if a as usize == j {
+                        s.iter_mut().zip(row(i)).for_each(|(s, x)| *s += *x as f64);
+                    }
+                }
+            });
             let mut new = vec![0.0f32; v * dim];
             for j in 0..v {
                 if counts[j] == 0 {

@@ -50,7 +50,11 @@ fn embedded_model_matches_numpy_reference() {
         let means = f32s(&l["channel_mean"]);
         for c in 0..s.c {
             let m: f32 = got[c * s.plane()..(c + 1) * s.plane()].iter().sum::<f32>() / s.plane() as f32;
-            assert!((m - means[c]).abs() <= 1e-4 * means[c].abs().max(1.0), "{name} channel {c} mean {m} vs {}", means[c]);
+            assert!(
+                (m - means[c]).abs() <= 1e-4 * means[c].abs().max(1.0),
+                "{name} channel {c} mean {m} vs {}",
+                means[c]
+            );
         }
     }
 }
@@ -63,7 +67,19 @@ impl WeightSource for MapWeights {
     }
 }
 
-fn conv(name: &str, input: &str, out: usize, k: usize, s: usize, pad: Padding, groups: usize, bias: bool, bn: bool, act: Activation) -> LayerSpec {
+#[allow(clippy::too_many_arguments)]
+fn conv(
+    name: &str,
+    input: &str,
+    out: usize,
+    k: usize,
+    s: usize,
+    pad: Padding,
+    groups: usize,
+    bias: bool,
+    bn: bool,
+    act: Activation,
+) -> LayerSpec {
     LayerSpec {
         name: name.into(),
         inputs: vec![input.into()],
@@ -82,7 +98,17 @@ fn conv(name: &str, input: &str, out: usize, k: usize, s: usize, pad: Padding, g
 
 /// Naive reference of one convolution (+ optional unfolded BN, activation).
 #[allow(clippy::too_many_arguments)]
-fn naive_conv(x: &[f32], (c, h, w): (usize, usize, usize), wt: &[f32], b: Option<&[f32]>, out: usize, k: usize, s: usize, p: [usize; 4], g: usize) -> (Vec<f32>, (usize, usize, usize)) {
+fn naive_conv(
+    x: &[f32],
+    (c, h, w): (usize, usize, usize),
+    wt: &[f32],
+    b: Option<&[f32]>,
+    out: usize,
+    k: usize,
+    s: usize,
+    p: [usize; 4],
+    g: usize,
+) -> (Vec<f32>, (usize, usize, usize)) {
     let oh = (h + p[0] + p[2] - k) / s + 1;
     let ow = (w + p[1] + p[3] - k) / s + 1;
     let (icg, ocg) = (c / g, out / g);
@@ -142,7 +168,13 @@ fn every_operation_matches_a_naive_implementation() {
     let w4 = add("c4.weight", vec![12, 12, 1, 1], -0.3, 0.3, &mut rng);
     let spec = NetworkSpec {
         name: "test".into(),
-        input: InputSpec { height: h, width: w, channel_order: ChannelOrder::Bgr, mean: [100.0, 110.0, 120.0], std: [50.0, 60.0, 70.0] },
+        input: InputSpec {
+            height: h,
+            width: w,
+            channel_order: ChannelOrder::Bgr,
+            mean: [100.0, 110.0, 120.0],
+            std: [50.0, 60.0, 70.0],
+        },
         layers: vec![
             conv("c1", "input", 8, 5, 2, Padding::Explicit([2, 1, 0, 2]), 1, true, false, Activation::Relu),
             conv("c2", "c1", 12, 3, 1, Padding::Named("same".into()), 2, false, true, Activation::Relu6),
@@ -150,10 +182,26 @@ fn every_operation_matches_a_naive_implementation() {
             conv("c4", "c3", 12, 1, 1, Padding::Explicit([0; 4]), 1, false, false, Activation::None),
             LayerSpec { name: "sum".into(), inputs: vec!["c3".into(), "c4".into()], op: Op::Add },
             LayerSpec { name: "cat".into(), inputs: vec!["c3".into(), "sum".into()], op: Op::Concat },
-            LayerSpec { name: "lrn".into(), inputs: vec!["cat".into()], op: Op::Lrn { local_size: 5, alpha: 1e-2, beta: 0.75, k: 1.0 } },
-            LayerSpec { name: "maxp".into(), inputs: vec!["lrn".into()], op: Op::MaxPool { kernel: [3, 3], stride: [2, 2], padding: [0, 0], ceil_mode: true } },
-            LayerSpec { name: "avgp".into(), inputs: vec!["lrn".into()], op: Op::AvgPool { kernel: [3, 3], stride: [2, 2], padding: [1, 1], ceil_mode: true } },
-            LayerSpec { name: "relu".into(), inputs: vec!["c4".into()], op: Op::Activation { activation: Activation::Relu } },
+            LayerSpec {
+                name: "lrn".into(),
+                inputs: vec!["cat".into()],
+                op: Op::Lrn { local_size: 5, alpha: 1e-2, beta: 0.75, k: 1.0 },
+            },
+            LayerSpec {
+                name: "maxp".into(),
+                inputs: vec!["lrn".into()],
+                op: Op::MaxPool { kernel: [3, 3], stride: [2, 2], padding: [0, 0], ceil_mode: true },
+            },
+            LayerSpec {
+                name: "avgp".into(),
+                inputs: vec!["lrn".into()],
+                op: Op::AvgPool { kernel: [3, 3], stride: [2, 2], padding: [1, 1], ceil_mode: true },
+            },
+            LayerSpec {
+                name: "relu".into(),
+                inputs: vec!["c4".into()],
+                op: Op::Activation { activation: Activation::Relu },
+            },
         ],
     };
     let net = Network::build(&spec, &mut MapWeights(weights), h, w, &[]).unwrap();

@@ -75,7 +75,8 @@ fn vlad_matches_golden() {
     let mut enc = VladEncoder::new();
     let mut out = vec![0.0; v * k];
     enc.encode(&cb, &x, &mut out);
-    let expect_assign: Vec<u32> = g["assignment"].as_array().unwrap().iter().map(|a| a.as_u64().unwrap() as u32).collect();
+    let expect_assign: Vec<u32> =
+        g["assignment"].as_array().unwrap().iter().map(|a| a.as_u64().unwrap() as u32).collect();
     assert_eq!(enc.assignment(), &expect_assign[..]);
     let expect = f32s(&g["vlad"]);
     for (i, (a, b)) in out.iter().zip(&expect).enumerate() {

@@ -126,9 +126,7 @@ impl Network {
             let bad = |reason: String| Error::Invalid(format!("layer {:?}: {reason}", l.name));
             let mut inputs = Vec::new();
             for name in &l.inputs {
-                let id = *by_name
-                    .get(name)
-                    .ok_or_else(|| bad(format!("input {name:?} is not an earlier layer")))?;
+                let id = *by_name.get(name).ok_or_else(|| bad(format!("input {name:?} is not an earlier layer")))?;
                 inputs.push(id);
             }
             if inputs.is_empty() {
@@ -137,14 +135,35 @@ impl Network {
             let x = shapes[inputs[0]];
             let (kernel, shape) = match &l.op {
                 Op::Conv { out_channels, kernel, stride, padding, groups, bias, batch_norm, activation } => {
-                    let conv = build_conv(&l.name, x, *out_channels, *kernel, *stride, padding, *groups, *bias, *batch_norm, *activation, weights)
-                        .map_err(bad)?;
+                    let conv = build_conv(
+                        &l.name,
+                        x,
+                        *out_channels,
+                        *kernel,
+                        *stride,
+                        padding,
+                        *groups,
+                        *bias,
+                        *batch_norm,
+                        *activation,
+                        weights,
+                    )
+                    .map_err(bad)?;
                     scratch = scratch.max(conv.scratch_len(x));
                     let s = conv.out_shape(x);
                     (Kernel::Conv(conv), s)
                 }
-                Op::MaxPool { kernel, stride, padding, ceil_mode } | Op::AvgPool { kernel, stride, padding, ceil_mode } => {
-                    let p = Pool { kh: kernel[0], kw: kernel[1], sh: stride[0].max(1), sw: stride[1].max(1), ph: padding[0], pw: padding[1], ceil: *ceil_mode };
+                Op::MaxPool { kernel, stride, padding, ceil_mode }
+                | Op::AvgPool { kernel, stride, padding, ceil_mode } => {
+                    let p = Pool {
+                        kh: kernel[0],
+                        kw: kernel[1],
+                        sh: stride[0].max(1),
+                        sw: stride[1].max(1),
+                        ph: padding[0],
+                        pw: padding[1],
+                        ceil: *ceil_mode,
+                    };
                     if p.kh > x.h + 2 * p.ph || p.kw > x.w + 2 * p.pw {
                         return Err(bad(format!("pooling window {}x{} larger than its input {x}", p.kh, p.kw)));
                     }
@@ -183,13 +202,7 @@ impl Network {
             by_name.insert(l.name.clone(), shapes.len() - 1);
             nodes.push(Node { name: l.name.clone(), kind: l.kind(), inputs, kernel, shape });
         }
-        Ok(Network {
-            name: spec.name.clone(),
-            input,
-            nodes,
-            by_name,
-            scratch,
-        })
+        Ok(Network { name: spec.name.clone(), input, nodes, by_name, scratch })
     }
 
     /// The network's name.
@@ -322,15 +335,15 @@ fn build_conv(
         return Err(format!("kernel {kh}x{kw} larger than its padded input {x}"));
     }
     let expect = vec![out_c, x.c / groups, kh, kw];
-    let (shape, mut weight) = weights
-        .get(&format!("{name}.weight"))
-        .ok_or_else(|| format!("missing weights {name}.weight"))?;
+    let (shape, mut weight) =
+        weights.get(&format!("{name}.weight")).ok_or_else(|| format!("missing weights {name}.weight"))?;
     if shape != expect {
         return Err(format!("{name}.weight has shape {shape:?}, the network needs {expect:?}"));
     }
     let mut b = vec![0.0f32; out_c];
     if bias {
-        let (shape, data) = weights.get(&format!("{name}.bias")).ok_or_else(|| format!("missing weights {name}.bias"))?;
+        let (shape, data) =
+            weights.get(&format!("{name}.bias")).ok_or_else(|| format!("missing weights {name}.bias"))?;
         if shape != [out_c] {
             return Err(format!("{name}.bias has shape {shape:?}, the network needs [{out_c}]"));
         }

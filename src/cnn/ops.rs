@@ -234,11 +234,7 @@ impl Conv {
 fn valid_range(ow: usize, stride: usize, off: isize, w: usize) -> (usize, usize) {
     let s = stride as isize;
     let lo = if off >= 0 { 0 } else { ((-off) + s - 1) / s };
-    let hi = if (w as isize - off) <= 0 {
-        0
-    } else {
-        ((w as isize - off - 1) / s + 1).min(ow as isize)
-    };
+    let hi = if (w as isize - off) <= 0 { 0 } else { ((w as isize - off - 1) / s + 1).min(ow as isize) };
     let lo = (lo as usize).min(ow);
     let hi = (hi.max(0) as usize).max(lo);
     (lo, hi)
@@ -260,11 +256,8 @@ pub fn apply(v: &mut [f32], bias: f32, act: Activation) {
 /// Row-major `dst[m x n] = a[m x k] * b[k x n]` on the `gemm` crate's kernels.
 pub fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f32], threads: usize) {
     assert!(a.len() >= m * k && b.len() >= k * n && dst.len() >= m * n);
-    let par = if threads > 1 && m * n * k > 1 << 18 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
+    let par =
+        if threads > 1 && m * n * k > 1 << 18 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
     // SAFETY: the asserts above bound every index the kernel touches for these
     // dimensions and row-major strides; dst does not alias a or b (&mut).
     unsafe {

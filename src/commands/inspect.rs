@@ -32,7 +32,14 @@ pub fn run(args: &InspectArgs) -> Result<()> {
     println!("{:<14} {:<16} {:>14} {:>10} {:>12}", "layer", "type", "output", "params", "MFLOPs");
     for l in &layers {
         let mark = if used.contains(&l.name) { "  <- used" } else { "" };
-        println!("{:<14} {:<16} {:>14} {:>10} {:>12.2}{mark}", l.name, l.kind, l.shape.to_string(), l.params, l.flops as f64 / 1e6);
+        println!(
+            "{:<14} {:<16} {:>14} {:>10} {:>12.2}{mark}",
+            l.name,
+            l.kind,
+            l.shape.to_string(),
+            l.params,
+            l.flops as f64 / 1e6
+        );
     }
     let total: u64 = layers.iter().map(|l| l.flops).sum();
     let params: usize = layers.iter().map(|l| l.params).sum();

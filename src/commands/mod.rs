@@ -187,11 +187,17 @@ impl Job {
         if cb.dim != self.spec.dim {
             return Err(Error::Codebook {
                 path,
-                reason: format!("its words have {} dimensions but the pipeline's layers have {} channels", cb.dim, self.spec.dim),
+                reason: format!(
+                    "its words have {} dimensions but the pipeline's layers have {} channels",
+                    cb.dim, self.spec.dim
+                ),
             });
         }
         if cb.words != self.pipeline.vlad.words {
-            return Err(Error::Codebook { path, reason: format!("it has {} words but the pipeline asks for {}", cb.words, self.pipeline.vlad.words) });
+            return Err(Error::Codebook {
+                path,
+                reason: format!("it has {} words but the pipeline asks for {}", cb.words, self.pipeline.vlad.words),
+            });
         }
         Ok(cb)
     }
@@ -202,15 +208,29 @@ impl Job {
     }
 
     /// Encodes every frame of `images` to descriptors, in order.
-    pub fn encode(&self, images: &ImageFolder, cb: &Arc<Codebook>, what: &str, mut each: impl FnMut(&pipeline::Encoded)) -> Result<Times> {
+    pub fn encode(
+        &self,
+        images: &ImageFolder,
+        cb: &Arc<Codebook>,
+        what: &str,
+        mut each: impl FnMut(&pipeline::Encoded),
+    ) -> Result<Times> {
         let frames: Vec<usize> = (0..images.len()).collect();
         let mut times = Times::default();
         let pb = progress(frames.len(), what);
-        let stats = pipeline::run(images, &frames, self.spec.clone(), Product::Descriptor(cb.clone()), self.options(), &pb, |e| {
-            times.push(&e.times);
-            each(e);
-            Ok(())
-        })?;
+        let stats = pipeline::run(
+            images,
+            &frames,
+            self.spec.clone(),
+            Product::Descriptor(cb.clone()),
+            self.options(),
+            &pb,
+            |e| {
+                times.push(&e.times);
+                each(e);
+                Ok(())
+            },
+        )?;
         pb.finish_and_clear();
         times.wall_s = stats.wall_s;
         Ok(times)
@@ -222,7 +242,8 @@ impl Job {
         let settings = self.spec.settings(cb.words, &cb.identity);
         let mut db = Database::new(cb.descriptor_len(), settings.identity(), settings.json());
         db.source = reference.fingerprint();
-        let times = self.encode(&reference, cb, "reference", |e| db.push(&e.data, e.frame_index as i64, e.stamp_ns, &e.name))?;
+        let times =
+            self.encode(&reference, cb, "reference", |e| db.push(&e.data, e.frame_index as i64, e.stamp_ns, &e.name))?;
         Ok((db, times))
     }
 

@@ -82,7 +82,8 @@ impl ImageFolder {
 
 /// Decodes PNG or JPEG bytes to RGB8 in `frame.rgb`.
 pub fn decode_into(bytes: &[u8], path: &Path, frame: &mut Frame) -> Result<()> {
-    let img = image::load_from_memory(bytes).map_err(|e| Error::Image { path: path.to_path_buf(), reason: e.to_string() })?;
+    let img =
+        image::load_from_memory(bytes).map_err(|e| Error::Image { path: path.to_path_buf(), reason: e.to_string() })?;
     let rgb = img.into_rgb8();
     frame.width = rgb.width() as usize;
     frame.height = rgb.height() as usize;

@@ -1,0 +1,190 @@
+//! Bad input gets a clear error naming the file and the problem, exit code 1, and no
+//! panic.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::camal;
+
+/// A temporary workspace with a few real sample images in `ref/` and `query/`.
+fn workspace() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let samples = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs");
+    for (sub, from) in [("ref", "reference"), ("query", "query")] {
+        std::fs::create_dir_all(root.join(sub)).unwrap();
+        for i in 0..4 {
+            let name = format!("frame-{i:05}.jpg");
+            std::fs::copy(samples.join(from).join(&name), root.join(sub).join(&name)).unwrap();
+        }
+    }
+    (dir, root)
+}
+
+fn pipeline(root: &Path, extra: &str) -> PathBuf {
+    let p = root.join("p.toml");
+    let text = format!(
+        "[input]\nreference = \"ref\"\nquery = \"query\"\n[[layers]]\nname = \"b9.dw\"\nscale = 10.0\n[regions]\nn = 20\n[vlad]\nwords = 4\niterations = 5\n{extra}\n[output]\ndir = \"out\"\n"
+    );
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Runs camal and returns (exit code, stderr), asserting it did not panic.
+fn fails(args: &[&std::ffi::OsStr]) -> (i32, String) {
+    let out = camal().args(args).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!err.contains("panicked"), "camal panicked: {err}");
+    assert!(!out.status.success(), "expected failure, stderr: {err}");
+    (out.status.code().unwrap_or(-1), err)
+}
+
+fn os(s: &str) -> &std::ffi::OsStr {
+    std::ffi::OsStr::new(s)
+}
+
+#[test]
+fn empty_folder_is_named() {
+    let (_d, root) = workspace();
+    let empty = root.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let p = pipeline(&root, "");
+    let (code, err) = fails(&[os("run"), p.as_os_str(), os("--reference"), empty.as_os_str()]);
+    assert_eq!(code, 1);
+    assert!(err.contains("empty") && err.contains("no images"), "{err}");
+}
+
+#[test]
+fn missing_folder_is_named() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let (_, err) = fails(&[os("run"), p.as_os_str(), os("--query"), os("/nonexistent/query")]);
+    assert!(err.contains("/nonexistent/query") && err.contains("does not exist"), "{err}");
+}
+
+#[test]
+fn corrupt_image_is_named() {
+    let (_d, root) = workspace();
+    std::fs::write(root.join("query/frame-00002.jpg"), b"\xff\xd8\xff\xe0 this is not a jpeg").unwrap();
+    let p = pipeline(&root, "");
+    let (code, err) = fails(&[os("run"), p.as_os_str()]);
+    assert_eq!(code, 1);
+    assert!(err.contains("frame-00002.jpg") && err.contains("cannot decode image"), "{err}");
+}
+
+#[test]
+fn truncated_png_is_named() {
+    let (_d, root) = workspace();
+    let img = image::RgbImage::from_pixel(40, 30, image::Rgb([10, 200, 30]));
+    let png = root.join("ref/frame-00009.png");
+    img.save(&png).unwrap();
+    let bytes = std::fs::read(&png).unwrap();
+    std::fs::write(&png, &bytes[..bytes.len() / 2]).unwrap();
+    let p = pipeline(&root, "");
+    let (_, err) = fails(&[os("run"), p.as_os_str()]);
+    assert!(err.contains("frame-00009.png") && err.contains("cannot decode"), "{err}");
+}
+
+#[test]
+fn missing_model_file_says_where_models_come_from() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let (_, err) = fails(&[os("run"), p.as_os_str(), os("--model"), os("/nope/model.safetensors")]);
+    assert!(err.contains("/nope/model.safetensors") && err.contains("not found") && err.contains("default"), "{err}");
+}
+
+#[test]
+fn garbage_model_file_is_rejected() {
+    let (_d, root) = workspace();
+    let m = root.join("model.safetensors");
+    std::fs::write(&m, b"not a model at all").unwrap();
+    let p = pipeline(&root, "");
+    let (_, err) = fails(&[os("run"), p.as_os_str(), os("--model"), m.as_os_str()]);
+    assert!(err.contains("model.safetensors") && err.contains("not a valid model file"), "{err}");
+}
+
+#[test]
+fn unknown_key_in_pipeline_is_named() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "[regions2]\nn = 3\n");
+    let (_, err) = fails(&[os("run"), p.as_os_str()]);
+    assert!(err.contains("p.toml") && err.contains("regions2"), "{err}");
+}
+
+#[test]
+fn bad_values_in_pipeline_are_named() {
+    let (_d, root) = workspace();
+    for (extra, needle) in [
+        ("[match]\ntop_k = 0\n", "top_k"),
+        ("[model]\ninput_size = [4, 4]\n", "input_size"),
+        ("[ground_truth]\ntolerance = -1\n", "tolerance"),
+    ] {
+        let p = pipeline(&root, extra);
+        let (_, err) = fails(&[os("run"), p.as_os_str()]);
+        assert!(err.contains("p.toml") && err.contains(needle), "{extra}: {err}");
+    }
+    let p = root.join("p.toml");
+    std::fs::write(&p, "[[layers]]\nname = \"conv99\"\n").unwrap();
+    let (_, err) = fails(&[os("run"), p.as_os_str(), os("--reference"), root.join("ref").as_os_str()]);
+    assert!(err.contains("conv99") && err.contains("b9.dw"), "{err}");
+}
+
+#[test]
+fn missing_pipeline_file_is_named() {
+    let (_, err) = fails(&[os("run"), os("/nope/pipeline.toml")]);
+    assert!(err.contains("/nope/pipeline.toml"), "{err}");
+}
+
+#[test]
+fn wrong_codebook_is_rejected() {
+    let (_d, root) = workspace();
+    let cb = root.join("cb.safetensors");
+    std::fs::write(&cb, b"garbage").unwrap();
+    let p = pipeline(&root, "");
+    // A garbage file, then a valid codebook of the wrong dimension.
+    let text =
+        std::fs::read_to_string(&p).unwrap().replace("iterations = 5", "iterations = 5\ncodebook = \"cb.safetensors\"");
+    std::fs::write(&p, text).unwrap();
+    let (_, err) = fails(&[os("run"), p.as_os_str()]);
+    assert!(err.contains("cb.safetensors") && err.contains("not a valid codebook"), "{err}");
+    camal::vlad::Codebook::new(4, 8, vec![0.5; 32], String::new()).save(&cb).unwrap();
+    let (_, err) = fails(&[os("run"), p.as_os_str()]);
+    assert!(err.contains("cb.safetensors") && err.contains("8 dimensions") && err.contains("672"), "{err}");
+}
+
+#[test]
+fn database_from_another_pipeline_is_refused() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let out = camal().args([os("index"), p.as_os_str()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let db = root.join("out/reference.camaldb");
+    assert!(db.is_file());
+    // Same codebook settings but another N: the database must not be used.
+    let text = std::fs::read_to_string(&p).unwrap().replace("n = 20", "n = 25");
+    let p2 = root.join("p2.toml");
+    std::fs::write(&p2, text).unwrap();
+    let (_, err) = fails(&[os("match"), p2.as_os_str(), os("--database"), db.as_os_str()]);
+    assert!(err.contains("reference.camaldb") && err.contains("different pipeline"), "{err}");
+    // Garbage database.
+    std::fs::write(&db, b"\x08\x00\x00\x00\x00\x00\x00\x00{}      ").unwrap();
+    let (_, err) = fails(&[os("match"), p.as_os_str()]);
+    assert!(err.contains("reference.camaldb") && err.contains("not a valid reference database"), "{err}");
+}
+
+#[test]
+fn bad_ground_truth_is_named() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let gt = root.join("gt.csv");
+    std::fs::write(&gt, "query,refs\n0,1\n").unwrap();
+    let (_, err) = fails(&[os("run"), p.as_os_str(), os("--ground-truth"), gt.as_os_str()]);
+    assert!(err.contains("gt.csv") && err.contains("header"), "{err}");
+    std::fs::write(&gt, "query_index,reference_indices\n0,1;x\n").unwrap();
+    let (_, err) = fails(&[os("run"), p.as_os_str(), os("--ground-truth"), gt.as_os_str()]);
+    assert!(err.contains("gt.csv") && err.contains("line 2") && err.contains("\"x\""), "{err}");
+    std::fs::write(&gt, "query_index,reference_indices\n0,99\n").unwrap();
+    let (_, err) = fails(&[os("run"), p.as_os_str(), os("--ground-truth"), gt.as_os_str()]);
+    assert!(err.contains("gt.csv") && err.contains("reference 99"), "{err}");
+}

@@ -1,0 +1,102 @@
+//! The README's main job on the sample logs, and the index/match path, through the
+//! binary.
+
+mod common;
+
+use std::path::Path;
+
+use common::{camal, json};
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn sample_run_recognises_the_night_drive() {
+    let out = tempfile::tempdir().unwrap();
+    let run = camal().args(["run", "pipelines/sample.toml", "--output"]).arg(out.path()).current_dir(repo()).output().unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(stdout.contains("R@1") && stdout.contains("M_f"), "{stdout}");
+
+    let s = json(&out.path().join("summary.json"));
+    assert_eq!(s["queries"], 200);
+    assert_eq!(s["references"], 200);
+    let r1 = s["recall_at"]["1"].as_f64().unwrap();
+    assert!(r1 >= 0.95, "R@1 {r1} on the sample logs");
+    for k in ["5", "10"] {
+        assert!(s["recall_at"][k].as_f64().unwrap() >= r1);
+    }
+    for k in ["auc_pr", "extended_precision"] {
+        let v = s[k].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&v), "{k} = {v}");
+    }
+    for k in ["cnn", "regions", "vlad", "encode", "match_per_reference", "retrieval"] {
+        assert!(s["timing_ms"][k].as_f64().unwrap() > 0.0, "timing {k}");
+    }
+
+    let csv = std::fs::read_to_string(out.path().join("matches.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "query_index,query_stamp_ns,reference_index,reference_stamp_ns,score,top_references,top_scores"
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 200);
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r.len(), 7);
+        assert_eq!(r[0], i.to_string());
+        let top: Vec<&str> = r[5].split(';').collect();
+        let scores: Vec<f64> = r[6].split(';').map(|s| s.parse().unwrap()).collect();
+        assert_eq!(top.len(), 10);
+        assert_eq!(top[0], r[2], "best reference first");
+        assert!(scores.windows(2).all(|w| w[0] >= w[1]), "scores sorted: {:?}", scores);
+    }
+
+    // A second run reuses the cached codebook and database and gives the same matches.
+    let again = camal().args(["run", "pipelines/sample.toml", "--output"]).arg(out.path()).current_dir(repo()).output().unwrap();
+    assert!(again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("reusing"));
+    assert_eq!(std::fs::read_to_string(out.path().join("matches.csv")).unwrap(), csv);
+}
+
+#[test]
+fn index_then_match_with_tolerance_and_json() {
+    let out = tempfile::tempdir().unwrap();
+    let p = repo().join("pipelines/sample.toml");
+    let idx = camal().arg("index").arg(&p).arg("--output").arg(out.path()).output().unwrap();
+    assert!(idx.status.success(), "{}", String::from_utf8_lossy(&idx.stderr));
+    assert!(out.path().join("reference.camaldb").is_file());
+    let m = camal()
+        .arg("match")
+        .arg(&p)
+        .args(["--tolerance", "1", "--json", "--output"])
+        .arg(out.path())
+        .output()
+        .unwrap();
+    assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
+    let s: serde_json::Value = serde_json::from_slice(&m.stdout).unwrap();
+    // Tolerance 1 on these aligned traverses is the same ground truth as the CSV.
+    assert!(s["recall_at"]["1"].as_f64().unwrap() >= 0.95, "{s}");
+    let db = camal::database::Database::load(&out.path().join("reference.camaldb")).unwrap();
+    assert_eq!(db.len(), 200);
+    assert_eq!(db.names[0], "frame-00000.jpg");
+    for i in 0..db.len() {
+        let n: f32 = db.descriptor(i).iter().map(|v| v * v).sum();
+        assert!((n - 1.0).abs() < 1e-4, "descriptor {i} has norm^2 {n}");
+    }
+}
+
+#[test]
+fn help_explains_every_command() {
+    let out = camal().arg("--help").output().unwrap();
+    let h = String::from_utf8_lossy(&out.stdout);
+    for c in ["run", "index", "match", "vocab", "model"] {
+        assert!(h.contains(c), "{h}");
+    }
+    let out = camal().args(["run", "--help"]).output().unwrap();
+    let h = String::from_utf8_lossy(&out.stdout);
+    for f in ["--reference", "--query", "--ground-truth", "--tolerance", "--output"] {
+        assert!(h.contains(f), "{h}");
+    }
+}
