@@ -24,9 +24,21 @@ pub enum Command {
     Match(MatchArgs),
     /// Train a VLAD codebook (k-means) on the regional features of a set of images.
     Vocab(VocabArgs),
+    /// Describe an MCAP log: channels, schemas, encodings, counts, time range, and
+    /// which channels camal can read as images, at what size.
+    Info(InfoArgs),
     /// Inspect models.
     #[command(subcommand)]
     Model(ModelCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct InfoArgs {
+    /// The MCAP log.
+    pub log: PathBuf,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Overrides shared by the commands that read a pipeline file.
@@ -50,6 +62,37 @@ pub struct PipelineOverrides {
     /// Model: "default" (embedded) or a camal model file, instead of the pipeline's.
     #[arg(long, value_name = "MODEL")]
     pub model: Option<String>,
+    /// Image topic to read from MCAP logs (repeatable; default: the log's only image topic).
+    #[arg(long = "topic", value_name = "TOPIC")]
+    pub topics: Vec<String>,
+    /// Skip frames before this many seconds from the start of the log.
+    #[arg(long, value_name = "SECONDS")]
+    pub start: Option<f64>,
+    /// Stop at this many seconds from the start of the log.
+    #[arg(long, value_name = "SECONDS")]
+    pub end: Option<f64>,
+    /// Keep every N-th frame.
+    #[arg(long, value_name = "N")]
+    pub every: Option<usize>,
+    /// Frame time: the message's log time or its image header stamp.
+    #[arg(long, value_enum, value_name = "SOURCE")]
+    pub stamp: Option<StampArg>,
+    /// What to do with a frame that cannot be decoded.
+    #[arg(long, value_enum, value_name = "ACTION")]
+    pub bad_frames: Option<crate::config::BadFrames>,
+    /// Copy the query log's channels and messages into results.mcap (an augmented drive log).
+    #[arg(long)]
+    pub copy_input: bool,
+    /// Do not write results.mcap.
+    #[arg(long)]
+    pub no_mcap: bool,
+}
+
+/// `--stamp` values.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum StampArg {
+    LogTime,
+    Header,
 }
 
 #[derive(Debug, Args)]
@@ -134,6 +177,17 @@ impl PipelineOverrides {
             tolerance: self.tolerance,
             output: self.output.clone(),
             model: self.model.clone(),
+            topics: self.topics.clone(),
+            start: self.start,
+            end: self.end,
+            every: self.every,
+            stamp: self.stamp.map(|s| match s {
+                StampArg::LogTime => crate::source::StampSource::LogTime,
+                StampArg::Header => crate::source::StampSource::Header,
+            }),
+            bad_frames: self.bad_frames,
+            copy_input: self.copy_input,
+            no_mcap: self.no_mcap,
         }
     }
 }

@@ -10,6 +10,8 @@ use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
 use crate::eval::GroundTruth;
+use crate::pipeline::Options;
+use crate::source::{Selection, StampSource};
 
 /// A pipeline file as written.
 #[derive(Debug, Clone, Deserialize, Default)]
@@ -38,8 +40,19 @@ pub struct PipelineFile {
 #[derive(Debug, Clone, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct InputSection {
+    /// An image folder or an MCAP log.
     pub reference: Option<PathBuf>,
     pub query: Option<PathBuf>,
+    /// Image topics to read from MCAP logs (default: the log's only image topic).
+    #[serde(default)]
+    pub topics: Vec<String>,
+    /// Seconds from the start of the log.
+    pub start: Option<f64>,
+    pub end: Option<f64>,
+    /// Keep every N-th frame.
+    pub every: Option<usize>,
+    /// "log_time" (default) or "header".
+    pub stamp: Option<StampSource>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -173,21 +186,59 @@ fn default_k() -> usize {
     10
 }
 
-#[derive(Debug, Clone, Deserialize, Default)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OutputSection {
     pub dir: Option<PathBuf>,
+    /// Write `results.mcap` (matches, timing, attention heatmaps).
+    #[serde(default = "yes")]
+    pub mcap: bool,
+    /// Attention heatmaps in the MCAP output.
+    #[serde(default = "yes")]
+    pub attention: bool,
+    /// Copy the query log's messages into the MCAP output.
+    #[serde(default)]
+    pub copy_input: bool,
+}
+
+impl Default for OutputSection {
+    fn default() -> Self {
+        OutputSection { dir: None, mcap: true, attention: true, copy_input: false }
+    }
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// What to do with a single frame that cannot be decoded.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum BadFrames {
+    /// Stop with an error naming the frame (outputs so far are finalised).
+    #[default]
+    Fail,
+    /// Warn, count it, and go on.
+    Skip,
 }
 
 #[derive(Debug, Clone, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct RuntimeSection {
-    /// Encoder workers running side by side (0: one per two cores, at least one).
-    #[serde(default)]
-    pub workers: usize,
-    /// Image decoding workers.
+    /// Workers per stage (0: automatic).
     #[serde(default)]
     pub decoders: usize,
+    #[serde(default)]
+    pub cnn: usize,
+    #[serde(default)]
+    pub regions: usize,
+    #[serde(default)]
+    pub vlad: usize,
+    /// Threads inside each CNN worker (0: cores / CNN workers).
+    #[serde(default)]
+    pub cnn_threads: usize,
+    #[serde(default)]
+    pub bad_frames: BadFrames,
 }
 
 /// Command-line overrides of a pipeline file.
@@ -199,6 +250,14 @@ pub struct Overrides {
     pub tolerance: Option<usize>,
     pub output: Option<PathBuf>,
     pub model: Option<String>,
+    pub topics: Vec<String>,
+    pub start: Option<f64>,
+    pub end: Option<f64>,
+    pub every: Option<usize>,
+    pub stamp: Option<StampSource>,
+    pub bad_frames: Option<BadFrames>,
+    pub copy_input: bool,
+    pub no_mcap: bool,
 }
 
 /// A resolved, checked pipeline.
@@ -220,8 +279,12 @@ pub struct Pipeline {
     pub ground_truth: Option<GroundTruthSpec>,
     pub top_k: usize,
     pub output: PathBuf,
-    pub workers: usize,
-    pub decoders: usize,
+    pub selection: Selection,
+    pub runtime: Options,
+    pub bad_frames: BadFrames,
+    pub write_mcap: bool,
+    pub attention: bool,
+    pub copy_input: bool,
 }
 
 /// Where ground truth comes from.
@@ -317,6 +380,28 @@ impl Pipeline {
             None => (file.model.path.clone(), base.to_path_buf()),
         };
         let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let rt = &file.runtime;
+        let auto = |v: usize| v.max(1);
+        let cnn = auto(rt.cnn);
+        let runtime = Options {
+            decoders: auto(rt.decoders),
+            cnn,
+            regions: auto(rt.regions),
+            vlad: auto(rt.vlad),
+            cnn_threads: if rt.cnn_threads == 0 { (cores / cnn).max(1) } else { rt.cnn_threads },
+            skip_bad_frames: false,
+        };
+        let every = ov.every.or(file.input.every).unwrap_or(1);
+        if every == 0 {
+            return Err(bad("[input] every must be at least 1".into()));
+        }
+        let selection = Selection {
+            topics: if ov.topics.is_empty() { file.input.topics.clone() } else { ov.topics.clone() },
+            start_s: ov.start.or(file.input.start),
+            end_s: ov.end.or(file.input.end),
+            every,
+            stamp: ov.stamp.or(file.input.stamp).unwrap_or_default(),
+        };
         Ok(Pipeline {
             source: source.to_path_buf(),
             reference: ov.reference.clone().or_else(|| file.input.reference.as_ref().map(rel)),
@@ -335,8 +420,12 @@ impl Pipeline {
                 .clone()
                 .or_else(|| file.output.dir.as_ref().map(rel))
                 .unwrap_or_else(|| base.join("camal-out")),
-            workers: if file.runtime.workers == 0 { cores.div_ceil(2).max(1) } else { file.runtime.workers },
-            decoders: if file.runtime.decoders == 0 { 1 } else { file.runtime.decoders },
+            selection,
+            runtime,
+            bad_frames: ov.bad_frames.unwrap_or(file.runtime.bad_frames),
+            write_mcap: file.output.mcap && !ov.no_mcap,
+            attention: file.output.attention,
+            copy_input: file.output.copy_input || ov.copy_input,
         })
     }
 }

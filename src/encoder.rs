@@ -20,6 +20,7 @@ pub struct EncoderSpec {
     pub input: InputSpec,
     pub layers: Vec<LayerSetting>,
     layer_ids: Vec<usize>,
+    shapes: Vec<Shape>,
     /// Regions per layer.
     pub n: usize,
     /// Channels of the region layers: the dimension of a regional descriptor.
@@ -56,6 +57,7 @@ impl EncoderSpec {
             input,
             layers: layers.to_vec(),
             layer_ids,
+            shapes,
             n,
             dim,
             model_identity: model.identity.clone(),
@@ -67,9 +69,53 @@ impl EncoderSpec {
         self.n * self.layers.len()
     }
 
+    /// Value ids of the region layers in the network.
+    pub fn layer_ids(&self) -> impl Iterator<Item = usize> + '_ {
+        self.layer_ids.iter().copied()
+    }
+
     /// Shape of each region layer.
-    pub fn layer_shapes(&self) -> Vec<Shape> {
-        self.layer_ids.iter().map(|&id| self.network.shape_of(id)).collect()
+    pub fn layer_shapes(&self) -> &[Shape] {
+        &self.shapes
+    }
+
+    /// The CNN stage: preprocesses an RGB8 image, runs the network and copies the
+    /// region layers' activations (CHW, concatenated) into `features`.
+    pub fn cnn(
+        &self,
+        ws: &mut Workspace,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        threads: usize,
+        features: &mut Vec<f32>,
+    ) {
+        rgb_to_tensor(rgb, width, height, &self.input, ws.input_mut());
+        self.network.forward(ws, threads);
+        features.clear();
+        for &id in &self.layer_ids {
+            features.extend_from_slice(ws.value(id));
+        }
+    }
+
+    /// The regions stage: the top N regions of each layer of `features` into
+    /// `layers`, their descriptors stacked into `rows` (`rows() x dim`).
+    pub fn regions(
+        &self,
+        ex: &mut RegionExtractor,
+        features: &[f32],
+        layers: &mut Vec<LayerRegions>,
+        rows: &mut Vec<f32>,
+    ) {
+        layers.resize_with(self.shapes.len(), LayerRegions::default);
+        rows.clear();
+        let mut at = 0;
+        for (i, (shape, l)) in self.shapes.iter().zip(&self.layers).enumerate() {
+            let feat = &features[at..at + shape.len()];
+            at += shape.len();
+            ex.extract(feat, *shape, l.scale, self.n, &mut layers[i]);
+            rows.extend_from_slice(&layers[i].descriptors);
+        }
     }
 
     /// The settings that determine descriptors, for identities.
@@ -85,25 +131,27 @@ impl EncoderSpec {
     }
 }
 
-/// Milliseconds spent in each stage for one frame.
-#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
-pub struct StageTimes {
-    pub decode: f64,
-    pub cnn: f64,
-    pub regions: f64,
-    pub vlad: f64,
-}
-
-/// One worker's encoder.
+/// One thread's encoder: the three stages back to back, for callers that encode a
+/// single frame at a time (benchmarks, tests). The streaming pipeline runs the same
+/// stage functions on separate workers.
 #[derive(Debug)]
 pub struct Encoder {
     spec: Arc<EncoderSpec>,
     ws: Workspace,
     extractor: RegionExtractor,
+    features: Vec<f32>,
     layers: Vec<LayerRegions>,
     rows: Vec<f32>,
     vlad: VladEncoder,
     threads: usize,
+}
+
+/// Milliseconds of the three encoding stages for one frame.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EncodeTimes {
+    pub cnn: f64,
+    pub regions: f64,
+    pub vlad: f64,
 }
 
 fn ms(t: Instant) -> f64 {
@@ -113,20 +161,19 @@ fn ms(t: Instant) -> f64 {
 impl Encoder {
     pub fn new(spec: Arc<EncoderSpec>) -> Encoder {
         let ws = spec.network.workspace();
-        let layers = vec![LayerRegions::default(); spec.layers.len()];
         Encoder {
             spec,
             ws,
             extractor: RegionExtractor::new(),
-            layers,
+            features: Vec::new(),
+            layers: Vec::new(),
             rows: Vec::new(),
             vlad: VladEncoder::new(),
             threads: rayon::current_num_threads(),
         }
     }
 
-    /// Sets how many threads this encoder's CNN may use (fewer when several encoders
-    /// run side by side).
+    /// Sets how many threads this encoder's CNN may use.
     pub fn set_threads(&mut self, threads: usize) {
         self.threads = threads.max(1);
     }
@@ -135,22 +182,14 @@ impl Encoder {
         &self.spec
     }
 
-    /// Runs CNN and regions on an RGB8 image; the stacked regional descriptors
-    /// (`rows() x dim`) are then in [`Encoder::rows`].
-    pub fn regions(&mut self, rgb: &[u8], width: usize, height: usize, times: &mut StageTimes) {
+    /// CNN and regions on an RGB8 image; the stacked regional descriptors are then in
+    /// [`Encoder::rows`].
+    pub fn regions(&mut self, rgb: &[u8], width: usize, height: usize, times: &mut EncodeTimes) {
         let t = Instant::now();
-        rgb_to_tensor(rgb, width, height, &self.spec.input, self.ws.input_mut());
-        self.spec.network.forward(&mut self.ws, self.threads);
+        self.spec.cnn(&mut self.ws, rgb, width, height, self.threads, &mut self.features);
         times.cnn = ms(t);
-
         let t = Instant::now();
-        let spec = &self.spec;
-        self.rows.clear();
-        for (i, (&id, l)) in spec.layer_ids.iter().zip(&spec.layers).enumerate() {
-            let shape = spec.network.shape_of(id);
-            self.extractor.extract(self.ws.value(id), shape, l.scale, spec.n, &mut self.layers[i]);
-            self.rows.extend_from_slice(&self.layers[i].descriptors);
-        }
+        self.spec.regions(&mut self.extractor, &self.features, &mut self.layers, &mut self.rows);
         times.regions = ms(t);
     }
 
@@ -164,11 +203,6 @@ impl Encoder {
         &self.layers
     }
 
-    /// The activations of region layer `i` for the last frame (CHW).
-    pub fn activations(&self, i: usize) -> &[f32] {
-        self.ws.value(self.spec.layer_ids[i])
-    }
-
     /// Encodes an RGB8 image to its VLAD descriptor in `out` (`codebook.descriptor_len()`).
     pub fn encode(
         &mut self,
@@ -177,7 +211,7 @@ impl Encoder {
         height: usize,
         codebook: &Codebook,
         out: &mut [f32],
-        times: &mut StageTimes,
+        times: &mut EncodeTimes,
     ) {
         self.regions(rgb, width, height, times);
         let t = Instant::now();

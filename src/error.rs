@@ -28,6 +28,18 @@ pub enum Error {
     Config { path: PathBuf, reason: String },
     #[error("{path}: bad ground truth: {reason}")]
     GroundTruth { path: PathBuf, reason: String },
+    #[error("{path}: {topic} message at log time {log_time}: {reason}")]
+    Message { path: PathBuf, topic: String, log_time: u64, reason: String },
+    #[error("{path}: not a readable MCAP log: {reason}")]
+    Log { path: PathBuf, reason: String },
+    /// The log is damaged (truncated, bad CRC) after some frames; results for the frames
+    /// before the damage were computed and written.
+    #[error(
+        "{path}: log damaged after {frames} frames: {reason} (results for the frames before the damage were kept)"
+    )]
+    Damaged { path: PathBuf, frames: usize, reason: String },
+    #[error("interrupted (Ctrl-C) after {frames} frames; results so far were written")]
+    Interrupted { frames: usize },
     #[error("{0}")]
     Invalid(String),
 }

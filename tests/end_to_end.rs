@@ -14,7 +14,12 @@ fn repo() -> &'static Path {
 #[test]
 fn sample_run_recognises_the_night_drive() {
     let out = tempfile::tempdir().unwrap();
-    let run = camal().args(["run", "pipelines/sample.toml", "--output"]).arg(out.path()).current_dir(repo()).output().unwrap();
+    let run = camal()
+        .args(["run", "pipelines/sample.toml", "--output"])
+        .arg(out.path())
+        .current_dir(repo())
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
     assert!(stdout.contains("R@1") && stdout.contains("M_f"), "{stdout}");
@@ -54,7 +59,12 @@ fn sample_run_recognises_the_night_drive() {
     }
 
     // A second run reuses the cached codebook and database and gives the same matches.
-    let again = camal().args(["run", "pipelines/sample.toml", "--output"]).arg(out.path()).current_dir(repo()).output().unwrap();
+    let again = camal()
+        .args(["run", "pipelines/sample.toml", "--output"])
+        .arg(out.path())
+        .current_dir(repo())
+        .output()
+        .unwrap();
     assert!(again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("reusing"));
     assert_eq!(std::fs::read_to_string(out.path().join("matches.csv")).unwrap(), csv);
@@ -67,13 +77,8 @@ fn index_then_match_with_tolerance_and_json() {
     let idx = camal().arg("index").arg(&p).arg("--output").arg(out.path()).output().unwrap();
     assert!(idx.status.success(), "{}", String::from_utf8_lossy(&idx.stderr));
     assert!(out.path().join("reference.camaldb").is_file());
-    let m = camal()
-        .arg("match")
-        .arg(&p)
-        .args(["--tolerance", "1", "--json", "--output"])
-        .arg(out.path())
-        .output()
-        .unwrap();
+    let m =
+        camal().arg("match").arg(&p).args(["--tolerance", "1", "--json", "--output"]).arg(out.path()).output().unwrap();
     assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
     let s: serde_json::Value = serde_json::from_slice(&m.stdout).unwrap();
     // Tolerance 1 on these aligned traverses is the same ground truth as the CSV.

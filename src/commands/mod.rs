@@ -2,6 +2,7 @@
 //! they share: the resolved pipeline, the model and the encoder settings.
 
 pub mod index;
+pub mod info;
 pub mod inspect;
 pub mod match_;
 pub mod run;
@@ -19,10 +20,10 @@ use sha2::{Digest, Sha256};
 use crate::cnn::Model;
 use crate::config::{Overrides, Pipeline};
 use crate::database::Database;
-use crate::encoder::{EncoderSpec, StageTimes};
+use crate::encoder::EncoderSpec;
 use crate::error::{Error, Result};
-use crate::pipeline::{self, Options, Product};
-use crate::source::ImageFolder;
+use crate::pipeline::{self, FrameTimes, Item, Product};
+use crate::source::{self, FrameSource};
 use crate::vlad::{Codebook, KMeans};
 
 /// A progress bar on stderr; hidden when stderr is not a terminal.
@@ -49,15 +50,17 @@ pub struct Times {
     pub cnn: Vec<f64>,
     pub regions: Vec<f64>,
     pub vlad: Vec<f64>,
+    pub queued: Vec<f64>,
     pub wall_s: f64,
 }
 
 impl Times {
-    fn push(&mut self, t: &StageTimes) {
+    pub fn push(&mut self, t: &FrameTimes) {
         self.decode.push(t.decode);
         self.cnn.push(t.cnn);
         self.regions.push(t.regions);
         self.vlad.push(t.vlad);
+        self.queued.push(t.queued);
     }
 }
 
@@ -70,26 +73,49 @@ impl Job {
         Ok(Job { pipeline, model, spec: Arc::new(spec) })
     }
 
-    fn options(&self) -> Options {
-        Options { decoders: self.pipeline.decoders, workers: self.pipeline.workers }
-    }
-
     /// The reference traverse, or an error saying how to name one.
-    pub fn reference(&self) -> Result<ImageFolder> {
+    pub fn reference(&self) -> Result<Box<dyn FrameSource>> {
         let p = self.pipeline.reference.as_ref().ok_or_else(|| Error::Config {
             path: self.pipeline.source.clone(),
             reason: "no reference traverse: set [input] reference or pass --reference".into(),
         })?;
-        ImageFolder::open(p)
+        source::open(p, &self.pipeline.selection)
     }
 
     /// The query traverse, or an error saying how to name one.
-    pub fn query(&self) -> Result<ImageFolder> {
-        let p = self.pipeline.query.as_ref().ok_or_else(|| Error::Config {
+    pub fn query(&self) -> Result<Box<dyn FrameSource>> {
+        let p = self.query_path()?;
+        source::open(p, &self.pipeline.selection)
+    }
+
+    /// The query traverse's path.
+    pub fn query_path(&self) -> Result<&Path> {
+        self.pipeline.query.as_deref().ok_or_else(|| Error::Config {
             path: self.pipeline.source.clone(),
             reason: "no query traverse: set [input] query or pass --query".into(),
-        })?;
-        ImageFolder::open(p)
+        })
+    }
+
+    /// Runs the pipeline over a source, skipping undecodable frames (with a warning)
+    /// when the pipeline says so. Returns the pass's stats and skipped-frame count.
+    pub fn stream(
+        &self,
+        src: &dyn FrameSource,
+        keep: &(dyn Fn(usize) -> bool + Sync),
+        product: Product,
+        what: &str,
+        mut sink: impl FnMut(&Item) -> Result<()>,
+    ) -> (Result<pipeline::Stats>, usize) {
+        let pb = progress(src.len_hint().unwrap_or(0), what);
+        let mut opts = self.pipeline.runtime;
+        opts.skip_bad_frames = self.pipeline.bad_frames == crate::config::BadFrames::Skip;
+        let mut skipped = 0;
+        let res = pipeline::run(src, keep, self.spec.clone(), product, opts, &pb, |item| sink(item), &mut |e| {
+            skipped += 1;
+            pb.suspend(|| eprintln!("warning: skipped frame: {e}"));
+        });
+        pb.finish_and_clear();
+        (res, skipped)
     }
 
     /// Creates the output directory.
@@ -100,7 +126,7 @@ impl Job {
     }
 
     /// The key of a codebook trained on `images` with these settings.
-    fn training_key(&self, images: &ImageFolder) -> String {
+    fn training_key(&self, images: &dyn FrameSource) -> String {
         let v = &self.pipeline.vlad;
         let settings = self.spec.settings(v.words, "");
         let key = format!(
@@ -117,26 +143,35 @@ impl Job {
 
     /// Trains a codebook on the regional features of (up to `train_frames` evenly
     /// spaced) images of `images`.
-    pub fn train_codebook(&self, images: &ImageFolder) -> Result<Codebook> {
+    pub fn train_codebook(&self, images: &dyn FrameSource) -> Result<Codebook> {
         let v = &self.pipeline.vlad;
-        let n = images.len();
-        let take = v.train_frames.clamp(1, n);
-        let frames: Vec<usize> = (0..take).map(|i| i * n / take).collect();
+        let n = images.len_hint().unwrap_or(v.train_frames).max(1);
+        let step = n.div_ceil(v.train_frames.max(1)).max(1);
         let dim = self.spec.dim;
         let mut rows: Vec<f32> = Vec::new();
-        let pb = progress(frames.len(), "features");
-        pipeline::run(images, &frames, self.spec.clone(), Product::Rows, self.options(), &pb, |e| {
+        let mut used = 0usize;
+        let (res, _) = self.stream(images, &|i| i % step == 0, Product::Rows, "features", |item| {
             // Zero rows are padding for layers with fewer than N regions: they carry no
             // appearance and would only pull a word to the origin.
-            for r in e.data.chunks(dim) {
+            for r in item.rows.chunks(dim) {
                 if r.iter().any(|&x| x != 0.0) {
                     rows.extend_from_slice(r);
                 }
             }
+            used += 1;
+            // Keep the training set bounded whatever the log length: thin it by half
+            // (deterministically) whenever it holds twice the rows k-means will use.
+            if rows.len() / dim > 2 * v.train_rows.max(1) {
+                let kept: Vec<f32> = rows.chunks(dim).step_by(2).flatten().copied().collect();
+                rows = kept;
+            }
             Ok(())
-        })
-        .map_err(|e| annotate(e, "while extracting codebook training features"))?;
-        pb.finish_and_clear();
+        });
+        match res {
+            Ok(_) | Err(Error::Damaged { .. }) if used > 0 => {}
+            Ok(_) => return Err(Error::Invalid(format!("{}: no frames to train a codebook on", images.describe()))),
+            Err(e) => return Err(annotate(e, "while extracting codebook training features")),
+        }
         let count = rows.len() / dim;
         if count > v.train_rows {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(v.seed);
@@ -152,10 +187,10 @@ impl Job {
         let t = Instant::now();
         let (cb, rep) = km.train(&rows, dim, self.training_key(images))?;
         eprintln!(
-            "codebook: {} words from {} regional features of {} images, {} k-means iterations{} in {:.1} s",
+            "codebook: {} words from {} regional features of {} frames, {} k-means iterations{} in {:.1} s",
             v.words,
             rows.len() / dim,
-            frames.len(),
+            used,
             rep.iterations,
             if rep.converged { " (converged)" } else { "" },
             t.elapsed().as_secs_f64()
@@ -172,11 +207,11 @@ impl Job {
             None => {
                 let reference = self.reference()?;
                 let cache = self.output_dir()?.join("codebook.safetensors");
-                let key = self.training_key(&reference);
+                let key = self.training_key(&*reference);
                 match Codebook::load(&cache) {
                     Ok(cb) if cb.identity == key => cb,
                     _ => {
-                        let cb = self.train_codebook(&reference)?;
+                        let cb = self.train_codebook(&*reference)?;
                         cb.save(&cache)?;
                         cb
                     }
@@ -202,48 +237,47 @@ impl Job {
         Ok(cb)
     }
 
+    /// The `camal` metadata record of an output log: settings and identities.
+    pub fn metadata(&self, cb: &Codebook, db: &Database) -> std::collections::BTreeMap<String, String> {
+        let mut m = std::collections::BTreeMap::new();
+        m.insert("camal_version".into(), env!("CARGO_PKG_VERSION").into());
+        m.insert("pipeline_file".into(), self.pipeline.source.display().to_string());
+        m.insert("settings".into(), self.spec.settings(cb.words, &cb.identity).json());
+        m.insert("model".into(), format!("{} ({})", self.model.spec.name, self.model.source));
+        m.insert("model_identity".into(), self.model.identity.clone());
+        m.insert("codebook_identity".into(), cb.identity.clone());
+        m.insert("database_identity".into(), db.identity.clone());
+        m.insert("database_source".into(), db.source.clone());
+        m.insert("references".into(), db.len().to_string());
+        if let Some(q) = &self.pipeline.query {
+            m.insert("query".into(), q.display().to_string());
+        }
+        m
+    }
+
     /// The identity a database built with `cb` carries.
     pub fn database_identity(&self, cb: &Codebook) -> String {
         self.spec.settings(cb.words, &cb.identity).identity()
     }
 
-    /// Encodes every frame of `images` to descriptors, in order.
-    pub fn encode(
-        &self,
-        images: &ImageFolder,
-        cb: &Arc<Codebook>,
-        what: &str,
-        mut each: impl FnMut(&pipeline::Encoded),
-    ) -> Result<Times> {
-        let frames: Vec<usize> = (0..images.len()).collect();
-        let mut times = Times::default();
-        let pb = progress(frames.len(), what);
-        let stats = pipeline::run(
-            images,
-            &frames,
-            self.spec.clone(),
-            Product::Descriptor(cb.clone()),
-            self.options(),
-            &pb,
-            |e| {
-                times.push(&e.times);
-                each(e);
-                Ok(())
-            },
-        )?;
-        pb.finish_and_clear();
-        times.wall_s = stats.wall_s;
-        Ok(times)
-    }
-
-    /// Encodes the reference traverse into a database.
+    /// Encodes the reference traverse into a database. A damaged reference log is an
+    /// error: a database must not silently miss part of the route.
     pub fn build_database(&self, cb: &Arc<Codebook>) -> Result<(Database, Times)> {
         let reference = self.reference()?;
         let settings = self.spec.settings(cb.words, &cb.identity);
         let mut db = Database::new(cb.descriptor_len(), settings.identity(), settings.json());
         db.source = reference.fingerprint();
-        let times =
-            self.encode(&reference, cb, "reference", |e| db.push(&e.data, e.frame_index as i64, e.stamp_ns, &e.name))?;
+        let mut times = Times::default();
+        let (res, _) = self.stream(&*reference, &|_| true, Product::Descriptor(cb.clone()), "reference", |item| {
+            times.push(&item.times);
+            let f = &item.frame;
+            db.push(&item.descriptor, f.index as i64, f.stamp_ns, &f.name);
+            Ok(())
+        });
+        times.wall_s = res?.wall_s;
+        if db.is_empty() {
+            return Err(Error::Invalid(format!("{}: no reference frames", reference.describe())));
+        }
         Ok((db, times))
     }
 

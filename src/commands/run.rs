@@ -14,10 +14,12 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let out = job.output_dir()?;
     let cb = Arc::new(job.codebook()?);
     let db = job.database(&cb, &out.join("reference.camaldb"))?;
-    let summary = match_and_report(&job, &db, &cb)?;
+    let (summary, res) = match_and_report(&job, &db, &cb)?;
     print_summary(&summary, args.json);
     if !args.json {
-        println!("wrote {} and {}", out.join("matches.csv").display(), out.join("summary.json").display());
+        let mcap =
+            if job.pipeline.write_mcap { format!(", {}", out.join("results.mcap").display()) } else { String::new() };
+        println!("wrote {}, {}{mcap}", out.join("matches.csv").display(), out.join("summary.json").display());
     }
-    Ok(())
+    res
 }

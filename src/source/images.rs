@@ -3,7 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use super::Frame;
+use std::sync::Arc;
+
+use super::{Frame, FrameSource, Payload, RawFrame};
 use crate::error::{Error, Result};
 
 /// A folder of images, listed.
@@ -49,17 +51,6 @@ impl ImageFolder {
         self.files.is_empty()
     }
 
-    /// Reads and decodes frame `i` into `frame`, reusing its pixel buffer.
-    pub fn load(&self, i: usize, frame: &mut Frame) -> Result<()> {
-        let path = &self.files[i];
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        decode_into(&bytes, path, frame)?;
-        frame.index = i;
-        frame.stamp_ns = i as i64;
-        frame.name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        Ok(())
-    }
-
     /// A fingerprint of the listing (names, sizes, modification times), so cached
     /// codebooks and databases are reused only for unchanged inputs.
     pub fn fingerprint(&self) -> String {
@@ -77,6 +68,33 @@ impl ImageFolder {
             }
         }
         format!("sha256:{:x}", h.finalize())
+    }
+}
+
+impl FrameSource for ImageFolder {
+    fn describe(&self) -> String {
+        self.root.display().to_string()
+    }
+
+    fn len_hint(&self) -> Option<usize> {
+        Some(self.files.len())
+    }
+
+    fn fingerprint(&self) -> String {
+        ImageFolder::fingerprint(self)
+    }
+
+    fn stream(&self, keep: &dyn Fn(usize) -> bool, emit: &mut dyn FnMut(RawFrame) -> bool) -> Result<()> {
+        for (i, path) in self.files.iter().enumerate() {
+            if !keep(i) {
+                continue;
+            }
+            let name: Arc<str> = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default().into();
+            if !emit(RawFrame { index: i, stamp_ns: i as i64, name, payload: Payload::File(path.clone()) }) {
+                break;
+            }
+        }
+        Ok(())
     }
 }
 

@@ -1,9 +1,21 @@
-//! Where frames come from. Each source lists its frames up front (cheap: paths or
-//! message offsets) and loads one frame's pixels on demand, in a decode worker.
+//! Where frames come from: image folders and MCAP drive logs.
+//!
+//! A source streams [`RawFrame`]s in traverse order (cheap: a path, or a message's
+//! bytes); decode workers turn each into pixels with [`decode`]. Sources never hold
+//! more than the frame being emitted, so memory does not grow with the log.
 
 pub mod images;
+pub mod mcap;
+pub mod messages;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 pub use images::ImageFolder;
+pub use mcap::{McapLog, Selection, StampSource};
+
+use crate::error::{Error, Result};
+use messages::ImageKind;
 
 /// One decoded frame: RGB8 pixels plus where it came from.
 #[derive(Debug, Clone, Default)]
@@ -19,4 +31,75 @@ pub struct Frame {
     pub rgb: Vec<u8>,
     /// Milliseconds spent reading and decoding it.
     pub decode_ms: f64,
+}
+
+/// What a frame's pixels are, before decoding.
+#[derive(Debug, Clone)]
+pub enum Payload {
+    /// An image file.
+    File(PathBuf),
+    /// An image message of a log.
+    Message { kind: ImageKind, data: Vec<u8>, log: Arc<Path>, log_time: u64, use_header_stamp: bool },
+}
+
+/// A frame as a source emits it.
+#[derive(Debug, Clone)]
+pub struct RawFrame {
+    pub index: usize,
+    pub stamp_ns: i64,
+    /// File name, or topic.
+    pub name: Arc<str>,
+    pub payload: Payload,
+}
+
+/// A traverse: something that streams frames in order.
+pub trait FrameSource: Sync {
+    /// What to call it in messages (a path).
+    fn describe(&self) -> String;
+    /// How many frames it will emit, when known up front.
+    fn len_hint(&self) -> Option<usize>;
+    /// A fingerprint of the content and selection, for cache checks.
+    fn fingerprint(&self) -> String;
+    /// Emits the frames whose index passes `keep`, in order, until `emit` returns
+    /// false. An error after some frames (a damaged log) comes back after them.
+    fn stream(&self, keep: &dyn Fn(usize) -> bool, emit: &mut dyn FnMut(RawFrame) -> bool) -> Result<()>;
+}
+
+/// Decodes a raw frame's pixels into `frame` (reusing its buffer).
+pub fn decode(raw: &RawFrame, frame: &mut Frame) -> Result<()> {
+    frame.index = raw.index;
+    frame.stamp_ns = raw.stamp_ns;
+    frame.name.clear();
+    frame.name.push_str(&raw.name);
+    match &raw.payload {
+        Payload::File(path) => {
+            let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+            images::decode_into(&bytes, path, frame)
+        }
+        Payload::Message { kind, data, log, log_time, use_header_stamp } => {
+            let stamp = messages::decode(*kind, data, frame).map_err(|reason| Error::Message {
+                path: log.to_path_buf(),
+                topic: raw.name.to_string(),
+                log_time: *log_time,
+                reason,
+            })?;
+            if *use_header_stamp {
+                if let Some(s) = stamp {
+                    frame.stamp_ns = s;
+                }
+            }
+            Ok(())
+        }
+    }
+}
+
+/// Opens a traverse: a folder of images, or an MCAP log (with `selection`).
+pub fn open(path: &Path, selection: &Selection) -> Result<Box<dyn FrameSource>> {
+    if path.is_dir() {
+        Ok(Box::new(ImageFolder::open(path)?))
+    } else if path.is_file() {
+        Ok(Box::new(McapLog::open(path, selection)?))
+    } else {
+        Err(Error::Invalid(format!("{}: does not exist", path.display())))
+    }
 }

@@ -1,48 +1,16 @@
-//! Writers for a run's results: `matches.csv`, `summary.json` and the printed report.
+//! Where results go: `matches.csv` ([`csv`]), `results.mcap` ([`mcap`]), attention
+//! heatmaps ([`attention`]), and here `summary.json` and the printed report.
 
-use std::io::Write;
+pub mod attention;
+pub mod csv;
+pub mod mcap;
+
 use std::path::Path;
 
 use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::eval::Metrics;
-use crate::matcher::Candidate;
-
-/// One query's result.
-#[derive(Debug, Clone)]
-pub struct QueryResult {
-    pub query_index: usize,
-    pub query_stamp_ns: i64,
-    pub top: Vec<Candidate>,
-}
-
-/// Writes `matches.csv`: one row per query, the best reference and the top K.
-pub fn write_matches_csv(path: &Path, results: &[QueryResult], reference_stamps: &[i64]) -> Result<()> {
-    let f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    let mut w = std::io::BufWriter::new(f);
-    let io = |e| Error::io(path, e);
-    writeln!(w, "query_index,query_stamp_ns,reference_index,reference_stamp_ns,score,top_references,top_scores")
-        .map_err(io)?;
-    for r in results {
-        let best = r.top[0];
-        let refs: Vec<String> = r.top.iter().map(|c| c.reference.to_string()).collect();
-        let scores: Vec<String> = r.top.iter().map(|c| format!("{:.6}", c.score)).collect();
-        writeln!(
-            w,
-            "{},{},{},{},{:.6},{},{}",
-            r.query_index,
-            r.query_stamp_ns,
-            best.reference,
-            reference_stamps[best.reference],
-            best.score,
-            refs.join(";"),
-            scores.join(";")
-        )
-        .map_err(io)?;
-    }
-    w.flush().map_err(io)
-}
 
 /// Per-stage times in milliseconds (medians over frames), METHOD.md 3.
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -61,6 +29,8 @@ pub struct Timing {
     pub retrieval: f64,
     /// Reading and decoding one image.
     pub decode: f64,
+    /// Time a frame waited in the pipeline's queues.
+    pub queued: f64,
 }
 
 /// `summary.json`.
@@ -76,6 +46,10 @@ pub struct Summary {
     pub descriptor_floats: usize,
     pub model: String,
     pub pipeline: String,
+    /// Frames that could not be decoded and were skipped (`--bad-frames skip`).
+    pub skipped_frames: usize,
+    /// Set when the query log was damaged: results cover the frames before the damage.
+    pub input_damage: Option<String>,
 }
 
 impl Summary {
@@ -91,6 +65,8 @@ impl Summary {
             descriptor_floats: 0,
             model: String::new(),
             pipeline: String::new(),
+            skipped_frames: 0,
+            input_damage: None,
         }
     }
 
@@ -121,7 +97,16 @@ impl Summary {
             "per frame (median ms): M_f {:.2}  M_e {:.2}  M_v {:.2}  t_e {:.2}  M_m {:.5}/reference  M_q {:.2} (R = {})\n",
             t.cnn, t.regions, t.vlad, t.encode, t.match_per_reference, t.retrieval, self.references
         );
-        s += &format!("throughput {:.1} frames/s (decode {:.2} ms/frame)\n", self.frames_per_second, t.decode);
+        s += &format!(
+            "throughput {:.1} frames/s (decode {:.2} ms/frame, queued {:.2} ms/frame)\n",
+            self.frames_per_second, t.decode, t.queued
+        );
+        if self.skipped_frames > 0 {
+            s += &format!("skipped {} undecodable frames\n", self.skipped_frames);
+        }
+        if let Some(d) = &self.input_damage {
+            s += &format!("input damaged: {d}\n");
+        }
         s
     }
 }

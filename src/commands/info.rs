@@ -1,0 +1,101 @@
+//! `camal info`: what a user needs to know about a log before running on it.
+
+use serde::Serialize;
+
+use crate::cli::InfoArgs;
+use crate::error::Result;
+use crate::source::McapLog;
+
+#[derive(Serialize)]
+struct Channel<'a> {
+    topic: &'a str,
+    schema: &'a str,
+    schema_encoding: &'a str,
+    message_encoding: &'a str,
+    messages: u64,
+    /// camal can decode it as images.
+    image: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    width: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    height: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    decode_error: Option<String>,
+}
+
+#[derive(Serialize)]
+struct Info<'a> {
+    path: String,
+    messages: u64,
+    start_ns: u64,
+    end_ns: u64,
+    duration_s: f64,
+    has_summary: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    summary_problem: Option<&'a str>,
+    channels: Vec<Channel<'a>>,
+}
+
+/// Runs the command.
+pub fn run(args: &InfoArgs) -> Result<()> {
+    let log = McapLog::open_all(&args.log)?;
+    let sizes = log.probe_sizes();
+    let channels: Vec<Channel> = log
+        .channels
+        .iter()
+        .map(|c| {
+            let size = sizes.iter().find(|(t, _)| t == &c.topic).map(|(_, s)| s);
+            Channel {
+                topic: &c.topic,
+                schema: &c.schema,
+                schema_encoding: &c.schema_encoding,
+                message_encoding: &c.message_encoding,
+                messages: c.messages,
+                image: c.kind.is_some(),
+                width: size.and_then(|s| s.as_ref().ok()).map(|s| s.0),
+                height: size.and_then(|s| s.as_ref().ok()).map(|s| s.1),
+                decode_error: size.and_then(|s| s.as_ref().err()).cloned(),
+            }
+        })
+        .collect();
+    let info = Info {
+        path: args.log.display().to_string(),
+        messages: log.messages,
+        start_ns: log.start_time,
+        end_ns: log.end_time,
+        duration_s: log.end_time.saturating_sub(log.start_time) as f64 / 1e9,
+        has_summary: log.summary_problem.is_none(),
+        summary_problem: log.summary_problem.as_deref(),
+        channels,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&info).unwrap_or_default());
+        return Ok(());
+    }
+    println!("{}", info.path);
+    println!(
+        "messages {}   duration {:.3} s   ({} .. {} ns)   summary: {}",
+        info.messages,
+        info.duration_s,
+        info.start_ns,
+        info.end_ns,
+        info.summary_problem.unwrap_or("yes")
+    );
+    println!("{:<32} {:<34} {:<22} {:>9}  image", "topic", "schema", "encoding", "messages");
+    for c in &info.channels {
+        let img = match (c.image, c.width, &c.decode_error) {
+            (false, _, _) => "-".to_string(),
+            (true, Some(w), _) => format!("yes, {w}x{}", c.height.unwrap_or(0)),
+            (true, None, Some(e)) => format!("yes, but the first frame fails: {e}"),
+            (true, None, None) => "yes".to_string(),
+        };
+        println!(
+            "{:<32} {:<34} {:<22} {:>9}  {img}",
+            c.topic,
+            c.schema,
+            format!("{}/{}", c.schema_encoding, c.message_encoding),
+            c.messages
+        );
+    }
+    Ok(())
+}

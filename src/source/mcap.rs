@@ -1,0 +1,414 @@
+//! MCAP drive logs as a frame source.
+//!
+//! The file is memory-mapped, so reading an hours-long log costs address space, not
+//! resident memory. When the log has a summary, its chunk indexes are used to visit
+//! only the chunks that hold selected channels inside the time range; when it has none
+//! (a recording that was cut short), records are streamed in order up to the damage.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use sha2::{Digest, Sha256};
+
+use super::messages::{classify, ImageKind};
+use super::{FrameSource, Payload, RawFrame};
+use crate::error::{Error, Result};
+
+/// Which frame time to use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StampSource {
+    /// The message's log time.
+    #[default]
+    LogTime,
+    /// The image header's stamp (log time when the message has none).
+    Header,
+}
+
+/// Which messages of a log make the traverse.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Selection {
+    /// Topics to read; empty: the log's only image topic.
+    pub topics: Vec<String>,
+    /// Seconds from the first message of the log.
+    pub start_s: Option<f64>,
+    pub end_s: Option<f64>,
+    /// Keep every N-th selected message (1: all).
+    pub every: usize,
+    pub stamp: StampSource,
+}
+
+/// One channel of a log, for `camal info` and topic selection.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ChannelInfo {
+    pub id: u16,
+    pub topic: String,
+    pub schema: String,
+    pub schema_encoding: String,
+    pub message_encoding: String,
+    pub messages: u64,
+    #[serde(skip)]
+    pub kind: Option<ImageKind>,
+}
+
+/// An opened MCAP log.
+pub struct McapLog {
+    pub path: PathBuf,
+    arc_path: Arc<Path>,
+    map: memmap2::Mmap,
+    summary: Option<mcap::Summary>,
+    /// Why the summary could not be used, if it could not.
+    pub summary_problem: Option<String>,
+    pub channels: Vec<ChannelInfo>,
+    /// Selected channel ids and their kinds.
+    selected: BTreeMap<u16, ImageKind>,
+    pub selection: Selection,
+    /// Log time of the first and last message (ns).
+    pub start_time: u64,
+    pub end_time: u64,
+    pub messages: u64,
+}
+
+fn log_err(path: &Path, reason: impl std::fmt::Display) -> Error {
+    Error::Log { path: path.to_path_buf(), reason: reason.to_string() }
+}
+
+impl McapLog {
+    /// Opens a log and resolves the selection (topics must exist and be images).
+    pub fn open(path: &Path, selection: &Selection) -> Result<McapLog> {
+        let mut log = Self::open_all(path)?;
+        log.select(selection)?;
+        Ok(log)
+    }
+
+    /// Opens a log without selecting channels (for `camal info`).
+    pub fn open_all(path: &Path) -> Result<McapLog> {
+        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        // SAFETY: the map is read-only; camal never writes its inputs. Another process
+        // truncating the file while it is read is outside what a reader can defend
+        // against (as for every mmap-based MCAP reader).
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
+        if map.len() < 8 || &map[..8] != b"\x89MCAP0\r\n" {
+            return Err(log_err(path, "it does not start with the MCAP magic bytes"));
+        }
+        let (summary, summary_problem) = match mcap::Summary::read(&map) {
+            Ok(Some(s)) if !s.channels.is_empty() || s.stats.as_ref().is_some_and(|st| st.message_count == 0) => {
+                (Some(s), None)
+            }
+            Ok(Some(_)) => (None, Some("the summary lists no channels".to_string())),
+            Ok(None) => (None, Some("the log has no summary".to_string())),
+            Err(e) => (None, Some(format!("the summary is unreadable ({e})"))),
+        };
+        let mut log = McapLog {
+            path: path.to_path_buf(),
+            arc_path: Arc::from(path),
+            map,
+            summary,
+            summary_problem,
+            channels: Vec::new(),
+            selected: BTreeMap::new(),
+            selection: Selection { every: 1, ..Default::default() },
+            start_time: 0,
+            end_time: 0,
+            messages: 0,
+        };
+        log.describe_channels()?;
+        Ok(log)
+    }
+
+    fn describe_channels(&mut self) -> Result<()> {
+        let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
+        let mut chans: BTreeMap<u16, Arc<mcap::Channel<'static>>> = BTreeMap::new();
+        let complete_stats = self
+            .summary
+            .as_ref()
+            .and_then(|s| s.stats.clone())
+            .filter(|st| st.channel_message_counts.values().sum::<u64>() == st.message_count);
+        match (&self.summary, complete_stats) {
+            (Some(s), Some(st)) => {
+                for (id, c) in &s.channels {
+                    chans.insert(*id, c.clone());
+                }
+                counts = st.channel_message_counts.clone();
+                self.start_time = st.message_start_time;
+                self.end_time = st.message_end_time;
+                self.messages = st.message_count;
+            }
+            _ => {
+                // No usable statistics: count by streaming (up to any damage).
+                let (mut first, mut last, mut n) = (u64::MAX, 0u64, 0u64);
+                for m in mcap::MessageStream::new(&self.map).map_err(|e| log_err(&self.path, e))? {
+                    let Ok(m) = m else { break };
+                    *counts.entry(m.channel.id).or_default() += 1;
+                    chans.entry(m.channel.id).or_insert_with(|| m.channel.clone());
+                    first = first.min(m.log_time);
+                    last = last.max(m.log_time);
+                    n += 1;
+                }
+                self.start_time = if n == 0 { 0 } else { first };
+                self.end_time = last;
+                self.messages = n;
+                if let Some(s) = &self.summary {
+                    for (id, c) in &s.channels {
+                        chans.entry(*id).or_insert_with(|| c.clone());
+                    }
+                }
+            }
+        }
+        self.channels = chans
+            .values()
+            .map(|c| {
+                let (schema, enc) = c.schema.as_ref().map(|s| (s.name.clone(), s.encoding.clone())).unwrap_or_default();
+                ChannelInfo {
+                    id: c.id,
+                    topic: c.topic.clone(),
+                    kind: classify(&schema, &enc, &c.message_encoding),
+                    schema,
+                    schema_encoding: enc,
+                    message_encoding: c.message_encoding.clone(),
+                    messages: counts.get(&c.id).copied().unwrap_or(0),
+                }
+            })
+            .collect();
+        Ok(())
+    }
+
+    /// The channels camal can decode as images.
+    pub fn image_channels(&self) -> Vec<&ChannelInfo> {
+        self.channels.iter().filter(|c| c.kind.is_some()).collect()
+    }
+
+    fn select(&mut self, sel: &Selection) -> Result<()> {
+        let images = self.image_channels();
+        let chosen: Vec<&ChannelInfo> = if sel.topics.is_empty() {
+            match images.len() {
+                0 => {
+                    let all: Vec<String> =
+                        self.channels.iter().map(|c| format!("{} ({})", c.topic, c.schema)).collect();
+                    return Err(log_err(
+                        &self.path,
+                        format!("no image topic camal can read; channels: {}", list_or_none(&all)),
+                    ));
+                }
+                1 => images,
+                _ => {
+                    let t: Vec<String> = images.iter().map(|c| c.topic.clone()).collect();
+                    return Err(log_err(
+                        &self.path,
+                        format!("several image topics, name one with --topic: {}", t.join(", ")),
+                    ));
+                }
+            }
+        } else {
+            let mut v = Vec::new();
+            for t in &sel.topics {
+                let found: Vec<&ChannelInfo> = self.channels.iter().filter(|c| &c.topic == t).collect();
+                if found.is_empty() {
+                    let all: Vec<String> = self.channels.iter().map(|c| c.topic.clone()).collect();
+                    return Err(log_err(&self.path, format!("no topic {t:?}; topics are: {}", list_or_none(&all))));
+                }
+                for c in found {
+                    if c.kind.is_none() {
+                        return Err(log_err(
+                            &self.path,
+                            format!(
+                                "topic {t:?} has schema {:?} ({} / {}), which camal cannot read as images",
+                                c.schema, c.schema_encoding, c.message_encoding
+                            ),
+                        ));
+                    }
+                    v.push(c);
+                }
+            }
+            v
+        };
+        self.selected = chosen.iter().filter_map(|c| Some((c.id, c.kind?))).collect();
+        if let (Some(s), Some(e)) = (sel.start_s, sel.end_s) {
+            if e <= s {
+                return Err(Error::Invalid(format!("--end ({e} s) must be after --start ({s} s)")));
+            }
+        }
+        self.selection = Selection { every: sel.every.max(1), ..sel.clone() };
+        Ok(())
+    }
+
+    fn time_window(&self) -> (u64, u64) {
+        let at = |s: f64| self.start_time.saturating_add((s.max(0.0) * 1e9) as u64);
+        (self.selection.start_s.map(at).unwrap_or(0), self.selection.end_s.map(at).unwrap_or(u64::MAX))
+    }
+
+    /// Selected messages (before time range and stride).
+    fn selected_messages(&self) -> u64 {
+        self.channels.iter().filter(|c| self.selected.contains_key(&c.id)).map(|c| c.messages).sum()
+    }
+
+    /// Calls `f` for each selected message in the time window, in file order; stops
+    /// when `f` returns false. Damage ends the walk with an error.
+    fn walk(&self, f: &mut dyn FnMut(&mcap::Message<'_>, ImageKind) -> bool) -> Result<()> {
+        let (t0, t1) = self.time_window();
+        let mut visit = |m: &mcap::Message<'_>| -> bool {
+            match self.selected.get(&m.channel.id) {
+                Some(&k) if m.log_time >= t0 && m.log_time < t1 => f(m, k),
+                _ => true,
+            }
+        };
+        let damaged = |e: mcap::McapError| Error::Log { path: self.path.clone(), reason: e.to_string() };
+        if let Some(s) = self.summary.as_ref().filter(|s| !s.chunk_indexes.is_empty()) {
+            let mut chunks: Vec<&mcap::records::ChunkIndex> = s
+                .chunk_indexes
+                .iter()
+                .filter(|c| c.message_end_time >= t0 && c.message_start_time < t1)
+                .filter(|c| {
+                    c.message_index_offsets.is_empty()
+                        || c.message_index_offsets.keys().any(|id| self.selected.contains_key(id))
+                })
+                .collect();
+            chunks.sort_by_key(|c| c.chunk_start_offset);
+            for c in chunks {
+                for m in s.stream_chunk(&self.map, c).map_err(damaged)? {
+                    if !visit(&m.map_err(damaged)?) {
+                        return Ok(());
+                    }
+                }
+            }
+            Ok(())
+        } else {
+            let opts = mcap::read::Options::ValidateChunkCrcs.into();
+            for m in mcap::MessageStream::new_with_options(&self.map, opts).map_err(damaged)? {
+                if !visit(&m.map_err(damaged)?) {
+                    return Ok(());
+                }
+            }
+            Ok(())
+        }
+    }
+
+    /// The first selected message of each image channel, decoded, for `camal info`:
+    /// (topic, Ok((width, height)) or the decode error).
+    pub fn probe_sizes(&self) -> Vec<(String, std::result::Result<(usize, usize), String>)> {
+        let mut out = Vec::new();
+        for c in self.image_channels() {
+            let kind = c.kind.expect("image channel");
+            let mut found = None;
+            let id = c.id;
+            let _ = self.walk_all(&mut |m| {
+                if m.channel.id != id {
+                    return true;
+                }
+                let mut frame = super::Frame::default();
+                found = Some(super::messages::decode(kind, &m.data, &mut frame).map(|_| (frame.width, frame.height)));
+                false
+            });
+            out.push((c.topic.clone(), found.unwrap_or_else(|| Err("no messages".into()))));
+        }
+        out
+    }
+
+    fn walk_all(&self, f: &mut dyn FnMut(&mcap::Message<'_>) -> bool) -> Result<()> {
+        for m in mcap::MessageStream::new(&self.map).map_err(|e| log_err(&self.path, e))? {
+            let m = m.map_err(|e| log_err(&self.path, e))?;
+            if !f(&m) {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    /// Every message of the log in file order (for copying the input into the output).
+    pub fn for_each_message(
+        &self,
+        topics: Option<&[String]>,
+        f: &mut dyn FnMut(&mcap::Message<'_>) -> Result<()>,
+    ) -> Result<()> {
+        let mut err = None;
+        self.walk_all(&mut |m| {
+            if topics.is_some_and(|t| !t.iter().any(|t| t == &m.channel.topic)) {
+                return true;
+            }
+            match f(m) {
+                Ok(()) => true,
+                Err(e) => {
+                    err = Some(e);
+                    false
+                }
+            }
+        })?;
+        err.map_or(Ok(()), Err)
+    }
+}
+
+fn list_or_none(v: &[String]) -> String {
+    if v.is_empty() {
+        "(none)".into()
+    } else {
+        v.join(", ")
+    }
+}
+
+impl FrameSource for McapLog {
+    fn describe(&self) -> String {
+        self.path.display().to_string()
+    }
+
+    fn len_hint(&self) -> Option<usize> {
+        let n = self.selected_messages() as f64;
+        let dur = (self.end_time.saturating_sub(self.start_time)) as f64 / 1e9;
+        let frac = match (self.selection.start_s, self.selection.end_s) {
+            (None, None) => 1.0,
+            (s, e) if dur > 0.0 => ((e.unwrap_or(dur).min(dur) - s.unwrap_or(0.0).max(0.0)) / dur).clamp(0.0, 1.0),
+            _ => 1.0,
+        };
+        Some(((n * frac) as usize).div_ceil(self.selection.every.max(1)))
+    }
+
+    fn fingerprint(&self) -> String {
+        let mut h = Sha256::new();
+        h.update(self.path.to_string_lossy().as_bytes());
+        h.update((self.map.len() as u64).to_le_bytes());
+        if let Ok(m) = std::fs::metadata(&self.path).and_then(|m| m.modified()) {
+            if let Ok(d) = m.duration_since(std::time::UNIX_EPOCH) {
+                h.update(d.as_nanos().to_le_bytes());
+            }
+        }
+        h.update(format!("{:?}{:?}", self.selected.keys().collect::<Vec<_>>(), self.selection).as_bytes());
+        format!("sha256:{:x}", h.finalize())
+    }
+
+    fn stream(&self, keep: &dyn Fn(usize) -> bool, emit: &mut dyn FnMut(RawFrame) -> bool) -> Result<()> {
+        let mut seen = 0usize;
+        let mut index = 0usize;
+        let mut names: BTreeMap<u16, Arc<str>> = BTreeMap::new();
+        let every = self.selection.every.max(1);
+        let header = self.selection.stamp == StampSource::Header;
+        self.walk(&mut |m, kind| {
+            let take = seen % every == 0;
+            seen += 1;
+            if !take {
+                return true;
+            }
+            let i = index;
+            index += 1;
+            if !keep(i) {
+                return true;
+            }
+            let name = names.entry(m.channel.id).or_insert_with(|| Arc::from(m.channel.topic.as_str())).clone();
+            emit(RawFrame {
+                index: i,
+                stamp_ns: m.log_time as i64,
+                name,
+                payload: Payload::Message {
+                    kind,
+                    data: m.data.to_vec(),
+                    log: self.arc_path.clone(),
+                    log_time: m.log_time,
+                    use_header_stamp: header,
+                },
+            })
+        })
+        .map_err(|e| match e {
+            Error::Log { path, reason } => Error::Damaged { path, frames: index, reason },
+            e => e,
+        })
+    }
+}
