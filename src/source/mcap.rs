@@ -52,6 +52,9 @@ pub struct ChannelInfo {
     pub kind: Option<ImageKind>,
 }
 
+/// The size of a channel's first frame, or why it does not decode.
+pub type Probe = std::result::Result<(usize, usize), String>;
+
 /// An opened MCAP log.
 pub struct McapLog {
     pub path: PathBuf,
@@ -286,7 +289,7 @@ impl McapLog {
 
     /// The first selected message of each image channel, decoded, for `camal info`:
     /// (topic, Ok((width, height)) or the decode error).
-    pub fn probe_sizes(&self) -> Vec<(String, std::result::Result<(usize, usize), String>)> {
+    pub fn probe_sizes(&self) -> Vec<(String, Probe)> {
         let mut out = Vec::new();
         for c in self.image_channels() {
             let kind = c.kind.expect("image channel");
