@@ -27,9 +27,28 @@ pub enum Command {
     /// Describe an MCAP log: channels, schemas, encodings, counts, time range, and
     /// which channels camal can read as images, at what size.
     Info(InfoArgs),
+    /// Measure every stage on this machine: the paper's Table II, the SGEMM peak and
+    /// the CNN's share of it, matching, streaming throughput, memory.
+    Bench(BenchArgs),
     /// Inspect models.
     #[command(subcommand)]
     Model(ModelCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// Frames to time per stage (after warm-up).
+    #[arg(long, default_value_t = 40)]
+    pub frames: usize,
+    /// Fewer database sizes and repetitions.
+    #[arg(long)]
+    pub quick: bool,
+    /// Skip the streaming-pipeline measurement.
+    #[arg(long)]
+    pub no_stream: bool,
+    /// Print all figures as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -59,9 +78,14 @@ pub struct PipelineOverrides {
     /// Output directory (created if missing).
     #[arg(long, short, value_name = "DIR")]
     pub output: Option<PathBuf>,
-    /// Model: "default" (embedded) or a camal model file, instead of the pipeline's.
+    /// Model: "default" (embedded), a camal model file, or a Caffe .prototxt / folder
+    /// (caffemodel and mean file beside it), instead of the pipeline's.
     #[arg(long, value_name = "MODEL")]
     pub model: Option<String>,
+    /// Folder the model's files are read from, instead of the pipeline's [model] dir
+    /// (Caffe: its prototxt, weights and mean file).
+    #[arg(long, value_name = "DIR")]
+    pub model_dir: Option<PathBuf>,
     /// Image topic to read from MCAP logs (repeatable; default: the log's only image topic).
     #[arg(long = "topic", value_name = "TOPIC")]
     pub topics: Vec<String>,
@@ -86,6 +110,18 @@ pub struct PipelineOverrides {
     /// Do not write results.mcap.
     #[arg(long)]
     pub no_mcap: bool,
+    /// Write a Rerun recording (.rrd) of the run.
+    #[arg(long, value_name = "FILE.rrd")]
+    pub rerun_save: Option<PathBuf>,
+    /// Stream the run to a running Rerun viewer (default: the viewer's local address).
+    #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
+    pub rerun_connect: Option<String>,
+    /// Start the `rerun` viewer found on PATH and stream the run to it.
+    #[arg(long)]
+    pub rerun_spawn: bool,
+    /// No Rerun recording, whatever the pipeline file says.
+    #[arg(long, conflicts_with_all = ["rerun_save", "rerun_connect", "rerun_spawn"])]
+    pub no_rerun: bool,
 }
 
 /// `--stamp` values.
@@ -153,9 +189,14 @@ pub enum ModelCommand {
 
 #[derive(Debug, Args)]
 pub struct InspectArgs {
-    /// "default" (the embedded model) or a camal model file.
+    /// "default" (the embedded model), a camal model file, or a Caffe .prototxt (the
+    /// architecture; with zero weights unless a .caffemodel is beside it), .caffemodel
+    /// or folder.
     #[arg(default_value = "default")]
     pub model: String,
+    /// The Caffe network definition of a .caffemodel (default: the deploy.prototxt beside it).
+    #[arg(long, value_name = "PROTOTXT")]
+    pub prototxt: Option<PathBuf>,
     /// Input size HxW (default: the model's own), e.g. 224x224.
     #[arg(long, value_name = "HxW")]
     pub input_size: Option<String>,
@@ -177,6 +218,7 @@ impl PipelineOverrides {
             tolerance: self.tolerance,
             output: self.output.clone(),
             model: self.model.clone(),
+            model_dir: self.model_dir.clone(),
             topics: self.topics.clone(),
             start: self.start,
             end: self.end,
@@ -188,6 +230,10 @@ impl PipelineOverrides {
             bad_frames: self.bad_frames,
             copy_input: self.copy_input,
             no_mcap: self.no_mcap,
+            rerun_save: self.rerun_save.clone(),
+            rerun_connect: self.rerun_connect.clone(),
+            rerun_spawn: self.rerun_spawn,
+            no_rerun: self.no_rerun,
         }
     }
 }

@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::cnn::caffe::CaffeFiles;
+use crate::cnn::model::ModelRef;
 use crate::error::{Error, Result};
 use crate::eval::GroundTruth;
 use crate::pipeline::Options;
@@ -35,6 +37,32 @@ pub struct PipelineFile {
     pub output: OutputSection,
     #[serde(default)]
     pub runtime: RuntimeSection,
+    #[serde(default)]
+    pub rerun: RerunSection,
+}
+
+/// Rerun recording of the run, for review in the viewer.
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct RerunSection {
+    /// Write an `.rrd` recording here (relative to the pipeline file).
+    pub save: Option<PathBuf>,
+    /// Stream to a running viewer at this gRPC URL ("" for the viewer's local default).
+    pub connect: Option<String>,
+    /// Start the `rerun` viewer found on PATH and stream to it.
+    #[serde(default)]
+    pub spawn: bool,
+}
+
+/// Where a Rerun recording goes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RerunTarget {
+    /// An `.rrd` file.
+    Save(PathBuf),
+    /// A running viewer (gRPC proxy URL; None: the viewer's local default).
+    Connect(Option<String>),
+    /// Start the `rerun` viewer found on PATH and stream to it.
+    Spawn,
 }
 
 #[derive(Debug, Clone, Deserialize, Default)]
@@ -63,11 +91,58 @@ pub struct ModelSection {
     pub path: String,
     /// Input size `[height, width]`; the model's own when absent.
     pub input_size: Option<[usize; 2]>,
+    /// Caffe models: the folder holding `prototxt`, `weights` and `mean` (relative to
+    /// the pipeline file; default: the pipeline file's folder). `--model-dir` overrides it.
+    pub dir: Option<PathBuf>,
+    /// Caffe network definition, relative to `dir` (default "deploy.prototxt").
+    pub prototxt: Option<PathBuf>,
+    /// Caffe weights (`.caffemodel`), relative to `dir`.
+    pub weights: Option<PathBuf>,
+    /// Caffe input mean: a `.npy` or `.binaryproto` file relative to `dir` (its
+    /// per-channel mean), or `[B, G, R]` values in 0..255.
+    pub mean: Option<crate::cnn::caffe::Mean>,
 }
 
 impl Default for ModelSection {
     fn default() -> Self {
-        ModelSection { path: default_model(), input_size: None }
+        ModelSection { path: default_model(), input_size: None, dir: None, prototxt: None, weights: None, mean: None }
+    }
+}
+
+impl ModelSection {
+    /// The model to load and the folder its relative paths start at: `--model` (from the
+    /// working directory, or `--model-dir`), the Caffe keys (from `dir` or `--model-dir`),
+    /// or `path` (from the pipeline's folder, or `--model-dir`).
+    fn resolve(&self, base: &Path, ov: &Overrides) -> std::result::Result<(ModelRef, PathBuf), String> {
+        if let Some(m) = &ov.model {
+            return Ok((ModelRef::Named(m.clone()), ov.model_dir.clone().unwrap_or_else(|| PathBuf::from("."))));
+        }
+        let caffe = self.dir.is_some() || self.prototxt.is_some() || self.weights.is_some() || self.mean.is_some();
+        if !caffe {
+            return Ok((
+                ModelRef::Named(self.path.clone()),
+                ov.model_dir.clone().unwrap_or_else(|| base.to_path_buf()),
+            ));
+        }
+        if self.path != default_model() {
+            return Err(
+                "[model] names two models: path, and the Caffe keys dir / prototxt / weights / mean; keep one".into()
+            );
+        }
+        let weights = self.weights.clone().ok_or(
+            "[model] weights is missing: name the Caffe .caffemodel (relative to [model] dir), e.g. weights = \"HybridNet.caffemodel\"",
+        )?;
+        let mean = self.mean.clone().ok_or(
+            "[model] mean is missing: a .npy or .binaryproto mean file (relative to [model] dir), or [B, G, R] values",
+        )?;
+        let dir = match (&ov.model_dir, &self.dir) {
+            (Some(d), _) => d.clone(),
+            (None, Some(d)) if d.is_absolute() => d.clone(),
+            (None, Some(d)) => base.join(d),
+            (None, None) => base.to_path_buf(),
+        };
+        let prototxt = self.prototxt.clone().unwrap_or_else(|| PathBuf::from("deploy.prototxt"));
+        Ok((ModelRef::Caffe(CaffeFiles { prototxt, weights: Some(weights), mean: Some(mean) }), dir))
     }
 }
 
@@ -250,6 +325,8 @@ pub struct Overrides {
     pub tolerance: Option<usize>,
     pub output: Option<PathBuf>,
     pub model: Option<String>,
+    /// The folder model files are read from (Caffe: prototxt, weights, mean).
+    pub model_dir: Option<PathBuf>,
     pub topics: Vec<String>,
     pub start: Option<f64>,
     pub end: Option<f64>,
@@ -258,6 +335,10 @@ pub struct Overrides {
     pub bad_frames: Option<BadFrames>,
     pub copy_input: bool,
     pub no_mcap: bool,
+    pub rerun_save: Option<PathBuf>,
+    pub rerun_connect: Option<String>,
+    pub rerun_spawn: bool,
+    pub no_rerun: bool,
 }
 
 /// A resolved, checked pipeline.
@@ -267,7 +348,7 @@ pub struct Pipeline {
     pub source: PathBuf,
     pub reference: Option<PathBuf>,
     pub query: Option<PathBuf>,
-    pub model: String,
+    pub model: ModelRef,
     /// Directory model paths are relative to.
     pub base: PathBuf,
     pub input_size: Option<[usize; 2]>,
@@ -285,6 +366,8 @@ pub struct Pipeline {
     pub write_mcap: bool,
     pub attention: bool,
     pub copy_input: bool,
+    /// Rerun sinks (none: no recording).
+    pub rerun: Vec<RerunTarget>,
 }
 
 /// Where ground truth comes from.
@@ -375,10 +458,7 @@ impl Pipeline {
             "train" => None,
             p => Some(rel(&PathBuf::from(p))),
         };
-        let (model, model_base) = match &ov.model {
-            Some(m) => (m.clone(), PathBuf::from(".")),
-            None => (file.model.path.clone(), base.to_path_buf()),
-        };
+        let (model, model_base) = file.model.resolve(base, ov).map_err(bad)?;
         let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
         let rt = &file.runtime;
         let auto = |v: usize| v.max(1);
@@ -426,6 +506,39 @@ impl Pipeline {
             write_mcap: file.output.mcap && !ov.no_mcap,
             attention: file.output.attention,
             copy_input: file.output.copy_input || ov.copy_input,
+            rerun: rerun_targets(&file.rerun, ov, &rel),
         })
     }
+}
+
+/// The Rerun sinks: the command line's replace the file's.
+fn rerun_targets(section: &RerunSection, ov: &Overrides, rel: &dyn Fn(&PathBuf) -> PathBuf) -> Vec<RerunTarget> {
+    if ov.no_rerun {
+        return Vec::new();
+    }
+    let connect = |u: &str| RerunTarget::Connect((!u.is_empty()).then(|| u.to_string()));
+    let mut cli = Vec::new();
+    if let Some(p) = &ov.rerun_save {
+        cli.push(RerunTarget::Save(p.clone()));
+    }
+    if let Some(u) = &ov.rerun_connect {
+        cli.push(connect(u));
+    }
+    if ov.rerun_spawn {
+        cli.push(RerunTarget::Spawn);
+    }
+    if !cli.is_empty() {
+        return cli;
+    }
+    let mut v = Vec::new();
+    if let Some(p) = &section.save {
+        v.push(RerunTarget::Save(rel(p)));
+    }
+    if let Some(u) = &section.connect {
+        v.push(connect(u));
+    }
+    if section.spawn {
+        v.push(RerunTarget::Spawn);
+    }
+    v
 }

@@ -1,7 +1,15 @@
 //! The reference database: every reference frame's descriptor plus where it came from,
 //! and the identity of the pipeline that produced them, in one tensor file.
+//!
+//! Descriptors are stored as half-precision floats: matching one query reads the whole
+//! database, so it is bound by memory bandwidth, and halving the bytes halves the
+//! time (and the file and memory size). Unit-length descriptors lose about 1e-3 of
+//! relative precision per element, well below the score gaps that decide a match.
 
 use std::path::Path;
+
+use half::f16;
+use half::slice::HalfFloatSliceExt;
 
 use crate::error::Result;
 use crate::tensorfile::{Kind, Tensor, TensorFile};
@@ -10,8 +18,8 @@ use crate::tensorfile::{Kind, Tensor, TensorFile};
 #[derive(Debug, Clone, Default)]
 pub struct Database {
     pub dim: usize,
-    /// `len x dim`, row-major, unit rows.
-    pub descriptors: Vec<f32>,
+    /// `len x dim`, row-major, unit rows, half precision.
+    pub descriptors: Vec<f16>,
     /// The frame index in its source (after any time range and stride).
     pub frame_indices: Vec<i64>,
     pub stamps_ns: Vec<i64>,
@@ -43,23 +51,30 @@ impl Database {
     /// Appends one reference.
     pub fn push(&mut self, descriptor: &[f32], frame_index: i64, stamp_ns: i64, name: &str) {
         assert_eq!(descriptor.len(), self.dim);
-        self.descriptors.extend_from_slice(descriptor);
+        let at = self.descriptors.len();
+        self.descriptors.resize(at + self.dim, f16::ZERO);
+        self.descriptors[at..].convert_from_f32_slice(descriptor);
         self.frame_indices.push(frame_index);
         self.stamps_ns.push(stamp_ns);
         self.names.push(name.to_string());
     }
 
-    /// One reference's descriptor.
-    pub fn descriptor(&self, i: usize) -> &[f32] {
+    /// One reference's descriptor (half precision).
+    pub fn descriptor(&self, i: usize) -> &[f16] {
         &self.descriptors[i * self.dim..(i + 1) * self.dim]
+    }
+
+    /// One reference's descriptor as f32.
+    pub fn descriptor_f32(&self, i: usize) -> Vec<f32> {
+        self.descriptor(i).to_f32_vec()
     }
 
     /// Writes the database file (atomically).
     pub fn save(&self, path: &Path) -> Result<()> {
         let n = self.len();
         let mut f = TensorFile::default();
-        f.tensors
-            .insert("descriptors".into(), Tensor::F32 { shape: vec![n, self.dim], data: self.descriptors.clone() });
+        let bits: Vec<u16> = self.descriptors.iter().map(|v| v.to_bits()).collect();
+        f.tensors.insert("descriptors".into(), Tensor::F16 { shape: vec![n, self.dim], data: bits });
         f.tensors.insert("frame_indices".into(), Tensor::I64 { shape: vec![n], data: self.frame_indices.clone() });
         f.tensors.insert("stamps_ns".into(), Tensor::I64 { shape: vec![n], data: self.stamps_ns.clone() });
         let names = self.names.join("\n").into_bytes();
@@ -79,7 +94,25 @@ impl Database {
         if f.metadata.get("camal.kind").map(String::as_str) != Some("database") {
             return Err(kind.error(path, "not a camal reference database (metadata camal.kind is not \"database\")"));
         }
-        let (shape, descriptors) = f.take_f32("descriptors", 2, path, kind)?;
+        let (shape, descriptors) = match f.tensors.remove("descriptors") {
+            Some(Tensor::F16 { shape, data }) if shape.len() == 2 => {
+                (shape, data.into_iter().map(f16::from_bits).collect::<Vec<_>>())
+            }
+            Some(Tensor::F32 { shape, data }) if shape.len() == 2 => {
+                let mut h = vec![f16::ZERO; data.len()];
+                h.convert_from_f32_slice(&data);
+                (shape, h)
+            }
+            Some(t) => {
+                return Err(
+                    kind.error(path, format!("descriptors should be a 2-d f16 tensor, found shape {:?}", t.shape()))
+                )
+            }
+            None => return Err(kind.error(path, "missing tensor \"descriptors\"")),
+        };
+        if shape[0] * shape[1] != descriptors.len() {
+            return Err(kind.error(path, "descriptor tensor size does not match its shape"));
+        }
         let frame_indices = f.take_i64("frame_indices", path, kind)?;
         let stamps_ns = f.take_i64("stamps_ns", path, kind)?;
         let names = match f.tensors.remove("names") {

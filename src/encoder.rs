@@ -43,7 +43,18 @@ impl EncoderSpec {
         }
         let names: Vec<String> = layers.iter().map(|l| l.name.clone()).collect();
         let network = model.network(input.height, input.width, &names)?;
-        let layer_ids = names.iter().map(|n| network.layer_id(n)).collect::<Result<Vec<_>>>()?;
+        Self::from_network(network, input, layers, n, model.identity.clone())
+    }
+
+    /// Wraps an already built network (e.g. one with generated weights).
+    pub fn from_network(
+        network: Network,
+        input: InputSpec,
+        layers: &[LayerSetting],
+        n: usize,
+        model_identity: String,
+    ) -> Result<EncoderSpec> {
+        let layer_ids = layers.iter().map(|l| network.layer_id(&l.name)).collect::<Result<Vec<_>>>()?;
         let shapes: Vec<Shape> = layer_ids.iter().map(|&id| network.shape_of(id)).collect();
         let dim = shapes[0].c;
         if let Some((l, s)) = layers.iter().zip(&shapes).find(|(_, s)| s.c != dim) {
@@ -52,16 +63,7 @@ impl EncoderSpec {
                 l.name, s.c, layers[0].name
             )));
         }
-        Ok(EncoderSpec {
-            network,
-            input,
-            layers: layers.to_vec(),
-            layer_ids,
-            shapes,
-            n,
-            dim,
-            model_identity: model.identity.clone(),
-        })
+        Ok(EncoderSpec { network, input, layers: layers.to_vec(), layer_ids, shapes, n, dim, model_identity })
     }
 
     /// Rows per frame: N per layer.

@@ -27,6 +27,7 @@ fn main() -> ExitCode {
         Command::Match(a) => commands::match_::run(a),
         Command::Vocab(a) => commands::vocab::run(a),
         Command::Info(a) => commands::info::run(a),
+        Command::Bench(a) => commands::bench::run(a),
         Command::Model(ModelCommand::Inspect(a)) => commands::inspect::run(a),
     };
     match result {

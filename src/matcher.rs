@@ -4,8 +4,14 @@
 //! One query is a matrix-vector product; queries known in advance are scored in
 //! blocks as one GEMM, which is what makes batched matching compute-bound.
 
+use half::slice::HalfFloatSliceExt;
+use rayon::prelude::*;
+
 use crate::database::Database;
 use crate::vlad::gemm_nt;
+
+/// References converted to f32 at a time for the batched GEMM.
+const TILE: usize = 8;
 
 /// One candidate: reference index and score.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -14,17 +20,56 @@ pub struct Candidate {
     pub score: f32,
 }
 
-/// Scores one query against the database into `scores` (len = references).
-pub fn score_one(db: &Database, query: &[f32], scores: &mut Vec<f32>) {
-    scores.resize(db.len(), 0.0);
-    gemm_nt(db.len(), 1, db.dim, &db.descriptors, query, scores);
+/// Dot product of an f16 row and an f32 query, converting through a small buffer.
+fn dot_f16(row: &[half::f16], query: &[f32]) -> f32 {
+    let mut buf = [0f32; 512];
+    let mut acc = 0f32;
+    for (r, q) in row.chunks(512).zip(query.chunks(512)) {
+        let b = &mut buf[..r.len()];
+        r.convert_to_f32_slice(b);
+        acc += crate::simd::dot(b, q);
+    }
+    acc
 }
 
-/// Scores `queries` (`m x dim`) against the database: `m x references`.
+/// Scores one query against the database into `scores` (len = references): one pass
+/// over the database, split across threads.
+pub fn score_one(db: &Database, query: &[f32], scores: &mut Vec<f32>) {
+    scores.resize(db.len(), 0.0);
+    let dim = db.dim;
+    scores.par_iter_mut().with_min_len(8).enumerate().for_each(|(i, s)| {
+        *s = dot_f16(&db.descriptors[i * dim..(i + 1) * dim], query);
+    });
+}
+
+/// Scores `queries` (`m x dim`) against the database: `m x references`, row-major.
+/// References are widened to f32 a tile at a time and multiplied as one GEMM, so the
+/// database is read once per call whatever `m`.
 pub fn score_many(db: &Database, queries: &[f32], scores: &mut Vec<f32>) {
-    let m = queries.len() / db.dim;
-    scores.resize(m * db.len(), 0.0);
-    gemm_nt(m, db.len(), db.dim, queries, &db.descriptors, scores);
+    let (dim, refs) = (db.dim, db.len());
+    let m = queries.len() / dim;
+    scores.resize(m * refs, 0.0);
+    let mut tile = vec![0f32; TILE * dim];
+    let mut part = vec![0f32; m * TILE];
+    for r0 in (0..refs).step_by(TILE) {
+        let n = TILE.min(refs - r0);
+        tile[..n * dim].convert_from_f16_slice_par(&db.descriptors[r0 * dim..(r0 + n) * dim]);
+        gemm_nt(m, n, dim, queries, &tile[..n * dim], &mut part[..m * n]);
+        for q in 0..m {
+            scores[q * refs + r0..q * refs + r0 + n].copy_from_slice(&part[q * n..(q + 1) * n]);
+        }
+    }
+}
+
+trait ConvertPar {
+    fn convert_from_f16_slice_par(&mut self, src: &[half::f16]);
+}
+
+impl ConvertPar for [f32] {
+    /// f16 -> f32 of a large slice, split across threads.
+    fn convert_from_f16_slice_par(&mut self, src: &[half::f16]) {
+        self.par_chunks_mut(1 << 14).zip(src.par_chunks(1 << 14)).for_each(|(d, s)| s.convert_to_f32_slice(d));
+    }
 }
 
 /// The `k` best of `scores`, best first; ties go to the lower reference index.

@@ -34,12 +34,29 @@ pub struct LayerRegions {
     pub k: usize,
 }
 
+/// Running statistics of one provisional region.
+#[derive(Debug, Clone, Copy)]
+struct Stats {
+    sum: f64,
+    count: u32,
+    r0: u16,
+    c0: u16,
+    r1: u16,
+    c1: u16,
+}
+
+impl Stats {
+    const EMPTY: Stats = Stats { sum: 0.0, count: 0, r0: u16::MAX, c0: u16::MAX, r1: 0, c1: 0 };
+}
+
 /// Reusable buffers for region extraction: after the first frame, extraction
 /// allocates nothing.
 #[derive(Debug, Default, Clone)]
 pub struct RegionExtractor {
+    q: Vec<i32>,
     labels: Vec<u32>,
-    stack: Vec<u32>,
+    parent: Vec<u32>,
+    stats: Vec<Stats>,
     all: Vec<Region>,
     integral: Vec<f64>,
     row: Vec<f64>,
@@ -57,7 +74,6 @@ impl RegionExtractor {
         let plane = h * w;
         assert_eq!(feat.len(), k * plane, "feature map does not match its shape");
         self.all.clear();
-        self.labels.resize(plane, 0);
         for c in 0..k {
             let f = &feat[c * plane..(c + 1) * plane];
             self.label_channel(f, h, w, scale, c as u32);
@@ -79,57 +95,112 @@ impl RegionExtractor {
         self.box_sums(feat, shape, n, out);
     }
 
-    /// Labels one channel's regions and appends them to `self.all`.
+    /// Labels one channel's regions and appends them to `self.all`, in raster order of
+    /// each region's first pixel.
+    ///
+    /// Two-pass connected-component labelling: a raster pass gives provisional labels
+    /// from the four already-visited neighbours (W, NW, N, NE) and records
+    /// equivalences in a union-find that keeps the smallest label as root; the smallest
+    /// provisional label of a component is the one its first pixel created, so ordering
+    /// components by root is ordering by first pixel.
     fn label_channel(&mut self, f: &[f32], h: usize, w: usize, scale: f32, channel: u32) {
-        let quant = |v: f32| -> i64 {
+        let n = h * w;
+        let q = &mut self.q;
+        q.clear();
+        q.extend(f.iter().map(|&v| {
             let s = v * scale;
+            // Background below 1; clamp so absurd activations cannot overflow.
             if s >= 1.0 {
-                s as i64
+                s.min(i32::MAX as f32) as i32
             } else {
                 0
             }
-        };
+        }));
         let labels = &mut self.labels;
-        labels.fill(0);
-        let mut next = 0u32;
-        for start in 0..h * w {
-            if labels[start] != 0 {
-                continue;
+        labels.clear();
+        labels.resize(n, 0);
+        let parent = &mut self.parent;
+        parent.clear();
+        parent.push(0);
+        fn find(parent: &mut [u32], mut a: u32) -> u32 {
+            while parent[a as usize] != a {
+                let p = parent[a as usize];
+                parent[a as usize] = parent[p as usize];
+                a = p;
             }
-            let q = quant(f[start]);
-            if q == 0 {
-                continue;
-            }
-            next += 1;
-            labels[start] = next;
-            self.stack.clear();
-            self.stack.push(start as u32);
-            let (mut sum, mut count) = (0.0f64, 0u32);
-            let (mut r0, mut c0, mut r1, mut c1) = (usize::MAX, usize::MAX, 0, 0);
-            while let Some(p) = self.stack.pop() {
-                let p = p as usize;
-                let (y, x) = (p / w, p % w);
-                sum += f[p] as f64;
-                count += 1;
-                r0 = r0.min(y);
-                c0 = c0.min(x);
-                r1 = r1.max(y + 1);
-                c1 = c1.max(x + 1);
-                for yy in y.saturating_sub(1)..(y + 2).min(h) {
-                    for xx in x.saturating_sub(1)..(x + 2).min(w) {
-                        let qq = yy * w + xx;
-                        if labels[qq] == 0 && quant(f[qq]) == q {
-                            labels[qq] = next;
-                            self.stack.push(qq as u32);
-                        }
+            a
+        }
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                let v = q[i];
+                if v == 0 {
+                    continue;
+                }
+                let mut label = 0u32;
+                let join = |j: usize, label: &mut u32, parent: &mut Vec<u32>| {
+                    if q[j] != v {
+                        return;
+                    }
+                    let r = find(parent, labels[j]);
+                    if *label == 0 {
+                        *label = r;
+                    } else if r != *label {
+                        let (lo, hi) = if r < *label { (r, *label) } else { (*label, r) };
+                        parent[hi as usize] = lo;
+                        *label = lo;
+                    }
+                };
+                if x > 0 {
+                    join(i - 1, &mut label, parent);
+                }
+                if y > 0 {
+                    if x > 0 {
+                        join(i - w - 1, &mut label, parent);
+                    }
+                    join(i - w, &mut label, parent);
+                    if x + 1 < w {
+                        join(i - w + 1, &mut label, parent);
                     }
                 }
+                if label == 0 {
+                    label = parent.len() as u32;
+                    parent.push(label);
+                }
+                labels[i] = label;
+            }
+        }
+        let count = parent.len();
+        if count == 1 {
+            return;
+        }
+        self.stats.clear();
+        self.stats.resize(count, Stats::EMPTY);
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if labels[i] == 0 {
+                    continue;
+                }
+                let r = find(parent, labels[i]) as usize;
+                let st = &mut self.stats[r];
+                st.sum += f[i] as f64;
+                st.count += 1;
+                st.r0 = st.r0.min(y as u16);
+                st.c0 = st.c0.min(x as u16);
+                st.r1 = st.r1.max(y as u16 + 1);
+                st.c1 = st.c1.max(x as u16 + 1);
+            }
+        }
+        for (l, st) in self.stats.iter().enumerate().skip(1) {
+            if parent[l] as usize != l {
+                continue;
             }
             let order = self.all.len() as u32;
             self.all.push(Region {
-                energy: (sum / count as f64) as f32,
+                energy: (st.sum / st.count as f64) as f32,
                 channel,
-                bbox: [r0 as u16, c0 as u16, r1 as u16, c1 as u16],
+                bbox: [st.r0, st.c0, st.r1, st.c1],
                 order,
             });
         }

@@ -188,3 +188,22 @@ fn bad_ground_truth_is_named() {
     let (_, err) = fails(&[os("run"), p.as_os_str(), os("--ground-truth"), gt.as_os_str()]);
     assert!(err.contains("gt.csv") && err.contains("reference 99"), "{err}");
 }
+
+#[test]
+fn vocab_trains_a_codebook_that_a_pipeline_can_name() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let cb = root.join("words.safetensors");
+    let out = camal().args([os("vocab"), p.as_os_str(), os("--codebook"), cb.as_os_str()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let book = camal::vlad::Codebook::load(&cb).unwrap();
+    assert_eq!((book.words, book.dim), (4, 672));
+    let text = std::fs::read_to_string(&p)
+        .unwrap()
+        .replace("iterations = 5", "iterations = 5\ncodebook = \"words.safetensors\"");
+    std::fs::write(&p, text).unwrap();
+    let out = camal().args([os("run"), p.as_os_str(), os("--no-rerun")]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // The run used the named codebook, not one trained and cached in the output folder.
+    assert!(!root.join("out/codebook.safetensors").exists());
+}

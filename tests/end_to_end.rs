@@ -85,10 +85,11 @@ fn index_then_match_with_tolerance_and_json() {
     assert!(s["recall_at"]["1"].as_f64().unwrap() >= 0.95, "{s}");
     let db = camal::database::Database::load(&out.path().join("reference.camaldb")).unwrap();
     assert_eq!(db.len(), 200);
-    assert_eq!(db.names[0], "frame-00000.jpg");
+    assert_eq!(db.names[0], "/camera/image/compressed");
+    assert_eq!(db.stamps_ns[1] - db.stamps_ns[0], 100_000_000, "10 Hz log times");
     for i in 0..db.len() {
-        let n: f32 = db.descriptor(i).iter().map(|v| v * v).sum();
-        assert!((n - 1.0).abs() < 1e-4, "descriptor {i} has norm^2 {n}");
+        let n: f32 = db.descriptor_f32(i).iter().map(|v| v * v).sum();
+        assert!((n - 1.0).abs() < 2e-3, "descriptor {i} has norm^2 {n}");
     }
 }
 

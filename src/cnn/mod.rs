@@ -5,10 +5,13 @@
 //! [`Workspace`] that holds every intermediate buffer, so after the first frame a
 //! forward pass allocates nothing.
 
+pub mod caffe;
+mod caffe_proto;
 pub mod model;
 pub mod ops;
 pub mod preprocess;
 pub mod spec;
+pub mod zoo;
 
 use std::collections::HashMap;
 

@@ -1,10 +1,13 @@
-//! Model files: a network description plus its weights in one safetensors file, and
-//! the default model embedded in the binary.
+//! Model files: a network description plus its weights in one safetensors file, the
+//! default model embedded in the binary, and Caffe models (prototxt + caffemodel + mean
+//! file, see [`super::caffe`]).
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use sha2::{Digest, Sha256};
 
+use super::caffe::{has_ext, CaffeFiles, CaffeModel};
 use super::spec::NetworkSpec;
 use super::{Network, WeightSource};
 use crate::error::{Error, Result};
@@ -27,7 +30,57 @@ pub struct Model {
     pub identity: String,
     /// Where it came from: a path, or "embedded default".
     pub source: String,
-    file: TensorFile,
+    weights: Weights,
+}
+
+/// Where a model's weights live.
+#[derive(Debug, Clone)]
+enum Weights {
+    File(TensorFile),
+    Caffe(Arc<CaffeModel>),
+}
+
+/// The model a pipeline or command line names.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ModelRef {
+    /// `"default"`, a camal model file, or a Caffe `.prototxt` / `.caffemodel` / folder
+    /// whose other files are found beside it.
+    Named(String),
+    /// The files of a Caffe model, named one by one.
+    Caffe(CaffeFiles),
+}
+
+impl std::fmt::Display for ModelRef {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ModelRef::Named(s) => f.write_str(s),
+            ModelRef::Caffe(c) => c.fmt(f),
+        }
+    }
+}
+
+impl From<&str> for ModelRef {
+    fn from(s: &str) -> Self {
+        ModelRef::Named(s.to_string())
+    }
+}
+
+impl From<String> for ModelRef {
+    fn from(s: String) -> Self {
+        ModelRef::Named(s)
+    }
+}
+
+impl From<&String> for ModelRef {
+    fn from(s: &String) -> Self {
+        ModelRef::Named(s.clone())
+    }
+}
+
+impl From<&ModelRef> for ModelRef {
+    fn from(m: &ModelRef) -> Self {
+        m.clone()
+    }
 }
 
 impl Model {
@@ -48,13 +101,60 @@ impl Model {
         Self::from_bytes(&bytes, path)
     }
 
-    /// Loads `"default"` as the embedded model, anything else as a path.
-    pub fn open(name_or_path: &str, base: &Path) -> Result<Model> {
+    /// Loads `"default"` as the embedded model, a `.prototxt`, `.caffemodel` or folder
+    /// as a Caffe model (its weights and mean file found beside it), anything else as a
+    /// camal model file; relative paths start at `base`.
+    pub fn open(model: impl Into<ModelRef>, base: &Path) -> Result<Model> {
+        let name_or_path = match model.into() {
+            ModelRef::Caffe(files) => return Self::caffe(&files, base),
+            ModelRef::Named(s) => s,
+        };
         if name_or_path == DEFAULT_MODEL_NAME {
-            Self::embedded()
-        } else {
-            let p = PathBuf::from(name_or_path);
-            Self::load(&if p.is_absolute() { p } else { base.join(p) })
+            return Self::embedded();
+        }
+        let p = PathBuf::from(&name_or_path);
+        let p = if p.is_absolute() { p } else { base.join(p) };
+        if has_ext(&p, "prototxt") || has_ext(&p, "caffemodel") || p.is_dir() {
+            let files = CaffeFiles::discover(&p)?;
+            let dir = files.prototxt.parent().unwrap_or(Path::new(".")).display().to_string();
+            if files.weights.is_none() {
+                return Err(Error::Invalid(format!(
+                    "{dir}: no .caffemodel beside {} ({})",
+                    files.prototxt.display(),
+                    super::caffe::WEIGHTS_HELP
+                )));
+            }
+            if files.mean.is_none() {
+                return Err(Error::Invalid(format!(
+                    "{dir}: no mean file (.npy or .binaryproto) beside {}; name one (or [B, G, R] values) in a pipeline's [model] mean",
+                    files.prototxt.display()
+                )));
+            }
+            // The discovered paths already start at `base`.
+            return Self::caffe(&files, Path::new(""));
+        }
+        Self::load(&p)
+    }
+
+    /// Loads a Caffe model from its files (relative paths start at `dir`); without
+    /// weights, the architecture with zero weights.
+    pub fn caffe(files: &CaffeFiles, dir: &Path) -> Result<Model> {
+        let m = CaffeModel::open(files, dir)?;
+        Ok(Model {
+            spec: m.net.spec.clone(),
+            provenance: m.provenance.clone(),
+            identity: m.identity.clone(),
+            source: m.source(),
+            weights: Weights::Caffe(Arc::new(m)),
+        })
+    }
+
+    /// The layers of the model's definition that camal does not compute, as
+    /// `(name, Caffe layer type)` (Caffe's fully connected head, for example).
+    pub fn not_computed(&self) -> Vec<(String, String)> {
+        match &self.weights {
+            Weights::Caffe(m) => m.net.not_computed.iter().map(|n| (n.name.clone(), n.kind.clone())).collect(),
+            Weights::File(_) => Vec::new(),
         }
     }
 
@@ -69,13 +169,17 @@ impl Model {
             provenance: file.metadata.get("camal.provenance").cloned().unwrap_or_default(),
             identity,
             source: path.display().to_string(),
-            file,
+            weights: Weights::File(file),
         })
     }
 
     /// Builds the network for this input size, computing only what `outputs` need.
     pub fn network(&self, height: usize, width: usize, outputs: &[String]) -> Result<Network> {
-        let mut src = FileWeights(&self.file);
+        let file = match &self.weights {
+            Weights::File(f) => f,
+            Weights::Caffe(m) => return m.network(&self.spec, height, width, outputs),
+        };
+        let mut src = FileWeights(file);
         Network::build(&self.spec, &mut src, height, width, outputs).map_err(|e| match e {
             Error::Invalid(reason) => Error::Model { path: PathBuf::from(&self.source), reason },
             e => e,

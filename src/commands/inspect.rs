@@ -3,20 +3,46 @@
 use std::path::Path;
 
 use crate::cli::InspectArgs;
+use crate::cnn::caffe;
+use crate::cnn::model::ModelRef;
 use crate::cnn::Model;
 use crate::config::{Overrides, Pipeline};
 use crate::error::{Error, Result};
 
+/// The model to list: a Caffe model's files, the named model, or (for the default name
+/// with `--pipeline`) the pipeline's model, as architecture only when its Caffe weights
+/// are not there.
+fn model(args: &InspectArgs, pipeline: Option<&Pipeline>) -> Result<Model> {
+    if let Some(files) = caffe::inspect_files(&args.model, args.prototxt.as_deref())? {
+        return Model::caffe(&files, Path::new(""));
+    }
+    match pipeline {
+        Some(p) if args.model == crate::cnn::model::DEFAULT_MODEL_NAME => match &p.model {
+            ModelRef::Caffe(files) => {
+                let mut files = files.clone();
+                if let Some(w) = files.weights.as_ref().map(|w| p.base.join(w)).filter(|w| !w.is_file()) {
+                    eprintln!("note: {} not found; listing the architecture only", w.display());
+                    files.weights = None;
+                }
+                Model::caffe(&files, &p.base)
+            }
+            m => Model::open(m, &p.base),
+        },
+        _ => Model::open(&args.model, Path::new(".")),
+    }
+}
+
 /// Runs the command.
 pub fn run(args: &InspectArgs) -> Result<()> {
-    let model = Model::open(&args.model, Path::new("."))?;
+    let pipeline = args.pipeline.as_ref().map(|p| Pipeline::load(p, &Overrides::default())).transpose()?;
+    let model = model(args, pipeline.as_ref())?;
     let (mut h, mut w) = (model.spec.input.height, model.spec.input.width);
     if let Some(s) = &args.input_size {
         let parsed = s.split_once('x').and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?)));
         (h, w) = parsed.ok_or_else(|| Error::Invalid(format!("--input-size {s:?}: expected HxW, e.g. 224x224")))?;
     }
-    let used: Vec<String> = match &args.pipeline {
-        Some(p) => Pipeline::load(p, &Overrides::default())?.layers.into_iter().map(|l| l.name).collect(),
+    let used: Vec<String> = match pipeline {
+        Some(p) => p.layers.into_iter().map(|l| l.name).collect(),
         None => Vec::new(),
     };
     let net = model.network(h, w, &[])?;
@@ -40,6 +66,10 @@ pub fn run(args: &InspectArgs) -> Result<()> {
             l.params,
             l.flops as f64 / 1e6
         );
+    }
+    let skipped: Vec<String> = model.not_computed().into_iter().map(|(n, k)| format!("{n} ({k})")).collect();
+    if !skipped.is_empty() {
+        println!("not computed: {}", skipped.join(", "));
     }
     let total: u64 = layers.iter().map(|l| l.flops).sum();
     let params: usize = layers.iter().map(|l| l.params).sum();

@@ -16,6 +16,7 @@ use crate::pipeline::{FrameTimes, Item, Product};
 use crate::sink::attention::AttentionRenderer;
 use crate::sink::csv::{MatchesCsv, QueryResult};
 use crate::sink::mcap::{MatchMessage, McapSink, TimingMessage, TopEntry};
+use crate::sink::review::Review;
 use crate::sink::{median, Summary, Timing};
 use crate::source::McapLog;
 use crate::vlad::Codebook;
@@ -55,6 +56,7 @@ pub fn print_summary(s: &Summary, json: bool) {
 
 /// Query frames waiting to be matched as one GEMM block.
 struct Pending {
+    seq: usize,
     index: usize,
     stamp_ns: i64,
     name: String,
@@ -68,6 +70,7 @@ struct Writers<'a> {
     top_k: usize,
     csv: MatchesCsv,
     mcap: Option<McapSink>,
+    review: Review,
     results: Vec<QueryResult>,
     times: Times,
     match_ms: Vec<f64>,
@@ -87,7 +90,13 @@ impl Writers<'_> {
     fn push(&mut self, item: &Item) -> Result<()> {
         self.block.extend_from_slice(&item.descriptor);
         let f = &item.frame;
-        self.pending.push(Pending { index: f.index, stamp_ns: f.stamp_ns, name: f.name.clone(), times: item.times });
+        self.pending.push(Pending {
+            seq: item.seq,
+            index: f.index,
+            stamp_ns: f.stamp_ns,
+            name: f.name.clone(),
+            times: item.times,
+        });
         if self.pending.len() == BLOCK {
             self.flush()?;
         }
@@ -141,6 +150,22 @@ impl Writers<'_> {
                 };
                 m.write_timing(&tm, log_time)?;
             }
+            if self.review.is_active() {
+                let runner_up = r.top.get(1).map(|c| c.score).unwrap_or(f32::NAN);
+                let correct = self.gt.map(|g| g.is_correct(p.index, best.reference));
+                let row = &self.scores[i * refs..(i + 1) * refs];
+                self.review.matched(
+                    p.seq,
+                    p.stamp_ns,
+                    best.reference,
+                    best.score,
+                    runner_up,
+                    correct,
+                    row,
+                    &p.times,
+                    per_query,
+                )?;
+            }
             self.times.push(&p.times);
             self.match_ms.push(per_query);
             self.results.push(r);
@@ -177,12 +202,25 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         return Err(Error::Invalid(format!("{}: refusing to overwrite the input log", mcap_path.display())));
     }
     let mcap = if job.pipeline.write_mcap { Some(McapSink::create(&mcap_path, job.metadata(cb, db))?) } else { None };
+    let layer_names: Vec<String> = job.spec.layers.iter().map(|l| l.name.clone()).collect();
+    let review = if job.pipeline.rerun.is_empty() {
+        Review::default()
+    } else {
+        Review::open(
+            &job.pipeline.rerun,
+            &*job.reference()?,
+            &layer_names,
+            job.spec.layer_shapes(),
+            query.len_hint().unwrap_or(1),
+        )?
+    };
     let mut w = Writers {
         db,
         gt: gt.as_ref(),
         top_k: job.pipeline.top_k,
         csv: MatchesCsv::create(&out.join("matches.csv"))?,
         mcap,
+        review,
         results: Vec::new(),
         times: Times::default(),
         match_ms: Vec::new(),
@@ -197,6 +235,7 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
     let shapes = job.spec.layer_shapes().to_vec();
     let attention = job.pipeline.attention && w.mcap.is_some();
     let (res, skipped) = job.stream(&*query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
+        w.review.query(item)?;
         if attention {
             let layers: Vec<_> = item.layers.iter().collect();
             renderer.render_jpeg(&item.frame, &layers, &shapes, &mut jpeg)?;
@@ -216,7 +255,7 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
     // M_m: the single-query path (one descriptor against every reference), the
     // paper's per-comparison figure; the batched path is what the run used.
     for q in 0..probes {
-        matcher::score_one(db, db.descriptor(q % db.len()), &mut probe);
+        matcher::score_one(db, &db.descriptor_f32(q % db.len()), &mut probe);
     }
     let per_ref = if probes > 0 { t.elapsed().as_secs_f64() * 1e3 / (probes * db.len()) as f64 } else { 0.0 };
 
@@ -263,7 +302,9 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         meta.insert("summary".to_string(), serde_json::to_string(&summary).unwrap_or_default());
         mcap_done = m.finish(meta);
     }
+    let review_done = std::mem::take(&mut w.review).finish(metrics.as_ref().map(|m| &m.curve), &summary.markdown());
     summary.write(&out.join("summary.json"))?;
+    review_done?;
     csv_done?;
     mcap_done?;
     flushed?;

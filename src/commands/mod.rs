@@ -1,6 +1,7 @@
 //! The CLI's jobs, one module each, built from the stage modules. `Job` holds what
 //! they share: the resolved pipeline, the model and the encoder settings.
 
+pub mod bench;
 pub mod index;
 pub mod info;
 pub mod inspect;

@@ -80,7 +80,7 @@ impl AttentionRenderer {
         self.rgb.reserve(frame.rgb.len());
         for (px, &t) in frame.rgb.chunks_exact(3).zip(&self.heat) {
             let c = colour(t);
-            let a = 0.65 * t.sqrt();
+            let a = 0.75 * t;
             for ch in 0..3 {
                 let v = px[ch] as f32 * (1.0 - a) + 255.0 * c[ch] * a;
                 self.rgb.push(v.round().clamp(0.0, 255.0) as u8);

@@ -4,6 +4,9 @@
 pub mod attention;
 pub mod csv;
 pub mod mcap;
+#[cfg(feature = "rerun")]
+pub mod rerun;
+pub mod review;
 
 use std::path::Path;
 
@@ -73,6 +76,38 @@ impl Summary {
     pub fn write(&self, path: &Path) -> Result<()> {
         let json = serde_json::to_string_pretty(self).map_err(|e| Error::Invalid(e.to_string()))?;
         std::fs::write(path, json + "\n").map_err(|e| Error::io(path, e))
+    }
+
+    /// The summary as a Markdown table, for the Rerun recording.
+    pub fn markdown(&self) -> String {
+        let t = &self.timing_ms;
+        let mut s = String::from("# camal run\n\n| | |\n|---|---|\n");
+        s += &format!("| queries | {} |\n| references | {} |\n", self.queries, self.references);
+        if let Some(r) = &self.recall_at {
+            for k in ["1", "5", "10"] {
+                s += &format!("| R@{k} | {:.3} |\n", r[k]);
+            }
+            s += &format!(
+                "| AUC-PR | {:.3} |\n| EP | {:.3} |\n",
+                self.auc_pr.unwrap_or(0.0),
+                self.extended_precision.unwrap_or(0.0)
+            );
+        }
+        for (k, v) in [
+            ("M_f (CNN)", t.cnn),
+            ("M_e (regions)", t.regions),
+            ("M_v (VLAD)", t.vlad),
+            ("t_e (encode)", t.encode),
+            ("M_q (retrieval)", t.retrieval),
+        ] {
+            s += &format!("| {k} | {v:.2} ms |\n");
+        }
+        s += &format!(
+            "| M_m (per reference) | {:.5} ms |\n| throughput | {:.1} frames/s |\n",
+            t.match_per_reference, self.frames_per_second
+        );
+        s += &format!("\nmodel: {}\n\npipeline: {}\n", self.model, self.pipeline);
+        s
     }
 
     /// The human report printed at the end of a run.

@@ -1,0 +1,123 @@
+//! The Rerun review sinks of a run, or nothing when none is asked for (or camal was
+//! built without the `rerun` feature, in which case asking is an error).
+
+#[cfg(feature = "rerun")]
+use std::sync::Arc;
+
+use crate::cnn::Shape;
+use crate::config::RerunTarget;
+#[cfg(not(feature = "rerun"))]
+use crate::error::Error;
+use crate::error::Result;
+use crate::pipeline::{FrameTimes, Item};
+#[cfg(feature = "rerun")]
+use crate::source;
+use crate::source::FrameSource;
+
+/// Zero or more open recordings.
+#[derive(Default)]
+pub struct Review {
+    #[cfg(feature = "rerun")]
+    sinks: Vec<super::rerun::RerunSink>,
+}
+
+impl Review {
+    /// Opens a recording per target; reads the reference traverse once for the
+    /// thumbnails shown as matched references.
+    pub fn open(
+        targets: &[RerunTarget],
+        reference: &dyn FrameSource,
+        layer_names: &[String],
+        shapes: &[Shape],
+        expected_queries: usize,
+    ) -> Result<Review> {
+        if targets.is_empty() {
+            return Ok(Review::default());
+        }
+        #[cfg(feature = "rerun")]
+        {
+            let mut thumbs = Vec::new();
+            let mut err = None;
+            reference.stream(&|_| true, &mut |raw| {
+                let mut f = source::Frame::default();
+                match source::decode(&raw, &mut f).and_then(|_| super::rerun::RerunSink::thumbnail(&f)) {
+                    Ok(t) => thumbs.push(t),
+                    Err(e) => {
+                        // Keep indices aligned with the database; the frame has no picture.
+                        err.get_or_insert(e);
+                        thumbs.push(Vec::new());
+                    }
+                }
+                true
+            })?;
+            if let Some(e) = err {
+                eprintln!("warning: some reference thumbnails for the recording could not be made: {e}");
+            }
+            let thumbs = Arc::new(thumbs);
+            let sinks = targets
+                .iter()
+                .map(|t| super::rerun::RerunSink::open(t, layer_names, shapes, thumbs.clone(), expected_queries))
+                .collect::<Result<Vec<_>>>()?;
+            Ok(Review { sinks })
+        }
+        #[cfg(not(feature = "rerun"))]
+        {
+            let _ = (reference, layer_names, shapes, expected_queries);
+            Err(Error::Invalid(
+                "this camal was built without the `rerun` feature: rebuild with default features for Rerun recordings"
+                    .into(),
+            ))
+        }
+    }
+
+    /// Whether anything is recorded.
+    pub fn is_active(&self) -> bool {
+        #[cfg(feature = "rerun")]
+        return !self.sinks.is_empty();
+        #[cfg(not(feature = "rerun"))]
+        false
+    }
+
+    /// A query frame as it leaves the pipeline.
+    pub fn query(&mut self, item: &Item) -> Result<()> {
+        #[cfg(feature = "rerun")]
+        for s in &mut self.sinks {
+            s.log_query(item.seq, &item.frame, &item.layers)?;
+        }
+        let _ = item;
+        Ok(())
+    }
+
+    /// A query's match and its stage times.
+    #[allow(clippy::too_many_arguments)]
+    pub fn matched(
+        &mut self,
+        seq: usize,
+        stamp_ns: i64,
+        best: usize,
+        score: f32,
+        runner_up: f32,
+        correct: Option<bool>,
+        scores: &[f32],
+        times: &FrameTimes,
+        match_ms: f64,
+    ) -> Result<()> {
+        #[cfg(feature = "rerun")]
+        for s in &mut self.sinks {
+            s.log_match(seq, stamp_ns, best, score, runner_up, correct, scores)?;
+            s.log_timing(seq, stamp_ns, times, match_ms)?;
+        }
+        let _ = (seq, stamp_ns, best, score, runner_up, correct, scores, times, match_ms);
+        Ok(())
+    }
+
+    /// The end-of-run views; flushes.
+    pub fn finish(self, curve: Option<&crate::eval::PrCurve>, summary_markdown: &str) -> Result<()> {
+        #[cfg(feature = "rerun")]
+        for s in self.sinks {
+            s.finish(curve, summary_markdown)?;
+        }
+        let _ = (curve, summary_markdown);
+        Ok(())
+    }
+}
