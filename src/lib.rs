@@ -18,6 +18,7 @@ pub mod database;
 pub mod encoder;
 pub mod error;
 pub mod eval;
+pub mod gemm;
 pub mod matcher;
 pub mod pipeline;
 pub mod regions;

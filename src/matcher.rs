@@ -8,7 +8,7 @@ use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
 use crate::database::Database;
-use crate::vlad::gemm_nt;
+use crate::gemm::sgemm_nt;
 
 /// References converted to f32 at a time for the batched GEMM.
 const TILE: usize = 8;
@@ -54,7 +54,7 @@ pub fn score_many(db: &Database, queries: &[f32], scores: &mut Vec<f32>) {
     for r0 in (0..refs).step_by(TILE) {
         let n = TILE.min(refs - r0);
         tile[..n * dim].convert_from_f16_slice_par(&db.descriptors[r0 * dim..(r0 + n) * dim]);
-        gemm_nt(m, n, dim, queries, &tile[..n * dim], &mut part[..m * n]);
+        sgemm_nt(m, n, dim, queries, &tile[..n * dim], &mut part[..m * n]);
         for q in 0..m {
             scores[q * refs + r0..q * refs + r0 + n].copy_from_slice(&part[q * n..(q + 1) * n]);
         }

@@ -67,7 +67,7 @@ impl Codebook {
     pub fn assign(&self, rows: &[f32], dots: &mut Vec<f32>, out: &mut Vec<u32>) {
         let n = rows.len() / self.dim;
         dots.resize(n * self.words, 0.0);
-        gemm_nt(n, self.words, self.dim, rows, &self.centers, dots);
+        crate::gemm::sgemm_nt(n, self.words, self.dim, rows, &self.centers, dots);
         out.clear();
         for (i, d) in dots.chunks(self.words).enumerate() {
             // |x - c|^2 = |x|^2 - 2 x.c + |c|^2; |x|^2 is the same for every c.
@@ -145,38 +145,6 @@ impl VladEncoder {
     /// The assignment of the last encoded rows.
     pub fn assignment(&self) -> &[u32] {
         &self.assignment
-    }
-}
-
-/// `dst[m x n] = a[m x k] * b[n x k]^T`, all row-major.
-pub fn gemm_nt(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f32]) {
-    assert!(a.len() >= m * k && b.len() >= n * k && dst.len() >= m * n);
-    let threads = rayon::current_num_threads();
-    let par =
-        if threads > 1 && m * n * k > 1 << 20 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    // SAFETY: bounds asserted above; b^T is read with row stride 1 and column stride k.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            k as isize,
-            1,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        )
     }
 }
 

@@ -837,3 +837,78 @@ fn decoding_reuses_the_frame_buffer() {
         assert_eq!((frame.rgb.as_ptr(), frame.rgb.capacity()), (ptr, capacity), "{kind:?}");
     }
 }
+
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in bytes {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+        }
+    }
+    !crc
+}
+
+/// `png` with its IHDR width and height replaced (and the chunk's CRC fixed).
+fn png_claiming(png: &[u8], w: u32, h: u32) -> Vec<u8> {
+    let mut out = png.to_vec();
+    // Signature (8), IHDR length (4) and type (4), then width, height, 5 bytes, CRC.
+    assert_eq!(&out[12..16], b"IHDR");
+    out[16..20].copy_from_slice(&w.to_be_bytes());
+    out[20..24].copy_from_slice(&h.to_be_bytes());
+    let crc = crc32(&out[12..29]);
+    out[29..33].copy_from_slice(&crc.to_be_bytes());
+    out
+}
+
+/// `jpeg` with its SOF0 height and width replaced and its scan data removed.
+fn jpeg_claiming(jpeg: &[u8], w: u16, h: u16) -> Vec<u8> {
+    let sof = jpeg.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
+    let sos = jpeg.windows(2).position(|m| m == [0xFF, 0xDA]).unwrap();
+    let mut out = jpeg[..sos + 2 + usize::from(u16::from_be_bytes([jpeg[sos + 2], jpeg[sos + 3]]))].to_vec();
+    out[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+    out[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+    out.extend([0xFF, 0xD9]);
+    out
+}
+
+/// Found by fuzz/ (decode_message and cdr_image): a compressed image of a few hundred
+/// bytes whose header claims up to 2^28 pixels made the frame buffer grow to that size
+/// (0.4 to 2 GB) before decoding; a JPEG with no scan data at all even "decoded", since
+/// the decoder pads missing data. Headers are now checked against what the data can hold.
+#[test]
+fn compressed_headers_claiming_more_pixels_than_the_data_holds_are_refused() {
+    let small_png = encode_png(&image::DynamicImage::ImageLuma16(
+        image::ImageBuffer::from_raw(2, 2, vec![0x0102u16, 0x8000, 0xFFFF, 0x1234]).unwrap(),
+    ));
+    let jpeg = encode_jpeg(&smooth(16, 16), 16, 16);
+    let cases = [
+        // The fuzzer's PNG: 2 x 67108866 16-bit grey, a 400 MB buffer from 120 bytes.
+        ("png", png_claiming(&small_png, 2, 0x0400_0002)),
+        ("png", png_claiming(&rgb_png(&pattern(3, 2), 3, 2), 1 << 14, 1 << 14)),
+        // The fuzzer's JPEG: 22440x11535 with an empty scan, which decoded Ok into 740 MB.
+        ("jpeg", jpeg_claiming(&jpeg, 22440, 11535)),
+        ("jpeg", jpeg_claiming(&jpeg, 48911, 3090)),
+    ];
+    for (format, payload) in &cases {
+        for (kind, message) in compressed_in_every_kind(format, payload) {
+            let mut frame = Frame::default();
+            let e = decode(kind, &message, &mut frame).unwrap_err();
+            assert!(e.contains("more pixels than its"), "{kind:?}: {e}");
+            assert!(frame.rgb.capacity() < 1 << 20, "{kind:?} allocated {} bytes", frame.rgb.capacity());
+        }
+    }
+}
+
+/// The bound leaves room for the most compressible real images.
+#[test]
+fn uniform_compressed_images_still_decode() {
+    let (w, h) = (1024u32, 1024u32);
+    let grey = encode_png(&image::DynamicImage::ImageLuma8(image::GrayImage::new(w, h)));
+    let jpeg = encode_jpeg(&vec![77; (w * h * 3) as usize], w, h);
+    for (format, payload) in [("png", &grey), ("jpeg", &jpeg)] {
+        let (frame, _) = decoded(ImageKind::Ros2CompressedImage, &ros2_compressed(false, "", format, payload));
+        assert_eq!((frame.width, frame.height), (w as usize, h as usize), "{format}");
+        assert!(frame.rgb.iter().all(|&v| v.abs_diff(if format == "png" { 0 } else { 77 }) <= 2), "{format}");
+    }
+}

@@ -253,37 +253,7 @@ pub fn apply(v: &mut [f32], bias: f32, act: Activation) {
     }
 }
 
-/// Row-major `dst[m x n] = a[m x k] * b[k x n]` on the `gemm` crate's kernels.
-pub fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f32], threads: usize) {
-    assert!(a.len() >= m * k && b.len() >= k * n && dst.len() >= m * n);
-    let par =
-        if threads > 1 && m * n * k > 1 << 18 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    // SAFETY: the asserts above bound every index the kernel touches for these
-    // dimensions and row-major strides; dst does not alias a or b (&mut).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        )
-    }
-}
+pub use crate::gemm::sgemm;
 
 /// Pooling window geometry shared by max and average pooling.
 #[derive(Debug, Clone, Copy)]

@@ -57,7 +57,9 @@ impl ImageFolder {
         use sha2::{Digest, Sha256};
         let mut h = Sha256::new();
         for f in &self.files {
-            h.update(f.to_string_lossy().as_bytes());
+            // Canonical, so the same folder named by another relative path matches.
+            let canon = std::fs::canonicalize(f).unwrap_or_else(|_| f.clone());
+            h.update(canon.to_string_lossy().as_bytes());
             if let Ok(m) = std::fs::metadata(f) {
                 h.update(m.len().to_le_bytes());
                 if let Ok(t) = m.modified() {

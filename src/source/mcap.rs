@@ -367,7 +367,9 @@ impl FrameSource for McapLog {
 
     fn fingerprint(&self) -> String {
         let mut h = Sha256::new();
-        h.update(self.path.to_string_lossy().as_bytes());
+        // Canonical, so the same log named by another relative path is the same input.
+        let canon = std::fs::canonicalize(&self.path).unwrap_or_else(|_| self.path.clone());
+        h.update(canon.to_string_lossy().as_bytes());
         h.update((self.map.len() as u64).to_le_bytes());
         if let Ok(m) = std::fs::metadata(&self.path).and_then(|m| m.modified()) {
             if let Ok(d) = m.duration_since(std::time::UNIX_EPOCH) {

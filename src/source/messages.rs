@@ -528,6 +528,14 @@ fn decode_compressed(format: &str, data: &[u8], frame: &mut Frame) -> Result<(),
     let (w, h) = decoder.dimensions();
     let (width, height) = (w as usize, h as usize);
     let pixels = pixel_count(width, height, || format!("{label} image"))?;
+    // Each byte holds a bounded number of pixels: deflate expands at most 1032-fold and a
+    // PNG pixel takes at least 1 bit; a JPEG codes each 8x8 block with at least 1 bit. A
+    // header claiming more is corrupt: refusing it keeps a few bytes from allocating a
+    // 2^28-pixel frame (the JPEG decoder pads missing scan data, so it would "decode").
+    let per_byte = if image_format == ImageFormat::Png { 8 * 1032 } else { 64 * 8 };
+    if pixels > data.len().saturating_mul(per_byte) {
+        return Err(format!("{label} image is {width}x{height}, more pixels than its {} bytes can hold", data.len()));
+    }
     let color = decoder.color_type();
     let total = usize::try_from(decoder.total_bytes()).map_err(|_| format!("{label} image is too large"))?;
     if total != pixels * usize::from(color.bytes_per_pixel()) {

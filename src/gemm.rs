@@ -1,0 +1,50 @@
+//! Single-precision matrix products on the `gemm` crate's kernels (runtime-dispatched
+//! up to AVX-512), row-major, with the bounds checked once here.
+
+/// `dst[m x n] = a[m x k] * b`, with `b` either `k x n` (`b_transposed == false`) or
+/// `n x k` read transposed; everything row-major. `threads` > 1 parallelises large
+/// products.
+#[allow(clippy::too_many_arguments)]
+fn product(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], b_transposed: bool, dst: &mut [f32], threads: usize) {
+    assert!(a.len() >= m * k && b.len() >= k * n && dst.len() >= m * n, "matrix sizes do not match");
+    let par =
+        if threads > 1 && m * n * k > 1 << 18 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // b[k x n] row-major has (column, row) strides (1, n); b[n x k] read transposed
+    // has (k, 1).
+    let (b_cs, b_rs) = if b_transposed { (k as isize, 1) } else { (1, n as isize) };
+    // SAFETY: the assert bounds every index the kernel touches for these dimensions
+    // and strides; dst does not alias a or b (it is &mut).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// `dst[m x n] = a[m x k] * b[k x n]`.
+pub fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f32], threads: usize) {
+    product(m, n, k, a, b, false, dst, threads)
+}
+
+/// `dst[m x n] = a[m x k] * b[n x k]^T`, on all of rayon's threads.
+pub fn sgemm_nt(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f32]) {
+    product(m, n, k, a, b, true, dst, rayon::current_num_threads())
+}
