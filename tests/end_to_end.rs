@@ -14,9 +14,13 @@ fn repo() -> &'static Path {
 #[test]
 fn sample_run_recognises_the_night_drive() {
     let out = tempfile::tempdir().unwrap();
+    // The recording goes to the temporary folder too, not to the pipeline's path.
+    let rrd = out.path().join("sample.rrd");
     let run = camal()
         .args(["run", "pipelines/sample.toml", "--output"])
         .arg(out.path())
+        .arg("--rerun-save")
+        .arg(&rrd)
         .current_dir(repo())
         .output()
         .unwrap();
@@ -58,9 +62,11 @@ fn sample_run_recognises_the_night_drive() {
         assert!(scores.windows(2).all(|w| w[0] >= w[1]), "scores sorted: {:?}", scores);
     }
 
+    assert!(rrd.is_file(), "the README's main job writes a Rerun recording");
+    assert!(out.path().join("results.mcap").is_file(), "and an MCAP log");
     // A second run reuses the cached codebook and database and gives the same matches.
     let again = camal()
-        .args(["run", "pipelines/sample.toml", "--output"])
+        .args(["run", "pipelines/sample.toml", "--no-rerun", "--output"])
         .arg(out.path())
         .current_dir(repo())
         .output()
@@ -77,8 +83,13 @@ fn index_then_match_with_tolerance_and_json() {
     let idx = camal().arg("index").arg(&p).arg("--output").arg(out.path()).output().unwrap();
     assert!(idx.status.success(), "{}", String::from_utf8_lossy(&idx.stderr));
     assert!(out.path().join("reference.camaldb").is_file());
-    let m =
-        camal().arg("match").arg(&p).args(["--tolerance", "1", "--json", "--output"]).arg(out.path()).output().unwrap();
+    let m = camal()
+        .arg("match")
+        .arg(&p)
+        .args(["--tolerance", "1", "--json", "--no-rerun", "--output"])
+        .arg(out.path())
+        .output()
+        .unwrap();
     assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
     let s: serde_json::Value = serde_json::from_slice(&m.stdout).unwrap();
     // Tolerance 1 on these aligned traverses is the same ground truth as the CSV.

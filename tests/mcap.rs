@@ -332,7 +332,7 @@ fn python_mcap_reader_reads_results() {
     let dir = tempfile::tempdir().unwrap();
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
     let out = camal()
-        .args(["run", "pipelines/sample.toml", "--copy-input", "--output"])
+        .args(["run", "pipelines/sample.toml", "--copy-input", "--no-rerun", "--output"])
         .arg(dir.path())
         .current_dir(repo)
         .output()

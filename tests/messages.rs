@@ -861,6 +861,16 @@ fn png_claiming(png: &[u8], w: u32, h: u32) -> Vec<u8> {
     out
 }
 
+/// A PNG chunk: length, type, data, CRC.
+fn png_chunk(kind: &[u8; 4], data: &[u8]) -> Vec<u8> {
+    let mut out = (data.len() as u32).to_be_bytes().to_vec();
+    out.extend(kind);
+    out.extend(data);
+    let crc = crc32(&out[4..]);
+    out.extend(crc.to_be_bytes());
+    out
+}
+
 /// `jpeg` with its SOF0 height and width replaced and its scan data removed.
 fn jpeg_claiming(jpeg: &[u8], w: u16, h: u16) -> Vec<u8> {
     let sof = jpeg.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
@@ -910,5 +920,34 @@ fn uniform_compressed_images_still_decode() {
         let (frame, _) = decoded(ImageKind::Ros2CompressedImage, &ros2_compressed(false, "", format, payload));
         assert_eq!((frame.width, frame.height), (w as usize, h as usize), "{format}");
         assert!(frame.rgb.iter().all(|&v| v.abs_diff(if format == "png" { 0 } else { 77 }) <= 2), "{format}");
+    }
+}
+
+/// Found by fuzz/cdr_image: an indexed PNG (7x251, 4-bit) whose PLTE chunk had 5 bytes
+/// panicked inside png 0.18.1 (image-rs/image-png#694). Such palettes are now refused.
+#[test]
+fn png_palettes_not_made_of_rgb_triples_are_refused() {
+    let grey = encode_png(&image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(2, 1, vec![0, 1]).unwrap()));
+    // The same scanlines as 8-bit indices into `palette`, PLTE right after IHDR.
+    let indexed = |palette: &[u8]| {
+        let mut out = grey[..33].to_vec();
+        out[25] = 3;
+        let crc = crc32(&out[12..29]);
+        out[29..33].copy_from_slice(&crc.to_be_bytes());
+        out.extend(png_chunk(b"PLTE", palette));
+        out.extend(&grey[33..]);
+        out
+    };
+    let (frame, _) = decoded(
+        ImageKind::Ros2CompressedImage,
+        &ros2_compressed(false, "", "png", &indexed(&[10, 20, 30, 40, 50, 60])),
+    );
+    assert_eq!(frame.rgb, [10, 20, 30, 40, 50, 60]);
+    let mut frame = Frame::default();
+    for len in [4, 5, 7, 8, 767] {
+        for (kind, message) in compressed_in_every_kind("png", &indexed(&vec![9; len])) {
+            let e = decode(kind, &message, &mut frame).unwrap_err();
+            assert!(e.contains(&format!("PLTE chunk of {len} bytes")), "{kind:?}: {e}");
+        }
     }
 }

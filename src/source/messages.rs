@@ -524,6 +524,9 @@ fn decode_compressed(format: &str, data: &[u8], frame: &mut Frame) -> Result<(),
     let image_format = compressed_format(format, data)?;
     let label = if image_format == ImageFormat::Png { "png" } else { "jpeg" };
     let fail = |e: image::ImageError| format!("cannot decode {label}: {e}");
+    if image_format == ImageFormat::Png {
+        check_png_palette(data)?;
+    }
     let decoder = ImageReader::with_format(Cursor::new(data), image_format).into_decoder().map_err(fail)?;
     let (w, h) = decoder.dimensions();
     let (width, height) = (w as usize, h as usize);
@@ -548,6 +551,24 @@ fn decode_compressed(format: &str, data: &[u8], frame: &mut Frame) -> Result<(),
     frame.rgb.truncate(pixels * 3);
     frame.width = width;
     frame.height = height;
+    Ok(())
+}
+
+/// png 0.18.1 panics expanding an indexed image whose PLTE chunk length is not a multiple
+/// of 3 (image-rs/image-png#694, fixed upstream after that release). Such a palette is
+/// invalid anyway, so it is refused here, before the decoder sees it.
+fn check_png_palette(data: &[u8]) -> Result<(), String> {
+    // After the 8-byte signature, chunks of length (4), type (4), data, CRC (4).
+    let mut rest = data.get(8..).unwrap_or_default();
+    while let Some((&[a, b, c, d], tail)) = rest.split_first_chunk::<4>() {
+        let len = u32::from_be_bytes([a, b, c, d]) as usize;
+        if tail.starts_with(b"PLTE") && len % 3 != 0 {
+            return Err(format!("cannot decode png: PLTE chunk of {len} bytes is not a list of RGB triples"));
+        }
+        // A truncated chunk ends the walk; the decoder reports it.
+        let Some(next) = len.checked_add(8).and_then(|n| tail.get(n..)) else { break };
+        rest = next;
+    }
     Ok(())
 }
 
