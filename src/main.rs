@@ -13,6 +13,13 @@ use camal::cli::{Cli, Command, ModelCommand};
 use camal::{commands, Error};
 
 fn main() -> ExitCode {
+    // Like other Unix tools, end quietly when the reader of our output goes away
+    // (`camal info log.mcap | head`) instead of panicking on a broken pipe.
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     // Ctrl-C stops the sources; the pipeline drains and the outputs are finalised.
     let _ = ctrlc::set_handler(|| {

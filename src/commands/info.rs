@@ -81,7 +81,11 @@ pub fn run(args: &InfoArgs) -> Result<()> {
         info.end_ns,
         info.summary_problem.unwrap_or("yes")
     );
-    println!("{:<32} {:<34} {:<22} {:>9}  image", "topic", "schema", "encoding", "messages");
+    let tw = info.channels.iter().map(|c| c.topic.len()).max().unwrap_or(5).max(5);
+    let sw = info.channels.iter().map(|c| c.schema.len()).max().unwrap_or(6).max(6);
+    let ew =
+        info.channels.iter().map(|c| c.schema_encoding.len() + c.message_encoding.len() + 1).max().unwrap_or(8).max(8);
+    println!("{:<tw$}  {:<sw$}  {:<ew$}  {:>9}  image", "topic", "schema", "encoding", "messages");
     for c in &info.channels {
         let img = match (c.image, c.width, &c.decode_error) {
             (false, _, _) => "-".to_string(),
@@ -89,13 +93,8 @@ pub fn run(args: &InfoArgs) -> Result<()> {
             (true, None, Some(e)) => format!("yes, but the first frame fails: {e}"),
             (true, None, None) => "yes".to_string(),
         };
-        println!(
-            "{:<32} {:<34} {:<22} {:>9}  {img}",
-            c.topic,
-            c.schema,
-            format!("{}/{}", c.schema_encoding, c.message_encoding),
-            c.messages
-        );
+        let enc = format!("{}/{}", c.schema_encoding, c.message_encoding);
+        println!("{:<tw$}  {:<sw$}  {:<ew$}  {:>9}  {img}", c.topic, c.schema, enc, c.messages);
     }
     Ok(())
 }
