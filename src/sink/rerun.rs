@@ -63,6 +63,9 @@ impl RerunSink {
         let builder = rerun::RecordingStreamBuilder::new("camal");
         let rec = match target {
             Target::Save(p) => {
+                if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+                    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+                }
                 builder.save(p).map_err(|e| Error::Invalid(format!("{}: cannot write recording: {e}", p.display())))?
             }
             Target::Connect(None) => builder.connect_grpc().map_err(rr_err)?,
