@@ -462,7 +462,10 @@ impl Pipeline {
         let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
         let rt = &file.runtime;
         let auto = |v: usize| v.max(1);
-        let cnn = auto(rt.cnn);
+        // Measured on 2 cores: two single-threaded CNN workers run 1.4x the frames of
+        // one worker using both cores (small convolutions do not split well), so by
+        // default every core gets its own CNN worker.
+        let cnn = if rt.cnn == 0 { cores } else { rt.cnn };
         let runtime = Options {
             decoders: auto(rt.decoders),
             cnn,

@@ -11,7 +11,7 @@ use crate::database::Database;
 use crate::gemm::sgemm_nt;
 
 /// References converted to f32 at a time for the batched GEMM.
-const TILE: usize = 8;
+const TILE: usize = 64;
 
 /// One candidate: reference index and score.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -86,7 +86,7 @@ impl Codebook {
             // exactly so assignments match a direct computation.
             let row = &rows[i * self.dim..(i + 1) * self.dim];
             let xn = crate::simd::dot(row, row);
-            if second - bv <= 1e-4 * (xn + bv.abs() + 1.0) {
+            if second - bv <= 1e-5 * (xn + bv.abs() + 1.0) {
                 best = self.exact_nearest(row);
             }
             out.push(best as u32);

@@ -430,7 +430,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         None
     } else {
         eprintln!("streaming pipeline ...");
-        let opts = Options { decoders: 1, cnn: 1, regions: 1, vlad: 1, cnn_threads: cores, skip_bad_frames: false };
+        // The pipeline's default split: a single-threaded CNN worker per core.
+        let opts = Options { decoders: 1, cnn: cores, regions: 1, vlad: 1, cnn_threads: 1, skip_bad_frames: false };
         Some(bench_stream(spec, opts, 128)?)
     };
     let bench = Bench {

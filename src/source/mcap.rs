@@ -274,6 +274,15 @@ impl McapLog {
                         return Ok(());
                     }
                 }
+                // Done with this chunk: drop its pages from our resident set, so memory
+                // stays flat over an hours-long log (the pages are clean file pages;
+                // touching them again just reads the file).
+                let (start, len) = (c.chunk_start_offset as usize, c.chunk_length as usize);
+                if start.checked_add(len).is_some_and(|end| end <= self.map.len()) {
+                    // SAFETY: a read-only private file mapping; DONTNEED only discards
+                    // pages that are re-read from the file on the next access.
+                    let _ = unsafe { self.map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, len) };
+                }
             }
             Ok(())
         } else {
