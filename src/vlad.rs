@@ -86,16 +86,19 @@ impl Codebook {
             // exactly so assignments match a direct computation.
             let row = &rows[i * self.dim..(i + 1) * self.dim];
             let xn = crate::simd::dot(row, row);
-            if second - bv <= 1e-5 * (xn + bv.abs() + 1.0) {
-                best = self.exact_nearest(row);
+            let tol = 1e-5 * (xn + bv.abs() + 1.0);
+            if second - bv <= tol {
+                // Only the words inside the ambiguity band can be the nearest.
+                best = self.exact_nearest(row, d.iter().zip(&self.norms).map(|(&dot, &nc)| nc - 2.0 * dot <= bv + tol));
             }
             out.push(best as u32);
         }
     }
 
-    fn exact_nearest(&self, row: &[f32]) -> usize {
+    /// The nearest of the candidate words (lowest index on ties), in f64.
+    fn exact_nearest(&self, row: &[f32], candidates: impl Iterator<Item = bool>) -> usize {
         let mut best = (0, f64::INFINITY);
-        for (j, c) in self.centers.chunks(self.dim).enumerate() {
+        for (j, (c, _)) in self.centers.chunks(self.dim).zip(candidates).enumerate().filter(|(_, (_, k))| *k) {
             let d: f64 = row.iter().zip(c).map(|(a, b)| ((*a as f64) - (*b as f64)).powi(2)).sum();
             if d < best.1 {
                 best = (j, d);
