@@ -1,5 +1,5 @@
 //! The Rerun review sinks of a run, or nothing when none is asked for (or camal was
-//! built without the `rerun` feature, in which case asking is an error).
+//! built without the `rerun` feature, in which case asking only warns).
 
 #[cfg(feature = "rerun")]
 use std::sync::Arc;
@@ -62,11 +62,13 @@ impl Review {
         }
         #[cfg(not(feature = "rerun"))]
         {
+            // A pipeline file that asks for a recording still runs on such a build.
             let _ = (reference, layer_names, shapes, expected_queries);
-            Err(Error::Invalid(
-                "this camal was built without the `rerun` feature: rebuild with default features for Rerun recordings"
-                    .into(),
-            ))
+            let why = Error::Invalid(
+                "this camal was built without the `rerun` feature (rebuild with default features)".into(),
+            );
+            eprintln!("warning: no Rerun recording: {why}");
+            Ok(Review::default())
         }
     }
 
