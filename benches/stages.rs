@@ -27,6 +27,12 @@ fn median_ms(mut f: impl FnMut(), n: usize) -> f64 {
 }
 
 fn main() {
+    // `cargo bench --bench stages -- regions` runs one stage, repeated `--repeat` times
+    // longer, for a profiler.
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let only = args.iter().find(|a| !a.starts_with('-')).cloned();
+    let repeat: usize = args.iter().find_map(|a| a.strip_prefix("--repeat=")?.parse().ok()).unwrap_or(1);
+    let wanted = |stage: &str| only.as_deref().is_none_or(|o| o == stage);
     let model = Model::embedded().expect("embedded model");
     let layers: Vec<LayerSetting> =
         ["b9.dw", "b10.dw"].iter().map(|n| LayerSetting { name: n.to_string(), scale: 30.0 }).collect();
@@ -47,13 +53,18 @@ fn main() {
 
     let mut ws = spec.network.workspace();
     let mut features = Vec::new();
-    let t = median_ms(|| spec.cnn(&mut ws, &frame.rgb, frame.width, frame.height, 1, &mut features), 30);
-    println!("cnn (EfficientNet-Lite0 to b10.dw, 1 thread)   {t:8.3} ms");
+    spec.cnn(&mut ws, &frame.rgb, frame.width, frame.height, 1, &mut features);
+    if wanted("cnn") {
+        let t = median_ms(|| spec.cnn(&mut ws, &frame.rgb, frame.width, frame.height, 1, &mut features), 30 * repeat);
+        println!("cnn (EfficientNet-Lite0 to b10.dw, 1 thread)   {t:8.3} ms");
+    }
 
     let mut ex = RegionExtractor::new();
     let (mut lr, mut rows) = (Vec::<LayerRegions>::new(), Vec::new());
-    let t = median_ms(|| spec.regions(&mut ex, &features, &mut lr, &mut rows), 50);
-    println!("regions (2 layers, N 300)                      {t:8.3} ms");
+    if wanted("regions") {
+        let t = median_ms(|| spec.regions(&mut ex, &features, &mut lr, &mut rows), 50 * repeat);
+        println!("regions (2 layers, N 300)                      {t:8.3} ms");
+    }
 
     // Words drawn from another frame's regional features, as a trained codebook's
     // words are not the query's own rows.
@@ -68,17 +79,23 @@ fn main() {
     let cb = Codebook::new(centers.len() / dim, dim, centers, String::new());
     let mut enc = VladEncoder::new();
     let mut desc = vec![0f32; cb.descriptor_len()];
-    let t = median_ms(|| enc.encode(&cb, &rows, &mut desc), 50);
-    println!("vlad (600 rows, {} words)                      {t:8.3} ms", cb.words);
+    enc.encode(&cb, &rows, &mut desc);
+    if wanted("vlad") {
+        let t = median_ms(|| enc.encode(&cb, &rows, &mut desc), 50 * repeat);
+        println!("vlad (600 rows, {} words)                      {t:8.3} ms", cb.words);
+    }
+    if !wanted("match") {
+        return;
+    }
 
     let mut db = Database::new(desc.len(), String::new(), String::new());
     for i in 0..1622 {
         db.push(&desc, i, i, "");
     }
     let mut scores = Vec::new();
-    let t = median_ms(|| camal::matcher::score_one(&db, &desc, &mut scores), 10);
+    let t = median_ms(|| camal::matcher::score_one(&db, &desc, &mut scores), 10 * repeat);
     println!("match one query, R = 1622                      {:8.5} ms/pair", t / 1622.0);
     let block: Vec<f32> = (0..32).flat_map(|_| desc.iter().copied()).collect();
-    let t = median_ms(|| camal::matcher::score_many(&db, &block, &mut scores), 5);
+    let t = median_ms(|| camal::matcher::score_many(&db, &block, &mut scores), 5 * repeat);
     println!("match 32 queries, R = 1622                     {:8.5} ms/pair", t / (32.0 * 1622.0));
 }

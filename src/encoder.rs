@@ -110,13 +110,16 @@ impl EncoderSpec {
         rows: &mut Vec<f32>,
     ) {
         layers.resize_with(self.shapes.len(), LayerRegions::default);
-        rows.clear();
+        // Every row is written: resize without clearing.
+        rows.resize(self.rows() * self.dim, 0.0);
         let mut at = 0;
-        for (i, (shape, l)) in self.shapes.iter().zip(&self.layers).enumerate() {
+        let per_layer = self.n * self.dim;
+        for (i, ((shape, l), out)) in
+            self.shapes.iter().zip(&self.layers).zip(rows.chunks_exact_mut(per_layer)).enumerate()
+        {
             let feat = &features[at..at + shape.len()];
             at += shape.len();
-            ex.extract(feat, *shape, l.scale, self.n, &mut layers[i]);
-            rows.extend_from_slice(&layers[i].descriptors);
+            ex.extract(feat, *shape, l.scale, self.n, &mut layers[i], out);
         }
     }
 
@@ -193,6 +196,22 @@ impl Encoder {
         let t = Instant::now();
         self.spec.regions(&mut self.extractor, &self.features, &mut self.layers, &mut self.rows);
         times.regions = ms(t);
+    }
+
+    /// How many regions the last frame's layers had before selection, all of them
+    /// labelled (the reference's statistic; the regions stage labels fewer).
+    pub fn all_regions(&mut self) -> usize {
+        let mut at = 0;
+        let mut scratch = LayerRegions::default();
+        let mut descriptors = vec![0.0; self.spec.n * self.spec.dim];
+        let mut total = 0;
+        for (shape, l) in self.spec.shapes.iter().zip(&self.spec.layers) {
+            let feat = &self.features[at..at + shape.len()];
+            at += shape.len();
+            self.extractor.extract_all(feat, *shape, l.scale, self.spec.n, &mut scratch, &mut descriptors);
+            total += scratch.total;
+        }
+        total
     }
 
     /// The stacked regional descriptors of the last frame.

@@ -327,3 +327,34 @@ fn unknown_layer_and_bad_weights_are_clear_errors() {
     let e = Network::build(&spec, &mut MapWeights(HashMap::new()), 8, 8, &[]).unwrap_err().to_string();
     assert!(e.contains("missing weights c.weight"), "{e}");
 }
+
+#[test]
+fn region_fast_path_selects_as_labelling_everything_on_real_features() {
+    // The regions stage labels only channels and levels that can reach the top N;
+    // on the embedded model's real activations it must select what the full
+    // labelling selects, and really skip work.
+    use camal::regions::{LayerRegions, RegionExtractor};
+    let model = Model::embedded().unwrap();
+    let names = ["b9.dw".to_string(), "b10.dw".to_string()];
+    let net = model.network(224, 224, &names).unwrap();
+    let mut ws = net.workspace();
+    rgb_to_tensor(&fixture_image(), 224, 224, &model.spec.input, ws.input_mut());
+    net.forward(&mut ws, 2);
+    let mut ex = RegionExtractor::new();
+    let (mut fast, mut all) = (LayerRegions::default(), LayerRegions::default());
+    for name in &names {
+        let id = net.layer_id(name).unwrap();
+        for (scale, n) in [(30.0, 300), (3.0, 300), (30.0, 50), (100.0, 600)] {
+            let shape = net.shape_of(id);
+            let (mut fd, mut ad) = (vec![0.0; n * shape.c], vec![0.0; n * shape.c]);
+            ex.extract(ws.value(id), shape, scale, n, &mut fast, &mut fd);
+            ex.extract_all(ws.value(id), shape, scale, n, &mut all, &mut ad);
+            assert_eq!(fast.regions, all.regions, "{name} scale {scale} n {n}");
+            assert_eq!(fd, ad, "{name} scale {scale} n {n}");
+            if (scale, n) == (30.0, 300) {
+                // The default settings: a fraction of the regions is labelled.
+                assert!(fast.threshold > 1 && fast.total < all.total / 4, "{name}: {} of {}", fast.total, all.total);
+            }
+        }
+    }
+}

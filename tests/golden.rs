@@ -17,9 +17,16 @@ fn check_regions(name: &str) {
     let shape = Shape { c: fa.len(), h: fa[0].as_array().unwrap().len(), w: fa[0][0].as_array().unwrap().len() };
     let n = g["N"].as_u64().unwrap() as usize;
     let mut ex = RegionExtractor::new();
+    let mut all = LayerRegions::default();
+    let mut rois_all = vec![f32::NAN; n * shape.c];
+    ex.extract_all(&feat, shape, 1.0, n, &mut all, &mut rois_all);
+    assert_eq!(all.total, g["num_regions_total"].as_u64().unwrap() as usize, "{name}: region count");
+    // The fast path labels only what can reach the top N; it must select the same.
     let mut out = LayerRegions::default();
-    ex.extract(&feat, shape, 1.0, n, &mut out);
-    assert_eq!(out.total, g["num_regions_total"].as_u64().unwrap() as usize, "{name}: region count");
+    let mut descriptors = vec![f32::NAN; n * shape.c];
+    ex.extract(&feat, shape, 1.0, n, &mut out, &mut descriptors);
+    assert_eq!(out.regions, all.regions, "{name}: fast path selects differently");
+    assert_eq!(descriptors, rois_all, "{name}: fast path descriptors differ");
     let boxes = g["boxes"].as_array().unwrap();
     assert_eq!(out.regions.len(), boxes.len(), "{name}: selected count");
     for (i, (r, b)) in out.regions.iter().zip(boxes).enumerate() {
@@ -30,7 +37,7 @@ fn check_regions(name: &str) {
         assert!((r.energy - e).abs() <= 1e-5 * e.abs().max(1.0), "{name}: energy {i}: {} vs {e}", r.energy);
     }
     let rois = f32s(&g["rois"]);
-    assert_close(&out.descriptors, &rois, 1e-5, &format!("{name}: rois"));
+    assert_close(&descriptors, &rois, 1e-5, &format!("{name}: rois"));
 }
 
 #[test]
@@ -57,10 +64,13 @@ fn regions_are_reused_without_stale_state() {
     let b = json(&shared.join("golden/regions_edge.json"));
     let mut ex = RegionExtractor::new();
     let mut out = LayerRegions::default();
-    ex.extract(&f32s(&a["feat_chw"]), Shape { c: 64, h: 13, w: 13 }, 1.0, 100, &mut out);
-    ex.extract(&f32s(&b["feat_chw"]), Shape { c: 6, h: 7, w: 9 }, 1.0, 30, &mut out);
+    let mut d = vec![0.0; 100 * 64];
+    ex.extract_all(&f32s(&a["feat_chw"]), Shape { c: 64, h: 13, w: 13 }, 1.0, 100, &mut out, &mut d);
+    // The same buffer again: the zero rows past the regions must be rewritten.
+    d.truncate(30 * 6);
+    ex.extract_all(&f32s(&b["feat_chw"]), Shape { c: 6, h: 7, w: 9 }, 1.0, 30, &mut out, &mut d);
     assert_eq!(out.total, 14);
-    assert_close(&out.descriptors, &f32s(&b["rois"]), 1e-5, "rois after reuse");
+    assert_close(&d, &f32s(&b["rois"]), 1e-5, "rois after reuse");
 }
 
 #[test]
