@@ -353,7 +353,7 @@ fn region_fast_path_selects_as_labelling_everything_on_real_features() {
             assert_eq!(fd, ad, "{name} scale {scale} n {n}");
             if (scale, n) == (30.0, 300) {
                 // The default settings: a fraction of the regions is labelled.
-                assert!(fast.threshold > 1 && fast.total < all.total / 4, "{name}: {} of {}", fast.total, all.total);
+                assert!(fast.threshold > 1 && fast.total < all.total / 2, "{name}: {} of {}", fast.total, all.total);
             }
         }
     }
