@@ -13,7 +13,8 @@ use camal::regions::{LayerRegions, RegionExtractor};
 use camal::source::{FrameSource, ImageFolder};
 use camal::vlad::{Codebook, VladEncoder};
 
-fn median_ms(mut f: impl FnMut(), n: usize) -> f64 {
+/// Median and minimum (the least disturbed run, on a shared machine) in ms.
+fn median_ms(mut f: impl FnMut(), n: usize) -> Timing {
     f();
     let mut v: Vec<f64> = (0..n)
         .map(|_| {
@@ -23,7 +24,19 @@ fn median_ms(mut f: impl FnMut(), n: usize) -> f64 {
         })
         .collect();
     v.sort_by(f64::total_cmp);
-    v[n / 2]
+    Timing { median: v[n / 2], min: v[0] }
+}
+
+struct Timing {
+    median: f64,
+    min: f64,
+}
+
+impl std::fmt::Display for Timing {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        let p = f.precision().unwrap_or(3);
+        write!(f, "{:8.p$} (min {:.p$})", self.median, self.min)
+    }
 }
 
 fn main() {
@@ -56,14 +69,14 @@ fn main() {
     spec.cnn(&mut ws, &frame.rgb, frame.width, frame.height, 1, &mut features);
     if wanted("cnn") {
         let t = median_ms(|| spec.cnn(&mut ws, &frame.rgb, frame.width, frame.height, 1, &mut features), 30 * repeat);
-        println!("cnn (EfficientNet-Lite0 to b10.dw, 1 thread)   {t:8.3} ms");
+        println!("cnn (EfficientNet-Lite0 to b10.dw, 1 thread)   {t:.3} ms");
     }
 
     let mut ex = RegionExtractor::new();
     let (mut lr, mut rows) = (Vec::<LayerRegions>::new(), Vec::new());
     if wanted("regions") {
         let t = median_ms(|| spec.regions(&mut ex, &features, &mut lr, &mut rows), 50 * repeat);
-        println!("regions (2 layers, N 300)                      {t:8.3} ms");
+        println!("regions (2 layers, N 300)                      {t:.3} ms");
     }
 
     // Words drawn from another frame's regional features, as a trained codebook's
@@ -82,7 +95,7 @@ fn main() {
     enc.encode(&cb, &rows, &mut desc);
     if wanted("vlad") {
         let t = median_ms(|| enc.encode(&cb, &rows, &mut desc), 50 * repeat);
-        println!("vlad (600 rows, {} words)                      {t:8.3} ms", cb.words);
+        println!("vlad (600 rows, {} words)                      {t:.3} ms", cb.words);
     }
     if !wanted("match") {
         return;
@@ -94,8 +107,16 @@ fn main() {
     }
     let mut scores = Vec::new();
     let t = median_ms(|| camal::matcher::score_one(&db, &desc, &mut scores), 10 * repeat);
-    println!("match one query, R = 1622                      {:8.5} ms/pair", t / 1622.0);
+    println!(
+        "match one query, R = 1622                      {:8.5} ms/pair (min {:.5})",
+        t.median / 1622.0,
+        t.min / 1622.0
+    );
     let block: Vec<f32> = (0..32).flat_map(|_| desc.iter().copied()).collect();
     let t = median_ms(|| camal::matcher::score_many(&db, &block, &mut scores), 5 * repeat);
-    println!("match 32 queries, R = 1622                     {:8.5} ms/pair", t / (32.0 * 1622.0));
+    println!(
+        "match 32 queries, R = 1622                     {:8.5} ms/pair (min {:.5})",
+        t.median / (32.0 * 1622.0),
+        t.min / (32.0 * 1622.0)
+    );
 }

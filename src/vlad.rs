@@ -18,6 +18,9 @@ pub struct Codebook {
     pub dim: usize,
     /// `words x dim`, row-major.
     pub centers: Vec<f32>,
+    /// `dim x words`: the GEMM kernel runs faster on a row-major right operand than
+    /// on a transposed one.
+    centers_t: Vec<f32>,
     norms: Vec<f32>,
     /// Settings that produced it (pipeline identity), checked before reuse.
     pub identity: String,
@@ -27,7 +30,13 @@ impl Codebook {
     pub fn new(words: usize, dim: usize, centers: Vec<f32>, identity: String) -> Self {
         assert_eq!(centers.len(), words * dim);
         let norms = centers.chunks(dim).map(|c| crate::simd::dot(c, c)).collect();
-        Codebook { words, dim, centers, norms, identity }
+        let mut centers_t = vec![0.0; words * dim];
+        for (w, c) in centers.chunks(dim).enumerate() {
+            for (d, &v) in c.iter().enumerate() {
+                centers_t[d * words + w] = v;
+            }
+        }
+        Codebook { words, dim, centers, centers_t, norms, identity }
     }
 
     /// Descriptor length: `words * dim`.
@@ -67,29 +76,24 @@ impl Codebook {
     pub fn assign(&self, rows: &[f32], dots: &mut Vec<f32>, out: &mut Vec<u32>) {
         let n = rows.len() / self.dim;
         dots.resize(n * self.words, 0.0);
-        crate::gemm::sgemm_nt(n, self.words, self.dim, rows, &self.centers, dots);
+        crate::gemm::sgemm(n, self.words, self.dim, rows, &self.centers_t, dots, rayon::current_num_threads());
         out.clear();
-        for (i, d) in dots.chunks(self.words).enumerate() {
-            // |x - c|^2 = |x|^2 - 2 x.c + |c|^2; |x|^2 is the same for every c.
-            let (mut best, mut bv, mut second) = (0usize, f32::INFINITY, f32::INFINITY);
-            for (j, (&dot, &nc)) in d.iter().zip(&self.norms).enumerate() {
-                let v = nc - 2.0 * dot;
-                if v < bv {
-                    second = bv;
-                    bv = v;
-                    best = j;
-                } else if v < second {
-                    second = v;
-                }
+        for (i, d) in dots.chunks_mut(self.words).enumerate() {
+            // |x - c|^2 = |x|^2 - 2 x.c + |c|^2; |x|^2 is the same for every c. Each
+            // step is a separate pass so it vectorises.
+            for (v, &nc) in d.iter_mut().zip(&self.norms) {
+                *v = nc - 2.0 * *v;
             }
+            let bv = min(d);
+            let mut best = d.iter().position(|&v| v == bv).unwrap_or(0);
             // The GEMM form loses a few ulps; when two words are that close, decide
             // exactly so assignments match a direct computation.
             let row = &rows[i * self.dim..(i + 1) * self.dim];
             let xn = crate::simd::dot(row, row);
             let tol = 1e-5 * (xn + bv.abs() + 1.0);
-            if second - bv <= tol {
+            if d.iter().filter(|&&v| v <= bv + tol).count() > 1 {
                 // Only the words inside the ambiguity band can be the nearest.
-                best = self.exact_nearest(row, d.iter().zip(&self.norms).map(|(&dot, &nc)| nc - 2.0 * dot <= bv + tol));
+                best = self.exact_nearest(row, d.iter().map(|&v| v <= bv + tol));
             }
             out.push(best as u32);
         }
@@ -99,13 +103,27 @@ impl Codebook {
     fn exact_nearest(&self, row: &[f32], candidates: impl Iterator<Item = bool>) -> usize {
         let mut best = (0, f64::INFINITY);
         for (j, (c, _)) in self.centers.chunks(self.dim).zip(candidates).enumerate().filter(|(_, (_, k))| *k) {
-            let d: f64 = row.iter().zip(c).map(|(a, b)| ((*a as f64) - (*b as f64)).powi(2)).sum();
+            let d = sq_dist_f64(row, c);
             if d < best.1 {
                 best = (j, d);
             }
         }
         best.0
     }
+}
+
+/// Squared Euclidean distance in f64, over independent lanes so it vectorises.
+fn sq_dist_f64(a: &[f32], b: &[f32]) -> f64 {
+    let mut lanes = [0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum();
+    for (x, y) in ca.zip(cb) {
+        for ((l, &x), &y) in lanes.iter_mut().zip(x).zip(y) {
+            let d = x as f64 - y as f64;
+            *l += d * d;
+        }
+    }
+    lanes.iter().sum::<f64>() + tail
 }
 
 /// Reusable buffers for VLAD encoding.
@@ -134,11 +152,16 @@ impl VladEncoder {
                 *o += x - c;
             }
         }
-        let mut norm = 0.0f64;
-        for v in out.iter_mut() {
-            *v = v.signum() * v.abs().sqrt();
-            norm += (*v as f64) * (*v as f64);
+        // Signed square root, and the squared norm in f64 over independent lanes (a
+        // single accumulator would serialise on its add latency).
+        let mut lanes = [0f64; 8];
+        for chunk in out.chunks_mut(8) {
+            for (v, l) in chunk.iter_mut().zip(&mut lanes) {
+                *v = v.signum() * v.abs().sqrt();
+                *l += (*v as f64) * (*v as f64);
+            }
         }
+        let norm: f64 = lanes.iter().sum();
         if norm > 0.0 {
             let inv = (1.0 / norm.sqrt()) as f32;
             out.iter_mut().for_each(|v| *v *= inv);
@@ -149,6 +172,19 @@ impl VladEncoder {
     pub fn assignment(&self) -> &[u32] {
         &self.assignment
     }
+}
+
+/// Minimum of a slice (+inf if empty), over independent lanes so it vectorises.
+fn min(v: &[f32]) -> f32 {
+    let mut acc = [f32::INFINITY; 16];
+    let chunks = v.chunks_exact(16);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a = if x < *a { x } else { *a };
+        }
+    }
+    rest.iter().chain(&acc).fold(f32::INFINITY, |m, &x| if x < m { x } else { m })
 }
 
 /// k-means settings.
