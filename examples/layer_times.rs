@@ -12,19 +12,21 @@ fn main() {
     for _ in 0..5 {
         net.forward(&mut ws, threads);
     }
+    // Minimum over runs: the least disturbed one, on a shared machine.
     let n = 30;
-    let t = Instant::now();
-    for _ in 0..n {
-        net.forward(&mut ws, threads);
-    }
-    let ms = t.elapsed().as_secs_f64() * 1e3 / n as f64;
-    println!("forward {ms:.2} ms, {:.1} GFLOP/s", net.flops() as f64 / ms / 1e6);
+    let min_ms = |f: &mut dyn FnMut()| {
+        (0..n)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let ms = min_ms(&mut || net.forward(&mut ws, threads));
+    println!("forward {ms:.2} ms (min of {n}), {:.1} GFLOP/s", net.flops() as f64 / ms / 1e6);
     for (i, l) in net.layers().iter().enumerate() {
-        let t = Instant::now();
-        for _ in 0..n {
-            net.forward_layer(&mut ws, i, threads);
-        }
-        let ms = t.elapsed().as_secs_f64() * 1e3 / n as f64;
+        let ms = min_ms(&mut || net.forward_layer(&mut ws, i, threads));
         println!(
             "{:<12} {:<16} {:>12} {:>8.3} ms {:>7.1} GFLOP/s",
             l.name,

@@ -185,6 +185,16 @@ pub struct VocabArgs {
 pub enum ModelCommand {
     /// List a model's layers with output shapes, parameters and FLOPs.
     Inspect(InspectArgs),
+    /// Write the HybridNet architecture with the seeded random weights `camal bench`
+    /// times, as a camal model file (for the peer benchmark, tools/peer_bench.py, or
+    /// `--model`).
+    ExportBench(ExportBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ExportBenchArgs {
+    /// Output model file (.safetensors).
+    pub output: PathBuf,
 }
 
 #[derive(Debug, Args)]

@@ -36,6 +36,7 @@ fn main() -> ExitCode {
         Command::Info(a) => commands::info::run(a),
         Command::Bench(a) => commands::bench::run(a),
         Command::Model(ModelCommand::Inspect(a)) => commands::inspect::run(a),
+        Command::Model(ModelCommand::ExportBench(a)) => commands::inspect::export_bench(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -61,7 +61,7 @@ impl Conv {
     }
 
     fn is_depthwise(&self) -> bool {
-        self.groups > 1 && self.groups == self.in_c && self.groups == self.out_c
+        self.groups > 1 && self.groups == self.in_c && self.groups == self.out_c && self.kh * self.kw <= MAX_TAPS
     }
 
     fn is_pointwise(&self) -> bool {
@@ -168,7 +168,9 @@ impl Conv {
     fn depthwise_scratch(&self, x: Shape) -> usize {
         let (qh, qw) = self.depthwise_layout(x);
         let o = self.out_shape(x);
-        self.sh * self.sw * qh * qw + o.h * qw
+        // Slack of a block after the planes and the accumulator: the kernel runs
+        // whole blocks past the end (those outputs are discarded).
+        self.sh * self.sw * qh * qw + DW_BLOCK + o.h * qw + DW_BLOCK
     }
 
     /// Depthwise convolution. Each channel is copied into a zero-padded buffer split
@@ -183,37 +185,76 @@ impl Conv {
         let (pt, pl) = (self.pad[0], self.pad[1]);
         let kk = self.kh * self.kw;
         let span = os.h * qw;
-        let compute = |((c, o), buf): ((usize, &mut [f32]), &mut [f32])| {
-            let (planes, acc) = buf.split_at_mut(sh * sw * phase);
-            planes.fill(0.0);
+        // `fresh`: the first channel in this buffer zeroes the padding; later
+        // channels overwrite exactly the same interior positions.
+        let compute = |c: usize, o: &mut [f32], buf: &mut [f32], fresh: bool| {
+            let (planes, acc) = buf.split_at_mut(sh * sw * phase + DW_BLOCK);
+            if fresh {
+                planes.fill(0.0);
+            }
             let src = &x[c * xs.plane()..(c + 1) * xs.plane()];
             for y in 0..xs.h {
                 let py = y + pt;
                 let row = &src[y * xs.w..(y + 1) * xs.w];
-                for cp in 0..sw {
-                    // Input columns landing in column phase cp: (ix + pl) % sw == cp.
-                    let first = (cp + sw - pl % sw) % sw;
-                    if first >= xs.w {
-                        continue;
+                let base = |cp: usize, first: usize| ((py % sh) * sw + cp) * phase + (py / sh) * qw + (first + pl) / sw;
+                if sw == 1 {
+                    let b = base(0, 0);
+                    planes[b..b + xs.w].copy_from_slice(row);
+                } else if sw == 2 && xs.w >= 2 {
+                    // Columns 2j and 2j + 1 go to the two column phases: de-interleave
+                    // as a plain loop over pairs, which the compiler turns into
+                    // shuffles. The two runs lie in different phases, so are disjoint.
+                    let (s0, s1) = (base(pl % 2, 0), base((1 + pl) % 2, 1));
+                    let (a, b) = planes.split_at_mut(s0.max(s1));
+                    let (lo, hi) = (&mut a[s0.min(s1)..], b);
+                    let (d0, d1) = if s0 < s1 { (lo, hi) } else { (hi, lo) };
+                    let pairs = xs.w / 2;
+                    let (d0, d1) = (&mut d0[..xs.w - pairs], &mut d1[..pairs]);
+                    for ((e, o), pair) in d0.iter_mut().zip(d1.iter_mut()).zip(row.chunks_exact(2)) {
+                        *e = pair[0];
+                        *o = pair[1];
                     }
-                    let base = ((py % sh) * sw + cp) * phase + (py / sh) * qw + (first + pl) / sw;
-                    let dst = &mut planes[base..];
-                    for (d, v) in dst.iter_mut().zip(row[first..].iter().step_by(sw)) {
-                        *d = *v;
+                    if xs.w % 2 == 1 {
+                        d0[pairs] = row[xs.w - 1];
+                    }
+                } else {
+                    for cp in 0..sw {
+                        // Input columns landing in column phase cp: (ix + pl) % sw == cp.
+                        let first = (cp + sw - pl % sw) % sw;
+                        if first >= xs.w {
+                            continue;
+                        }
+                        let dst = &mut planes[base(cp, first)..];
+                        for (d, v) in dst.iter_mut().zip(row[first..].iter().step_by(sw)) {
+                            *d = *v;
+                        }
                     }
                 }
             }
-            let acc = &mut acc[..span];
-            acc.fill(0.0);
+            let blocks = span.div_ceil(DW_BLOCK);
+            let acc = &mut acc[..blocks * DW_BLOCK];
             let w = &self.weight[c * kk..(c + 1) * kk];
+            // Where each tap's run starts in the phase planes.
+            let mut taps = [(0f32, 0usize); MAX_TAPS];
             for ky in 0..self.kh {
                 for kx in 0..self.kw {
-                    let wv = w[ky * self.kw + kx];
                     let start = ((ky % sh) * sw + kx % sw) * phase + (ky / sh) * qw + kx / sw;
-                    for (a, v) in acc.iter_mut().zip(&planes[start..start + span]) {
+                    taps[ky * self.kw + kx] = (w[ky * self.kw + kx], start);
+                }
+            }
+            let taps = &taps[..kk];
+            // Blocks of outputs held in registers while every tap is added, so the
+            // accumulator is stored once instead of once per tap.
+            for (b, out) in acc.chunks_exact_mut(DW_BLOCK).enumerate() {
+                let i0 = b * DW_BLOCK;
+                let mut a = [0f32; DW_BLOCK];
+                for &(wv, start) in taps {
+                    let p = &planes[start + i0..start + i0 + DW_BLOCK];
+                    for (a, &v) in a.iter_mut().zip(p) {
                         *a += wv * v;
                     }
                 }
+                out.copy_from_slice(&a);
             }
             for oy in 0..os.h {
                 let orow = &mut o[oy * os.w..(oy + 1) * os.w];
@@ -221,14 +262,30 @@ impl Conv {
                 apply(orow, self.bias[c], self.act);
             }
         };
-        let scratch = &mut scratch[..per * xs.c];
-        if threads > 1 {
-            out.par_chunks_mut(os.plane()).enumerate().zip(scratch.par_chunks_mut(per)).for_each(compute);
+        // One scratch buffer per group of channels, reused channel after channel so it
+        // stays in cache.
+        let groups = threads.clamp(1, xs.c);
+        let per_group = xs.c.div_ceil(groups);
+        let run = |(g, (o, buf)): (usize, (&mut [f32], &mut [f32]))| {
+            for (i, o) in o.chunks_mut(os.plane()).enumerate() {
+                compute(g * per_group + i, o, &mut *buf, i == 0);
+            }
+        };
+        let scratch = &mut scratch[..per * groups];
+        if groups > 1 {
+            out.par_chunks_mut(os.plane() * per_group).zip(scratch.par_chunks_mut(per)).enumerate().for_each(run);
         } else {
-            out.chunks_mut(os.plane()).enumerate().zip(scratch.chunks_mut(per)).for_each(compute);
+            out.chunks_mut(os.plane() * per_group).zip(scratch.chunks_mut(per)).enumerate().for_each(run);
         }
     }
 }
+
+/// Outputs the depthwise kernel keeps in registers at a time.
+const DW_BLOCK: usize = 32;
+
+/// The largest depthwise kernel (taps) the direct kernel handles; larger ones go
+/// through im2col and GEMM.
+pub const MAX_TAPS: usize = 49;
 
 /// The output columns `lo..hi` whose input column `ox * stride + off` lies in `0..w`.
 fn valid_range(ow: usize, stride: usize, off: isize, w: usize) -> (usize, usize) {

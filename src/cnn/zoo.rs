@@ -105,6 +105,24 @@ impl RandomWeights {
     }
 }
 
+impl RandomWeights {
+    /// A camal model file holding `spec` and these weights, so other tools (the peer
+    /// benchmark) can run the very network `camal bench` times.
+    pub fn model_file(&self, spec: &NetworkSpec, provenance: &str) -> crate::tensorfile::TensorFile {
+        let mut f = crate::tensorfile::TensorFile::default();
+        for (name, (shape, data)) in &self.tensors {
+            f.tensors.insert(name.clone(), crate::tensorfile::Tensor::F32 { shape: shape.clone(), data: data.clone() });
+        }
+        f.metadata.insert("camal.format".into(), "1".into());
+        f.metadata.insert("camal.network".into(), serde_json::to_string(spec).expect("a spec serialises"));
+        f.metadata.insert("camal.provenance".into(), provenance.into());
+        f
+    }
+}
+
+/// The seed `camal bench` gives [`RandomWeights`] for the HybridNet architecture.
+pub const BENCH_SEED: u64 = 1;
+
 impl WeightSource for RandomWeights {
     fn get(&mut self, name: &str) -> Option<(Vec<usize>, Vec<f32>)> {
         self.tensors.get(name).cloned()

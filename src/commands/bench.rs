@@ -413,7 +413,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
 
     eprintln!("HybridNet architecture ...");
     let hn = zoo::hybridnet();
-    let net = Network::build(&hn, &mut zoo::RandomWeights::new(&hn, 1), 227, 227, &["conv4".to_string()])?;
+    let net =
+        Network::build(&hn, &mut zoo::RandomWeights::new(&hn, zoo::BENCH_SEED), 227, 227, &["conv4".to_string()])?;
     let hspec = Arc::new(EncoderSpec::from_network(
         net,
         hn.input.clone(),

@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use crate::cli::InspectArgs;
+use crate::cli::{ExportBenchArgs, InspectArgs};
 use crate::cnn::caffe;
 use crate::cnn::model::ModelRef;
 use crate::cnn::Model;
@@ -74,5 +74,19 @@ pub fn run(args: &InspectArgs) -> Result<()> {
     let total: u64 = layers.iter().map(|l| l.flops).sum();
     let params: usize = layers.iter().map(|l| l.params).sum();
     println!("total: {params} parameters, {:.1} MFLOPs", total as f64 / 1e6);
+    Ok(())
+}
+
+/// `camal model export-bench`: the benchmark's HybridNet network as a model file.
+pub fn export_bench(args: &ExportBenchArgs) -> Result<()> {
+    let spec = crate::cnn::zoo::hybridnet();
+    let weights = crate::cnn::zoo::RandomWeights::new(&spec, crate::cnn::zoo::BENCH_SEED);
+    let provenance = format!(
+        "camal {} model export-bench: the HybridNet architecture (CaffeNet to conv4) with the seeded random weights of camal bench (seed {}); not a trained model.",
+        env!("CARGO_PKG_VERSION"),
+        crate::cnn::zoo::BENCH_SEED
+    );
+    weights.model_file(&spec, &provenance).write(&args.output)?;
+    eprintln!("wrote {}", args.output.display());
     Ok(())
 }
