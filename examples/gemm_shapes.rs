@@ -14,6 +14,7 @@ fn time(label: &str, flop: f64, mut f: impl FnMut()) {
 }
 
 fn main() {
+    println!("read bandwidth, 280 MB: {:.1} GB/s", read_bandwidth(280 << 20));
     let (m, n, k) = (600, 128, 672);
     let a = vec![0.5f32; m * k];
     let b = vec![0.25f32; n * k];
@@ -22,6 +23,35 @@ fn main() {
     time("vlad nt (rows x centers^T), all threads", flop, || camal::gemm::sgemm_nt(m, n, k, &a, &b, &mut c));
     time("vlad nn (centers pre-transposed), 2 thr", flop, || camal::gemm::sgemm(m, n, k, &a, &b, &mut c, 2));
     time("vlad nn, 1 thread", flop, || camal::gemm::sgemm(m, n, k, &a, &b, &mut c, 1));
-    let mut ct = vec![0f32; m * n];
-    time("vlad transposed product (centers x rows^T)", flop, || camal::gemm::sgemm(n, m, k, &b, &a, &mut ct, 2));
+    for (name, m, n, k) in [
+        ("conv1 (96 x 3025 x 363)", 96, 3025, 363),
+        ("conv2 group (128 x 729 x 1200)", 128, 729, 1200),
+        ("conv3 (384 x 169 x 2304)", 384, 169, 2304),
+        ("conv4 group (192 x 169 x 1728)", 192, 169, 1728),
+        ("b9.expand 1x1 (672 x 196 x 112)", 672, 196, 112),
+        ("square 1024", 1024, 1024, 1024),
+    ] {
+        let a = vec![0.5f32; m * k];
+        let b = vec![0.25f32; n * k];
+        let mut c = vec![0f32; m * n];
+        let flop = 2.0 * (m * n * k) as f64;
+        for threads in [1, 2] {
+            time(&format!("{name}, {threads} thr"), flop, || camal::gemm::sgemm(m, n, k, &a, &b, &mut c, threads));
+        }
+    }
+}
+
+/// Read bandwidth of one pass over `bytes`, split over rayon's threads.
+#[allow(dead_code)]
+fn read_bandwidth(bytes: usize) -> f64 {
+    use rayon::prelude::*;
+    let v = vec![1u64; bytes / 8];
+    let mut best = f64::INFINITY;
+    for _ in 0..10 {
+        let t = Instant::now();
+        let s: u64 = v.par_chunks(1 << 16).map(|c| c.iter().fold(0u64, |a, &b| a.wrapping_add(b))).sum();
+        std::hint::black_box(s);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    bytes as f64 / best / 1e9
 }

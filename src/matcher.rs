@@ -20,16 +20,53 @@ pub struct Candidate {
     pub score: f32,
 }
 
-/// Dot product of an f16 row and an f32 query, converting through a small buffer.
+/// Dot product of an f16 row and an f32 query. With F16C and FMA (x86-64-v3, the
+/// build's baseline) the halves are widened in registers as they stream in, so a pass
+/// over the database runs at memory speed; otherwise through a small buffer.
 fn dot_f16(row: &[half::f16], query: &[f32]) -> f32 {
-    let mut buf = [0f32; 512];
-    let mut acc = 0f32;
-    for (r, q) in row.chunks(512).zip(query.chunks(512)) {
-        let b = &mut buf[..r.len()];
-        r.convert_to_f32_slice(b);
-        acc += crate::simd::dot(b, q);
+    #[cfg(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma"))]
+    {
+        dot_f16_f16c(row, query)
     }
-    acc
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma")))]
+    {
+        let mut buf = [0f32; 512];
+        let mut acc = 0f32;
+        for (r, q) in row.chunks(512).zip(query.chunks(512)) {
+            let b = &mut buf[..r.len()];
+            r.convert_to_f32_slice(b);
+            acc += crate::simd::dot(b, q);
+        }
+        acc
+    }
+}
+
+#[cfg(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma"))]
+fn dot_f16_f16c(row: &[half::f16], query: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let n = row.len().min(query.len());
+    let whole = n / 32 * 32;
+    // SAFETY: every load reads 8 elements at an offset below `whole <= n`, inside both
+    // slices; F16C and FMA are enabled at compile time (the cfg above).
+    let mut sum = unsafe {
+        let (r, q) = (row.as_ptr() as *const __m128i, query.as_ptr());
+        let mut acc = [_mm256_setzero_ps(); 4];
+        for i in (0..whole).step_by(32) {
+            for (l, a) in acc.iter_mut().enumerate() {
+                let j = i + 8 * l;
+                let h = _mm256_cvtph_ps(_mm_loadu_si128(r.add(j / 8)));
+                *a = _mm256_fmadd_ps(h, _mm256_loadu_ps(q.add(j)), *a);
+            }
+        }
+        let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+        let mut lanes = [0f32; 8];
+        _mm256_storeu_ps(lanes.as_mut_ptr(), s);
+        lanes.iter().sum::<f32>()
+    };
+    for i in whole..n {
+        sum += row[i].to_f32() * query[i];
+    }
+    sum
 }
 
 /// Scores one query against the database into `scores` (len = references): one pass

@@ -358,3 +358,53 @@ fn region_fast_path_selects_as_labelling_everything_on_real_features() {
         }
     }
 }
+
+#[test]
+fn strided_grouped_convolutions_match_the_naive_implementation() {
+    // Stride 3 and 4 (CaffeNet's conv1), odd widths, asymmetric padding and groups:
+    // the column-phase unfolding and the side-by-side groups, on 1, 2 and 3 threads.
+    // A 1x1 convolution first widens the 3 input channels to `c`.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let cases = [
+        // (c, h, w, out, k, s, pad, groups)
+        (3, 31, 29, 8, 11, 4, [0, 0, 0, 0], 1),
+        (4, 17, 23, 6, 5, 3, [1, 2, 2, 0], 2),
+        (6, 9, 10, 6, 3, 2, [1, 1, 1, 1], 3),
+        (4, 12, 13, 4, 4, 4, [3, 1, 0, 2], 2),
+    ];
+    for (case, &(c, h, w, out, k, s, pad, g)) in cases.iter().enumerate() {
+        let w0 = rand_vec(&mut rng, c * 3, -0.5, 0.5);
+        let wt = rand_vec(&mut rng, out * (c / g) * k * k, -0.5, 0.5);
+        let b = rand_vec(&mut rng, out, -0.2, 0.2);
+        let x = rand_vec(&mut rng, 3 * h * w, -1.0, 1.0);
+        let spec = NetworkSpec {
+            name: "strided".into(),
+            input: InputSpec { height: h, width: w, channel_order: ChannelOrder::Rgb, mean: [0.0; 3], std: [1.0; 3] },
+            layers: vec![
+                conv("p", "input", c, 1, 1, Padding::Explicit([0; 4]), 1, false, false, Activation::None),
+                conv("c", "p", out, k, s, Padding::Explicit(pad), g, true, false, Activation::None),
+            ],
+        };
+        let mut weights = MapWeights(HashMap::from([
+            ("p.weight".to_string(), (vec![c, 3, 1, 1], w0.clone())),
+            ("c.weight".to_string(), (vec![out, c / g, k, k], wt.clone())),
+            ("c.bias".to_string(), (vec![out], b.clone())),
+        ]));
+        let (x1, _) = naive_conv(&x, (3, h, w), &w0, None, c, 1, 1, [0; 4], 1);
+        let (expect, _) = naive_conv(&x1, (c, h, w), &wt, Some(&b), out, k, s, pad, g);
+        let net = match Network::build(&spec, &mut weights, h, w, &["c".to_string()]) {
+            Ok(n) => n,
+            Err(e) => panic!("case {case}: {e}"),
+        };
+        let mut ws = net.workspace();
+        for threads in [1, 2, 3] {
+            ws.input_mut().copy_from_slice(&x);
+            net.forward(&mut ws, threads);
+            let got = ws.value(net.layer_id("c").unwrap());
+            assert_eq!(got.len(), expect.len(), "case {case}");
+            for (i, (a, e)) in got.iter().zip(&expect).enumerate() {
+                assert!((a - e).abs() <= 1e-4 * e.abs().max(1.0), "case {case} threads {threads} [{i}]: {a} vs {e}");
+            }
+        }
+    }
+}

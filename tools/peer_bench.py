@@ -106,13 +106,9 @@ def same_padding(n, k, s):
     return total // 2, total - total // 2
 
 
-def pooled(n, k, s, p, ceil):
-    """Pooled length, camal's (Caffe's) rule: the last window must start inside the input."""
-    span = n + 2 * p - k
-    out = -(-span // s) + 1 if ceil else span // s + 1
-    if p > 0 and (out - 1) * s >= n + p:
-        out -= 1
-    return out
+def pooled(n, k, s, ceil):
+    """Unpadded pooled length; `ceil` is Caffe's rounding (a partial last window counts)."""
+    return -(-(n - k) // s) + 1 if ceil else (n - k) // s + 1
 
 
 def spec_to_onnx(spec, tensors, outputs):
@@ -160,11 +156,11 @@ def spec_to_onnx(spec, tensors, outputs):
                     else np.zeros(oc))
             if layer.get("batch_norm"):
                 eps = layer["batch_norm"]["eps"]
-                g, beta, mean, var = (tensors[f"{name}.bn.{s}"].astype(np.float64)
-                                      for s in ("weight", "bias", "running_mean", "running_var"))
-                s = g / np.sqrt(var + eps)
-                weight = weight * s[:, None, None, None]
-                bias = (bias - mean) * s + beta
+                g, beta, mean, var = (tensors[f"{name}.bn.{part}"].astype(np.float64)
+                                      for part in ("weight", "bias", "running_mean", "running_var"))
+                fold = g / np.sqrt(var + eps)  # bn(Wx + b) = fold * (Wx + b - mean) + beta
+                weight = weight * fold[:, None, None, None]
+                bias = (bias - mean) * fold + beta
             act = layer.get("activation", "none")
             conv_out = name if act in (None, "none") else f"{name}/conv"
             nodes.append(helper.make_node(
@@ -177,18 +173,16 @@ def spec_to_onnx(spec, tensors, outputs):
             (kh, kw), (sh, sw) = layer["kernel"], layer["stride"]
             ph, pw = layer.get("padding", [0, 0])
             ceil = layer.get("ceil_mode", True)
-            oh, ow = pooled(h, kh, sh, ph, ceil), pooled(w, kw, sw, pw, ceil)
-            # ONNX and Caffe round ceil-mode sizes alike unless a last window would start in
-            # the padding; such a layer would need explicit pads, so refuse it rather than
+            # Unpadded, ONNX's ceil_mode rounds as Caffe does. Padded, Caffe drops a last
+            # window starting in the padding and averages over padding: rules not
+            # translated here (neither network pads its pools), so refuse rather than
             # time a different network.
-            if (ph or pw) and ceil and (oh != -(-(h + 2 * ph - kh) // sh) + 1 or ow != -(-(w + 2 * pw - kw) // sw) + 1):
-                raise ValueError(f"{name}: Caffe's pooled size differs from ONNX ceil_mode here")
-            attrs = dict(kernel_shape=[kh, kw], strides=[sh, sw], pads=[ph, pw, ph, pw], ceil_mode=int(ceil))
-            if op == "avg_pool":
-                attrs["count_include_pad"] = 1  # Caffe divides by the window clipped to the padded input
+            if ph or pw:
+                raise ValueError(f"{name}: padded pooling is not translated to ONNX here")
+            attrs = dict(kernel_shape=[kh, kw], strides=[sh, sw], ceil_mode=int(ceil))
             nodes.append(helper.make_node("MaxPool" if op == "max_pool" else "AveragePool", [ins[0]], [name],
                                           name=name, **attrs))
-            shapes[name] = (c, oh, ow)
+            shapes[name] = (c, pooled(h, kh, sh, ceil), pooled(w, kw, sw, ceil))
         elif op == "lrn":
             # ONNX LRN divides alpha by size and sums over [c - (n-1)/2, c + n/2]: Caffe's
             # across-channel LRN, which camal implements.
@@ -270,7 +264,8 @@ class OpenCvPeer:
 def quantise(feat, scale):
     """q = trunc(scale * F) in float32 as camal computes it; below 1 is background."""
     s = feat * np.float32(scale)
-    return np.where(s >= 1.0, np.trunc(np.minimum(s, 2**31 - 1)), 0).astype(np.int32)
+    # 2147483520 is the largest float32 below 2**31 (camal saturates at i32::MAX).
+    return np.where(s >= 1.0, np.trunc(np.minimum(s, 2147483520.0)), 0).astype(np.int32)
 
 
 def regions_reference(feat, scale, n):

@@ -171,6 +171,7 @@ impl Network {
                         return Err(bad(format!("pooling window {}x{} larger than its input {x}", p.kh, p.kw)));
                     }
                     let s = p.out_shape(x);
+                    scratch = scratch.max(p.max_scratch(x));
                     let k = if matches!(l.op, Op::MaxPool { .. }) { Kernel::MaxPool(p) } else { Kernel::AvgPool(p) };
                     (k, s)
                 }
@@ -280,7 +281,7 @@ impl Network {
             let xs = self.shape_of(node.inputs[0]);
             match &node.kernel {
                 Kernel::Conv(c) => c.forward(x, xs, out, &mut ws.col, threads),
-                Kernel::MaxPool(p) => p.max(x, xs, out),
+                Kernel::MaxPool(p) => p.max(x, xs, out, &mut ws.col),
                 Kernel::AvgPool(p) => p.avg(x, xs, out),
                 Kernel::Lrn(l) => l.forward(x, xs, out),
                 Kernel::Act(a) => {

@@ -75,8 +75,19 @@ impl Conv {
         } else if self.is_pointwise() {
             0
         } else {
+            // One unfolded copy per group (groups may run side by side), after the
+            // phase-split input.
             let o = self.out_shape(x);
-            (self.in_c / self.groups) * self.kh * self.kw * o.plane()
+            self.phase_len(x) + self.in_c * self.kh * self.kw * o.plane()
+        }
+    }
+
+    /// Floats of the column-phase copy of input `x` that strided unfolding reads.
+    fn phase_len(&self, x: Shape) -> usize {
+        if self.sw > 1 && !self.is_depthwise() && !self.is_pointwise() {
+            x.c * x.h * self.sw * x.w.div_ceil(self.sw)
+        } else {
+            0
         }
     }
 
@@ -96,18 +107,46 @@ impl Conv {
             let ocg = self.out_c / self.groups;
             let k = icg * self.kh * self.kw;
             let n = os.plane();
-            for g in 0..self.groups {
+            // Strided: the input split into column phases first, so every unfolded
+            // row is made of contiguous copies instead of strided gathers.
+            let (phases, col) = col.split_at_mut(self.phase_len(xs));
+            if !phases.is_empty() {
+                split_phases(x, xs, self.sw, phases, threads);
+            }
+            let phases = &*phases;
+            let per_channel = self.phase_len(Shape { c: 1, ..xs });
+            let group = |g: usize, dst: &mut [f32], col: &mut [f32], threads: usize| {
                 let xg = &x[g * icg * xs.plane()..(g + 1) * icg * xs.plane()];
+                let pg = if phases.is_empty() {
+                    phases
+                } else {
+                    &phases[g * icg * per_channel..(g + 1) * icg * per_channel]
+                };
                 let rhs: &[f32] = if self.is_pointwise() {
                     xg
                 } else {
                     let col = &mut col[..k * n];
-                    self.im2col(xg, xs, icg, os, col);
+                    self.im2col(xg, pg, xs, os, col, threads);
                     col
                 };
-                let w = &self.weight[g * ocg * k..(g + 1) * ocg * k];
-                let dst = &mut out[g * ocg * n..(g + 1) * ocg * n];
-                sgemm(ocg, n, k, w, rhs, dst, threads);
+                sgemm(ocg, n, k, &self.weight[g * ocg * k..(g + 1) * ocg * k], rhs, dst, threads);
+            };
+            let col_len = if self.is_pointwise() { 0 } else { k * n };
+            if self.groups > 1 && threads > 1 {
+                // Groups side by side: two half-size GEMMs scale better than one
+                // after the other on all threads.
+                let per = (threads / self.groups).max(1);
+                let outs = out.par_chunks_mut(ocg * n).enumerate();
+                if col_len == 0 {
+                    outs.for_each(|(g, dst)| group(g, dst, &mut [], per));
+                } else {
+                    let cols = col[..col_len * self.groups].par_chunks_mut(col_len);
+                    outs.zip(cols).for_each(|((g, dst), col)| group(g, dst, col, per));
+                }
+            } else {
+                for (g, dst) in out.chunks_mut(ocg * n).enumerate() {
+                    group(g, dst, col, threads);
+                }
             }
             let bias_act = |(c, plane): (usize, &mut [f32])| {
                 let b = self.bias[c];
@@ -121,37 +160,48 @@ impl Conv {
         }
     }
 
-    fn im2col(&self, x: &[f32], xs: Shape, icg: usize, os: Shape, col: &mut [f32]) {
+    /// Unfolds `x` (one group's channels) into `col`: row `(ci, ky, kx)` holds that
+    /// tap's input for every output position. Rows are independent, so they are
+    /// filled in parallel.
+    fn im2col(&self, x: &[f32], phases: &[f32], xs: Shape, os: Shape, col: &mut [f32], threads: usize) {
         let n = os.plane();
         let (pt, pl) = (self.pad[0] as isize, self.pad[1] as isize);
-        for ci in 0..icg {
+        let (sw, qw) = (self.sw, xs.w.div_ceil(self.sw));
+        let fill = |(row, dst): (usize, &mut [f32])| {
+            let (ci, ky, kx) = (row / (self.kh * self.kw), row / self.kw % self.kh, row % self.kw);
             let plane = &x[ci * xs.plane()..(ci + 1) * xs.plane()];
-            for ky in 0..self.kh {
-                for kx in 0..self.kw {
-                    let row = (ci * self.kh + ky) * self.kw + kx;
-                    let dst = &mut col[row * n..(row + 1) * n];
-                    for oy in 0..os.h {
-                        let iy = (oy * self.sh) as isize - pt + ky as isize;
-                        let d = &mut dst[oy * os.w..(oy + 1) * os.w];
-                        if iy < 0 || iy >= xs.h as isize {
-                            d.fill(0.0);
-                            continue;
-                        }
-                        let src = &plane[iy as usize * xs.w..(iy as usize + 1) * xs.w];
-                        let (lo, hi) = valid_range(os.w, self.sw, kx as isize - pl, xs.w);
-                        d[..lo].fill(0.0);
-                        d[hi..].fill(0.0);
-                        if self.sw == 1 {
-                            let start = (lo as isize - pl + kx as isize) as usize;
-                            d[lo..hi].copy_from_slice(&src[start..start + hi - lo]);
-                        } else {
-                            for (ox, v) in d.iter_mut().enumerate().take(hi).skip(lo) {
-                                *v = src[(ox as isize * self.sw as isize - pl + kx as isize) as usize];
-                            }
-                        }
+            // Input column ox * sw + kx - pl is element ox + shift of phase cp.
+            let (cp, shift) =
+                ((kx as isize - pl).rem_euclid(sw as isize) as usize, (kx as isize - pl).div_euclid(sw as isize));
+            for oy in 0..os.h {
+                let iy = (oy * self.sh) as isize - pt + ky as isize;
+                let d = &mut dst[oy * os.w..(oy + 1) * os.w];
+                if iy < 0 || iy >= xs.h as isize {
+                    d.fill(0.0);
+                    continue;
+                }
+                let src = &plane[iy as usize * xs.w..(iy as usize + 1) * xs.w];
+                let (lo, hi) = valid_range(os.w, self.sw, kx as isize - pl, xs.w);
+                d[..lo].fill(0.0);
+                d[hi..].fill(0.0);
+                let start = (lo as isize * self.sw as isize - pl + kx as isize) as usize;
+                if sw == 1 {
+                    d[lo..hi].copy_from_slice(&src[start..start + hi - lo]);
+                } else if !phases.is_empty() {
+                    let prow = &phases[((ci * xs.h + iy as usize) * sw + cp) * qw..][..qw];
+                    let j0 = (lo as isize + shift) as usize;
+                    d[lo..hi].copy_from_slice(&prow[j0..j0 + hi - lo]);
+                } else {
+                    for (v, s) in d[lo..hi].iter_mut().zip(src[start..].iter().step_by(sw)) {
+                        *v = *s;
                     }
                 }
             }
+        };
+        if threads > 1 && col.len() > 1 << 15 {
+            col.par_chunks_mut(n).enumerate().for_each(fill);
+        } else {
+            col.chunks_mut(n).enumerate().for_each(fill);
         }
     }
 
@@ -280,6 +330,26 @@ impl Conv {
     }
 }
 
+/// Splits each row of `x` into its `sw` column phases: `phases[c][y][cp][j]` is
+/// column `j * sw + cp` (rows of `ceil(w / sw)`; the tail of short phases is unused).
+fn split_phases(x: &[f32], xs: Shape, sw: usize, phases: &mut [f32], threads: usize) {
+    let qw = xs.w.div_ceil(sw);
+    let split = |(r, dst): (usize, &mut [f32])| {
+        let row = &x[r * xs.w..(r + 1) * xs.w];
+        for (cp, d) in dst.chunks_exact_mut(qw).enumerate() {
+            for (v, s) in d.iter_mut().zip(row.iter().skip(cp).step_by(sw)) {
+                *v = *s;
+            }
+        }
+    };
+    let rows = phases[..xs.c * xs.h * sw * qw].chunks_mut(sw * qw);
+    if threads > 1 {
+        phases[..xs.c * xs.h * sw * qw].par_chunks_mut(sw * qw).enumerate().for_each(split);
+    } else {
+        rows.enumerate().for_each(split);
+    }
+}
+
 /// Outputs the depthwise kernel keeps in registers at a time.
 const DW_BLOCK: usize = 32;
 
@@ -343,27 +413,35 @@ impl Pool {
         }
     }
 
-    /// Max over each window, ignoring padding (Caffe).
-    pub fn max(&self, x: &[f32], xs: Shape, out: &mut [f32]) {
+    /// Max over each window, ignoring padding (Caffe). Separable: the window's rows
+    /// are first reduced at full width (vectorised), then each output takes the max
+    /// of its columns in that row.
+    pub fn max(&self, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut [f32]) {
         let os = self.out_shape(xs);
-        out.par_chunks_mut(os.plane()).enumerate().for_each(|(c, o)| {
+        let w = xs.w;
+        out.par_chunks_mut(os.plane()).zip(scratch.par_chunks_mut(w)).enumerate().for_each(|(c, (o, rowmax))| {
             let plane = &x[c * xs.plane()..(c + 1) * xs.plane()];
             for oy in 0..os.h {
                 let y0 = (oy * self.sh).saturating_sub(self.ph);
                 let y1 = (oy * self.sh + self.kh - self.ph).min(xs.h);
-                for ox in 0..os.w {
-                    let x0 = (ox * self.sw).saturating_sub(self.pw);
-                    let x1 = (ox * self.sw + self.kw - self.pw).min(xs.w);
-                    let mut m = f32::NEG_INFINITY;
-                    for y in y0..y1 {
-                        for v in &plane[y * xs.w + x0..y * xs.w + x1] {
-                            m = m.max(*v);
-                        }
+                rowmax.fill(f32::NEG_INFINITY);
+                for y in y0..y1 {
+                    for (m, &v) in rowmax.iter_mut().zip(&plane[y * w..(y + 1) * w]) {
+                        *m = if v > *m { v } else { *m };
                     }
-                    o[oy * os.w + ox] = m;
+                }
+                for (ox, ov) in o[oy * os.w..(oy + 1) * os.w].iter_mut().enumerate() {
+                    let x0 = (ox * self.sw).saturating_sub(self.pw);
+                    let x1 = (ox * self.sw + self.kw - self.pw).min(w);
+                    *ov = rowmax[x0..x1].iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
                 }
             }
         });
+    }
+
+    /// Scratch floats [`Pool::max`] needs: one row per channel.
+    pub fn max_scratch(&self, x: Shape) -> usize {
+        x.c * x.w
     }
 
     /// Mean over each window, dividing by the window clipped to the padded input (Caffe).
@@ -401,6 +479,9 @@ pub struct Lrn {
 }
 
 impl Lrn {
+    /// Per output channel: the window's sum of squares accumulated plane-wise (so it
+    /// vectorises), then the scale; beta 0.75 (every CaffeNet) as square roots
+    /// instead of `powf`.
     pub fn forward(&self, x: &[f32], xs: Shape, out: &mut [f32]) {
         let pre = (self.size - 1) / 2;
         let n = xs.plane();
@@ -408,13 +489,22 @@ impl Lrn {
         out.par_chunks_mut(n).enumerate().for_each(|(c, o)| {
             let lo = c.saturating_sub(pre);
             let hi = (c + self.size - pre).min(xs.c);
-            for (i, ov) in o.iter_mut().enumerate() {
-                let mut s = 0.0f32;
-                for cc in lo..hi {
-                    let v = x[cc * n + i];
-                    s += v * v;
+            o.fill(0.0);
+            for cc in lo..hi {
+                for (s, &v) in o.iter_mut().zip(&x[cc * n..(cc + 1) * n]) {
+                    *s += v * v;
                 }
-                *ov = x[c * n + i] * (self.k + a * s).powf(-self.beta);
+            }
+            let xc = &x[c * n..(c + 1) * n];
+            if self.beta == 0.75 {
+                for (s, &v) in o.iter_mut().zip(xc) {
+                    let t = self.k + a * *s;
+                    *s = v / (t * t.sqrt()).sqrt();
+                }
+            } else {
+                for (s, &v) in o.iter_mut().zip(xc) {
+                    *s = v * (self.k + a * *s).powf(-self.beta);
+                }
             }
         });
     }
