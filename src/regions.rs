@@ -141,9 +141,11 @@ impl RegionExtractor {
         // all regions at or above a level outrank all below it, and a band's regions
         // never touch another band's (a region's pixels share one level). A band's
         // floor is the m-th largest channel maximum: it holds at least m regions (one
-        // per such channel) and, on real layers, two to four times more, so m starts
-        // at n / 2 and doubles; m = n guarantees n.
-        let (mut hi, mut m) = (i64::MAX, (n / 2).max(1));
+        // per such channel), and m = n guarantees n. How many more it holds depends on
+        // the layer (a few per channel on EfficientNet, dozens on CaffeNet), so a
+        // small first band measures the regions per channel and the next band's m is
+        // aimed with (the square root of) that ratio.
+        let (mut hi, mut m) = (i64::MAX, (n / 8).max(1));
         loop {
             let lo = if all || m > k { 1 } else { self.nth_maximum(m).min(hi - 1) as i32 }.max(1);
             for c in 0..k {
@@ -152,11 +154,19 @@ impl RegionExtractor {
                 }
             }
             out.threshold = lo;
-            if lo == 1 || self.all.len() >= n {
+            let found = self.all.len();
+            if lo == 1 || found >= n {
                 break;
             }
             hi = lo as i64;
-            m = if m >= n { k + 1 } else { (m * 2).min(n) };
+            m = if m >= n {
+                k + 1
+            } else {
+                // Regions per channel grow down the levels, so the measured ratio
+                // overshoots: step by its square root.
+                let aim = (m as f64 * (n as f64 / found.max(1) as f64).sqrt() * 1.25).ceil() as usize;
+                aim.clamp(m + 1, n)
+            };
         }
         out.total = self.all.len();
 
