@@ -112,11 +112,11 @@ fn main() {
         t.median / 1622.0,
         t.min / 1622.0
     );
-    let block: Vec<f32> = (0..32).flat_map(|_| desc.iter().copied()).collect();
+    let block: Vec<f32> = (0..256).flat_map(|_| desc.iter().copied()).collect();
     let t = median_ms(|| camal::matcher::score_many(&db, &block, &mut scores), 5 * repeat);
     println!(
-        "match 32 queries, R = 1622                     {:8.5} ms/pair (min {:.5})",
-        t.median / (32.0 * 1622.0),
-        t.min / (32.0 * 1622.0)
+        "match 256 queries, R = 1622                    {:8.5} ms/pair (min {:.5})",
+        t.median / (256.0 * 1622.0),
+        t.min / (256.0 * 1622.0)
     );
 }

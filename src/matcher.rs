@@ -8,10 +8,12 @@ use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
 use crate::database::Database;
-use crate::gemm::sgemm_nt;
+use crate::gemm::sgemm_acc;
 
-/// References converted to f32 at a time for the batched GEMM.
-const TILE: usize = 64;
+/// References, and dimensions of each, widened to f32 at a time for the batched
+/// GEMM: 128 x 2048 floats = 1 MiB, about L2.
+const TILE: usize = 128;
+const SPAN: usize = 2048;
 
 /// One candidate: reference index and score.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,33 +82,43 @@ pub fn score_one(db: &Database, query: &[f32], scores: &mut Vec<f32>) {
 }
 
 /// Scores `queries` (`m x dim`) against the database: `m x references`, row-major.
-/// References are widened to f32 a tile at a time and multiplied as one GEMM, so the
-/// database is read once per call whatever `m`.
+///
+/// Each thread takes blocks of `TILE` references and, `SPAN` dimensions at a time
+/// (small enough to stay in cache), widens them to f32, transposes them (the GEMM
+/// kernel runs about half again faster on a row-major right operand) and multiplies
+/// on its own, accumulating the block's scores: the database is read once per call
+/// whatever `m`, the widened copy never goes to memory, and threads meet only at
+/// the end.
 pub fn score_many(db: &Database, queries: &[f32], scores: &mut Vec<f32>) {
     let (dim, refs) = (db.dim, db.len());
-    let m = queries.len() / dim;
+    let m = queries.len() / dim.max(1);
     scores.resize(m * refs, 0.0);
-    let mut tile = vec![0f32; TILE * dim];
-    let mut part = vec![0f32; m * TILE];
-    for r0 in (0..refs).step_by(TILE) {
-        let n = TILE.min(refs - r0);
-        tile[..n * dim].convert_from_f16_slice_par(&db.descriptors[r0 * dim..(r0 + n) * dim]);
-        sgemm_nt(m, n, dim, queries, &tile[..n * dim], &mut part[..m * n]);
-        for q in 0..m {
-            scores[q * refs + r0..q * refs + r0 + n].copy_from_slice(&part[q * n..(q + 1) * n]);
-        }
+    if m == 0 || refs == 0 {
+        return;
     }
-}
-
-trait ConvertPar {
-    fn convert_from_f16_slice_par(&mut self, src: &[half::f16]);
-}
-
-impl ConvertPar for [f32] {
-    /// f16 -> f32 of a large slice, split across threads.
-    fn convert_from_f16_slice_par(&mut self, src: &[half::f16]) {
-        self.par_chunks_mut(1 << 14).zip(src.par_chunks(1 << 14)).for_each(|(d, s)| s.convert_to_f32_slice(d));
-    }
+    // Reference-major while blocks are scored, so each block owns a contiguous run.
+    let mut by_ref = vec![0f32; refs * m];
+    by_ref.par_chunks_mut(TILE * m).enumerate().for_each_init(
+        || (vec![0f32; TILE * SPAN], vec![0f32; TILE * SPAN], vec![0f32; m * TILE]),
+        |(wide, tile, part), (b, out)| {
+            let (r0, n) = (b * TILE, out.len() / m);
+            let part = &mut part[..m * n];
+            part.fill(0.0);
+            for d0 in (0..dim).step_by(SPAN) {
+                let span = SPAN.min(dim - d0);
+                let wide = &mut wide[..n * span];
+                for (i, row) in wide.chunks_exact_mut(span).enumerate() {
+                    let at = (r0 + i) * dim + d0;
+                    db.descriptors[at..at + span].convert_to_f32_slice(row);
+                }
+                let tile = &mut tile[..n * span];
+                crate::simd::transpose(wide, n, span, tile);
+                sgemm_acc(m, n, span, &queries[d0..], dim, tile, part, 1);
+            }
+            crate::simd::transpose(part, m, n, out);
+        },
+    );
+    crate::simd::transpose(&by_ref, refs, m, scores);
 }
 
 /// The `k` best of `scores`, best first; ties go to the lower reference index.
@@ -140,4 +152,36 @@ pub fn match_all(db: &Database, queries: &[f32], k: usize) -> Vec<Vec<Candidate>
         }
     }
     all
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Batched scores equal single-query scores, on sizes that are not multiples of
+    /// the blocks (references, dimensions) and on a single query.
+    #[test]
+    fn batched_scores_equal_single_query_scores() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for (refs, dim, m) in [(300, 3000, 5), (1, 17, 1), (TILE + 1, SPAN * 2 + 3, 3), (7, 5000, 1)] {
+            let mut db = Database::new(dim, String::new(), String::new());
+            let mut v = vec![0f32; dim];
+            for i in 0..refs {
+                v.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
+                db.push(&v, i as i64, i as i64, "");
+            }
+            let queries: Vec<f32> = (0..m * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let mut many = Vec::new();
+            score_many(&db, &queries, &mut many);
+            assert_eq!(many.len(), m * refs);
+            let mut one = Vec::new();
+            for q in 0..m {
+                score_one(&db, &queries[q * dim..(q + 1) * dim], &mut one);
+                for (r, (a, b)) in many[q * refs..(q + 1) * refs].iter().zip(&one).enumerate() {
+                    assert!((a - b).abs() <= 1e-3 * (dim as f32).sqrt(), "{refs}x{dim} q {q} r {r}: {a} vs {b}");
+                }
+            }
+        }
+    }
 }

@@ -86,13 +86,15 @@ fn cpu_model() -> String {
         .unwrap_or_else(|| "unknown CPU".into())
 }
 
-/// SGEMM throughput in GFLOP/s on n x n matrices with the crate's kernel.
+/// SGEMM throughput in GFLOP/s on n x n matrices with the crate's kernel: the best
+/// of several runs (a peak is what the machine can do, and on a shared machine the
+/// least disturbed run shows it).
 fn sgemm_gflops(n: usize, threads: usize) -> f64 {
     let a: Vec<f32> = (0..n * n).map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.01).collect();
     let b = a.clone();
     let mut c = vec![0.0f32; n * n];
-    let s = time_ms(|| crate::cnn::ops::sgemm(n, n, n, &a, &b, &mut c, threads), 1, 5);
-    2.0 * (n * n * n) as f64 / (s.median * 1e6)
+    let s = time_ms(|| crate::cnn::ops::sgemm(n, n, n, &a, &b, &mut c, threads), 1, 9);
+    2.0 * (n * n * n) as f64 / (s.min * 1e6)
 }
 
 /// A cheap deterministic generator for large random test data.
