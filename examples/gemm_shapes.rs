@@ -24,29 +24,19 @@ fn main() {
     time("vlad nn (centers pre-transposed), 2 thr", flop, || camal::gemm::sgemm(m, n, k, &a, &b, &mut c, 2));
     time("vlad nn, 1 thread", flop, || camal::gemm::sgemm(m, n, k, &a, &b, &mut c, 1));
     {
-        // Batched matching: 256 queries against a widened 128-reference block.
-        let (m, n, k, lda) = (256, 128, 2048, 86016);
+        // Batched matching: 256 queries (a column block of their 86016-wide rows)
+        // against a widened, transposed block of references, as score_many runs it.
+        let (m, lda) = (256, 86016);
         let a = vec![0.5f32; m * lda];
-        let b = vec![0.25f32; n * k];
-        let mut c = vec![0f32; m * n];
-        let flop = 2.0 * (m * n * k) as f64;
-        time("match block 256 x 128 x 2048, lda 86016", flop, || {
-            camal::gemm::sgemm_nt_acc(m, n, k, &a, lda, &b, &mut c)
-        });
-        let a2 = vec![0.5f32; m * k];
-        time("match block 256 x 128 x 2048, packed", flop, || camal::gemm::sgemm_nt_acc(m, n, k, &a2, k, &b, &mut c));
-        for (n, k) in [(512, 512), (256, 1024), (384, 768), (128, 4096), (64, 8192)] {
+        for (n, k) in [(128, 2048), (256, 1024), (64, 8192)] {
             let b = vec![0.25f32; n * k];
             let mut c = vec![0f32; m * n];
             let flop = 2.0 * (m * n * k) as f64;
-            time(&format!("match block 256 x {n} x {k}, lda 86016"), flop, || {
-                camal::gemm::sgemm_nt_acc(m, n, k, &a, lda, &b, &mut c)
-            });
-            let mut bt = vec![0.25f32; n * k];
-            bt.truncate(n * k);
-            time(&format!("match block 256 x {n} x {k}, b row-major"), flop, || {
-                camal::gemm::sgemm(m, n, k, &a[..m * k], &bt, &mut c, 2)
-            });
+            for threads in [1, 2] {
+                time(&format!("match block 256 x {n} x {k}, {threads} thr"), flop, || {
+                    camal::gemm::sgemm_acc(m, n, k, &a, lda, &b, &mut c, threads)
+                });
+            }
         }
     }
     for (name, m, n, k) in [
