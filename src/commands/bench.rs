@@ -97,6 +97,22 @@ fn sgemm_gflops(n: usize, threads: usize) -> f64 {
     2.0 * (n * n * n) as f64 / (s.min * 1e6)
 }
 
+/// Read bandwidth (GB/s) of a pass over `bytes`, split over all threads: the best of
+/// several passes.
+fn read_bandwidth(bytes: usize) -> f64 {
+    let v = vec![1u64; bytes / 8];
+    let s = time_ms(
+        || {
+            use rayon::prelude::*;
+            let sum: u64 = v.par_chunks(1 << 16).map(|c| c.iter().fold(0u64, |a, &b| a.wrapping_add(b))).sum();
+            std::hint::black_box(sum);
+        },
+        1,
+        7,
+    );
+    bytes as f64 / (s.min * 1e6)
+}
+
 /// A cheap deterministic generator for large random test data.
 struct SplitMix(u64);
 
@@ -140,9 +156,15 @@ pub struct ModelBench {
     pub cnn_share_of_peak: f64,
     pub regions_per_layer: f64,
     pub descriptor_floats: usize,
+    /// In f32 (the paper's column is float64).
     pub descriptor_bytes: usize,
+    /// What one reference costs in the database (half precision).
+    pub database_bytes_per_reference: usize,
     /// Single query against R = 1622 references, per reference pair.
     pub m_m_single: Stat,
+    /// Database bytes streamed per second by the single-query match, as a share of
+    /// the machine's read bandwidth (the bound: one query reads each reference once).
+    pub single_share_of_bandwidth: f64,
     /// Batched queries (a block of 256) against R = 1622, per pair.
     pub m_m_batched: Stat,
     pub batched_gflops: f64,
@@ -178,6 +200,8 @@ pub struct Bench {
     pub cores: usize,
     pub sgemm_gflops: f64,
     pub sgemm_gflops_one_thread: f64,
+    /// Read bandwidth of one pass over a buffer larger than the caches, all cores.
+    pub memory_read_gb_s: f64,
     pub models: Vec<ModelBench>,
     pub stream: Option<StreamBench>,
     pub peak_rss_mib: f64,
@@ -206,6 +230,7 @@ fn bench_model(
     frames: &[Frame],
     words: usize,
     peak: f64,
+    bandwidth: f64,
     quick: bool,
 ) -> Result<ModelBench> {
     let mut enc = Encoder::new(spec.clone());
@@ -298,7 +323,9 @@ fn bench_model(
         regions_per_layer: regions as f64 / (frames.len() * spec.layers.len()) as f64,
         descriptor_floats: dim,
         descriptor_bytes: dim * 4,
+        database_bytes_per_reference: dim * 2,
         m_m_single: single,
+        single_share_of_bandwidth: (dim * 2) as f64 / (single.median * 1e6) / bandwidth,
         m_m_batched: batched,
         batched_gflops,
         batched_share_of_peak: batched_gflops / peak,
@@ -395,6 +422,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     eprintln!("measuring SGEMM peak ...");
     let peak = sgemm_gflops(2048, cores);
     let peak1 = sgemm_gflops(1024, 1);
+    // The size of the largest benchmark database: far beyond the caches.
+    let bandwidth = read_bandwidth(256 << 20);
     let frames = sample_frames(args.frames.max(4))?;
 
     let mut models = Vec::new();
@@ -410,6 +439,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         &frames,
         128,
         peak,
+        bandwidth,
         quick,
     )?);
 
@@ -430,6 +460,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         &frames,
         128,
         peak,
+        bandwidth,
         quick,
     )?);
 
@@ -446,6 +477,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         cores,
         sgemm_gflops: peak,
         sgemm_gflops_one_thread: peak1,
+        memory_read_gb_s: bandwidth,
         models,
         stream,
         peak_rss_mib: peak_rss_mib(),
@@ -461,8 +493,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
 /// The report, laid out like the paper's Table II.
 pub fn table(b: &Bench) -> String {
     let mut s = format!(
-        "camal bench on {} ({} cores); SGEMM peak {:.0} GFLOP/s ({:.0} on one thread)\n\n",
-        b.cpu, b.cores, b.sgemm_gflops, b.sgemm_gflops_one_thread
+        "camal bench on {} ({} cores); SGEMM peak {:.0} GFLOP/s ({:.0} on one thread); memory read {:.1} GB/s\n\n",
+        b.cpu, b.cores, b.sgemm_gflops, b.sgemm_gflops_one_thread, b.memory_read_gb_s
     );
     s += &format!(
         "{:<58} {:>8} {:>8} {:>8} {:>8} {:>10} {:>10} {:>8} {:>10}\n",
@@ -506,8 +538,10 @@ pub fn table(b: &Bench) -> String {
             m.regions_per_layer, m.n, m.m_e.median, m.m_e.min, m.m_e.max, m.m_v.median, m.m_v.min, m.m_v.max
         );
         s += &format!(
-            "  matching: single query {:.5} ms/pair, batched {:.6} ms/pair ({:.0} GFLOP/s = {:.0}% of peak)\n",
+            "  matching: single query {:.5} ms/pair ({:.0}% of memory bandwidth at {} B/reference), batched {:.6} ms/pair ({:.0} GFLOP/s = {:.0}% of peak)\n",
             m.m_m_single.median,
+            100.0 * m.single_share_of_bandwidth,
+            m.database_bytes_per_reference,
             m.m_m_batched.median,
             m.batched_gflops,
             100.0 * m.batched_share_of_peak
