@@ -72,13 +72,59 @@ fn dot_f16_f16c(row: &[half::f16], query: &[f32]) -> f32 {
 }
 
 /// Scores one query against the database into `scores` (len = references): one pass
-/// over the database, split across threads.
+/// over the database, split across threads, two references at a time so each query
+/// load from cache serves two database rows.
 pub fn score_one(db: &Database, query: &[f32], scores: &mut Vec<f32>) {
     scores.resize(db.len(), 0.0);
     let dim = db.dim;
-    scores.par_iter_mut().with_min_len(8).enumerate().for_each(|(i, s)| {
-        *s = dot_f16(&db.descriptors[i * dim..(i + 1) * dim], query);
+    scores.par_chunks_mut(2).with_min_len(4).enumerate().for_each(|(p, s)| {
+        let i = 2 * p;
+        if s.len() == 2 {
+            let (a, b) =
+                dot2_f16(&db.descriptors[i * dim..(i + 1) * dim], &db.descriptors[(i + 1) * dim..(i + 2) * dim], query);
+            s[0] = a;
+            s[1] = b;
+        } else {
+            s[0] = dot_f16(&db.descriptors[i * dim..(i + 1) * dim], query);
+        }
     });
+}
+
+/// Two dot products against the same query.
+fn dot2_f16(r0: &[half::f16], r1: &[half::f16], query: &[f32]) -> (f32, f32) {
+    #[cfg(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma"))]
+    {
+        use std::arch::x86_64::*;
+        let n = r0.len().min(r1.len()).min(query.len());
+        let whole = n / 16 * 16;
+        // SAFETY: every load reads 8 elements at an offset below `whole <= n`, inside
+        // all three slices; F16C and FMA are enabled at compile time (the cfg above).
+        let (mut s0, mut s1) = unsafe {
+            let (p0, p1, q) = (r0.as_ptr() as *const __m128i, r1.as_ptr() as *const __m128i, query.as_ptr());
+            let mut acc = [_mm256_setzero_ps(); 4];
+            for i in (0..whole).step_by(16) {
+                let (qa, qb) = (_mm256_loadu_ps(q.add(i)), _mm256_loadu_ps(q.add(i + 8)));
+                acc[0] = _mm256_fmadd_ps(_mm256_cvtph_ps(_mm_loadu_si128(p0.add(i / 8))), qa, acc[0]);
+                acc[1] = _mm256_fmadd_ps(_mm256_cvtph_ps(_mm_loadu_si128(p0.add(i / 8 + 1))), qb, acc[1]);
+                acc[2] = _mm256_fmadd_ps(_mm256_cvtph_ps(_mm_loadu_si128(p1.add(i / 8))), qa, acc[2]);
+                acc[3] = _mm256_fmadd_ps(_mm256_cvtph_ps(_mm_loadu_si128(p1.add(i / 8 + 1))), qb, acc[3]);
+            }
+            let mut lanes = [0f32; 8];
+            _mm256_storeu_ps(lanes.as_mut_ptr(), _mm256_add_ps(acc[0], acc[1]));
+            let a: f32 = lanes.iter().sum();
+            _mm256_storeu_ps(lanes.as_mut_ptr(), _mm256_add_ps(acc[2], acc[3]));
+            (a, lanes.iter().sum::<f32>())
+        };
+        for i in whole..n {
+            s0 += r0[i].to_f32() * query[i];
+            s1 += r1[i].to_f32() * query[i];
+        }
+        (s0, s1)
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma")))]
+    {
+        (dot_f16(r0, query), dot_f16(r1, query))
+    }
 }
 
 /// Scores `queries` (`m x dim`) against the database: `m x references`, row-major.

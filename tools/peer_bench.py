@@ -609,6 +609,8 @@ def bench_network(net, frames, args, log):
     if net["key"] == "default":
         check_fixture(list(peers.values()), spec, log)
     feats = bench_cnn(net, peers, inputs, res, log)
+    # Free the sessions so no idle runtime thread pool shares the cores with what follows.
+    del peers
     if feats:
         # The later stages run on onnxruntime's features (OpenCV's if onnxruntime failed).
         feat = feats.get(OrtPeer.name) or next(iter(feats.values()))
