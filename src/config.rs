@@ -249,11 +249,15 @@ pub struct GroundTruthSection {
 pub struct MatchSection {
     #[serde(default = "default_k")]
     pub top_k: usize,
+    /// How the reference descriptors are held while matching: "f16" (default) or
+    /// "i8" (half the memory and the single-query time; scores within about 1e-4).
+    #[serde(default)]
+    pub storage: crate::database::Storage,
 }
 
 impl Default for MatchSection {
     fn default() -> Self {
-        MatchSection { top_k: default_k() }
+        MatchSection { top_k: default_k(), storage: Default::default() }
     }
 }
 
@@ -359,6 +363,8 @@ pub struct Pipeline {
     pub codebook: Option<PathBuf>,
     pub ground_truth: Option<GroundTruthSpec>,
     pub top_k: usize,
+    /// In-memory precision of the database while matching.
+    pub storage: crate::database::Storage,
     pub output: PathBuf,
     pub selection: Selection,
     pub runtime: Options,
@@ -498,6 +504,7 @@ impl Pipeline {
             codebook,
             ground_truth,
             top_k: file.matching.top_k,
+            storage: file.matching.storage,
             output: ov
                 .output
                 .clone()

@@ -5,6 +5,10 @@
 //! database, so it is bound by memory bandwidth, and halving the bytes halves the
 //! time (and the file and memory size). Unit-length descriptors lose about 1e-3 of
 //! relative precision per element, well below the score gaps that decide a match.
+//! For matching, a database can also be held as 8-bit integers with a scale per
+//! reference ([`Storage::I8`]): half the bytes again; the score error stays around
+//! 1e-4 (the quantisation error is spread over tens of thousands of elements). Files
+//! are always written in half precision.
 
 use std::path::Path;
 
@@ -14,12 +18,35 @@ use half::slice::HalfFloatSliceExt;
 use crate::error::Result;
 use crate::tensorfile::{Kind, Tensor, TensorFile};
 
+/// How a database holds its descriptors in memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Storage {
+    /// Half precision (the file format).
+    #[default]
+    F16,
+    /// 8-bit integers, one f32 scale per reference: `v = scale * q`.
+    I8,
+}
+
+/// The descriptor rows (`len x dim`, row-major, unit length).
+#[derive(Debug, Clone)]
+pub enum Rows {
+    F16(Vec<f16>),
+    I8 { values: Vec<i8>, scales: Vec<f32> },
+}
+
+impl Default for Rows {
+    fn default() -> Self {
+        Rows::F16(Vec::new())
+    }
+}
+
 /// Descriptors of a reference traverse, in reference order.
 #[derive(Debug, Clone, Default)]
 pub struct Database {
     pub dim: usize,
-    /// `len x dim`, row-major, unit rows, half precision.
-    pub descriptors: Vec<f16>,
+    pub descriptors: Rows,
     /// The frame index in its source (after any time range and stride).
     pub frame_indices: Vec<i64>,
     pub stamps_ns: Vec<i64>,
@@ -48,32 +75,65 @@ impl Database {
         self.len() == 0
     }
 
+    /// How the descriptors are held.
+    pub fn storage(&self) -> Storage {
+        match self.descriptors {
+            Rows::F16(_) => Storage::F16,
+            Rows::I8 { .. } => Storage::I8,
+        }
+    }
+
+    /// Converts the descriptors to `storage` (from half precision: converting i8 back
+    /// does not restore the lost bits).
+    pub fn set_storage(&mut self, storage: Storage) {
+        if storage == self.storage() {
+            return;
+        }
+        let n = self.len();
+        let rows = std::mem::take(&mut self.descriptors);
+        let mut row = vec![0f32; self.dim];
+        self.descriptors = match storage {
+            Storage::F16 => Rows::F16(Vec::with_capacity(n * self.dim)),
+            Storage::I8 => Rows::I8 { values: Vec::with_capacity(n * self.dim), scales: Vec::with_capacity(n) },
+        };
+        for i in 0..n {
+            widen(&rows, self.dim, i, &mut row);
+            append(&mut self.descriptors, &row);
+        }
+    }
+
     /// Appends one reference.
     pub fn push(&mut self, descriptor: &[f32], frame_index: i64, stamp_ns: i64, name: &str) {
         assert_eq!(descriptor.len(), self.dim);
-        let at = self.descriptors.len();
-        self.descriptors.resize(at + self.dim, f16::ZERO);
-        self.descriptors[at..].convert_from_f32_slice(descriptor);
+        append(&mut self.descriptors, descriptor);
         self.frame_indices.push(frame_index);
         self.stamps_ns.push(stamp_ns);
         self.names.push(name.to_string());
     }
 
-    /// One reference's descriptor (half precision).
-    pub fn descriptor(&self, i: usize) -> &[f16] {
-        &self.descriptors[i * self.dim..(i + 1) * self.dim]
-    }
-
     /// One reference's descriptor as f32.
     pub fn descriptor_f32(&self, i: usize) -> Vec<f32> {
-        self.descriptor(i).to_f32_vec()
+        let mut v = vec![0f32; self.dim];
+        widen(&self.descriptors, self.dim, i, &mut v);
+        v
+    }
+
+    /// Bytes one reference takes in memory.
+    pub fn bytes_per_reference(&self) -> usize {
+        match self.descriptors {
+            Rows::F16(_) => 2 * self.dim,
+            Rows::I8 { .. } => self.dim + 4,
+        }
     }
 
     /// Writes the database file (atomically).
     pub fn save(&self, path: &Path) -> Result<()> {
         let n = self.len();
         let mut f = TensorFile::default();
-        let bits: Vec<u16> = self.descriptors.iter().map(|v| v.to_bits()).collect();
+        let mut half = self.clone();
+        half.set_storage(Storage::F16);
+        let Rows::F16(h) = &half.descriptors else { unreachable!("converted to f16") };
+        let bits: Vec<u16> = h.iter().map(|v| v.to_bits()).collect();
         f.tensors.insert("descriptors".into(), Tensor::F16 { shape: vec![n, self.dim], data: bits });
         f.tensors.insert("frame_indices".into(), Tensor::I64 { shape: vec![n], data: self.frame_indices.clone() });
         f.tensors.insert("stamps_ns".into(), Tensor::I64 { shape: vec![n], data: self.stamps_ns.clone() });
@@ -137,7 +197,7 @@ impl Database {
         }
         Ok(Database {
             dim: shape[1],
-            descriptors,
+            descriptors: Rows::F16(descriptors),
             frame_indices,
             stamps_ns,
             names,
@@ -145,5 +205,35 @@ impl Database {
             settings: f.metadata.get("camal.settings").cloned().unwrap_or_default(),
             source: f.metadata.get("camal.source").cloned().unwrap_or_default(),
         })
+    }
+}
+
+/// Appends one row to `rows` in their precision.
+fn append(rows: &mut Rows, row: &[f32]) {
+    match rows {
+        Rows::F16(h) => {
+            let at = h.len();
+            h.resize(at + row.len(), f16::ZERO);
+            h[at..].convert_from_f32_slice(row);
+        }
+        Rows::I8 { values, scales } => {
+            let max = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
+            values.extend(row.iter().map(|&v| (v / scale).round().clamp(-127.0, 127.0) as i8));
+            scales.push(scale);
+        }
+    }
+}
+
+/// Row `i` of `rows` (`dim` wide) as f32 into `out`.
+pub fn widen(rows: &Rows, dim: usize, i: usize, out: &mut [f32]) {
+    match rows {
+        Rows::F16(h) => h[i * dim..(i + 1) * dim].convert_to_f32_slice(out),
+        Rows::I8 { values, scales } => {
+            let s = scales[i];
+            for (o, &q) in out.iter_mut().zip(&values[i * dim..(i + 1) * dim]) {
+                *o = s * q as f32;
+            }
+        }
     }
 }

@@ -7,7 +7,7 @@
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
-use crate::database::Database;
+use crate::database::{Database, Rows};
 use crate::gemm::sgemm_acc;
 
 /// References, and dimensions of each, widened to f32 at a time for the batched
@@ -77,17 +77,94 @@ fn dot_f16_f16c(row: &[half::f16], query: &[f32]) -> f32 {
 pub fn score_one(db: &Database, query: &[f32], scores: &mut Vec<f32>) {
     scores.resize(db.len(), 0.0);
     let dim = db.dim;
-    scores.par_chunks_mut(2).with_min_len(4).enumerate().for_each(|(p, s)| {
-        let i = 2 * p;
-        if s.len() == 2 {
-            let (a, b) =
-                dot2_f16(&db.descriptors[i * dim..(i + 1) * dim], &db.descriptors[(i + 1) * dim..(i + 2) * dim], query);
-            s[0] = a;
-            s[1] = b;
-        } else {
-            s[0] = dot_f16(&db.descriptors[i * dim..(i + 1) * dim], query);
+    let pairs = scores.par_chunks_mut(2).with_min_len(4).enumerate();
+    match &db.descriptors {
+        Rows::F16(h) => pairs.for_each(|(p, s)| {
+            let i = 2 * p;
+            if s.len() == 2 {
+                (s[0], s[1]) = dot2_f16(&h[i * dim..(i + 1) * dim], &h[(i + 1) * dim..(i + 2) * dim], query);
+            } else {
+                s[0] = dot_f16(&h[i * dim..(i + 1) * dim], query);
+            }
+        }),
+        Rows::I8 { values, scales } => {
+            // The query as 16-bit integers too (relative error 1.5e-5), so a pair of
+            // rows is integer multiply-adds: twice the elements per instruction of
+            // widening to f32.
+            QUERY16.with_borrow_mut(|q16| {
+                let qs = quantise_i16(query, q16);
+                let q16 = &*q16;
+                pairs.for_each(|(p, s)| {
+                    let i = 2 * p;
+                    let r0 = &values[i * dim..(i + 1) * dim];
+                    let r1 = if s.len() == 2 { &values[(i + 1) * dim..(i + 2) * dim] } else { r0 };
+                    let (a, b) = dot2_i8(r0, r1, q16);
+                    s[0] = a * scales[i] * qs;
+                    if s.len() == 2 {
+                        s[1] = b * scales[i + 1] * qs;
+                    }
+                });
+            });
         }
-    });
+    }
+}
+
+thread_local! {
+    /// The current query in 16 bits, reused from query to query.
+    static QUERY16: std::cell::RefCell<Vec<i16>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `q16 = round(query / scale)` with `scale = max |query| / 32767`; returns the scale.
+fn quantise_i16(query: &[f32], q16: &mut Vec<i16>) -> f32 {
+    let max = query.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let scale = if max > 0.0 { max / 32767.0 } else { 1.0 };
+    q16.clear();
+    q16.extend(query.iter().map(|&v| (v / scale).round().clamp(-32767.0, 32767.0) as i16));
+    scale
+}
+
+/// Two dot products of 8-bit rows against the same 16-bit query (unscaled).
+fn dot2_i8(r0: &[i8], r1: &[i8], query: &[i16]) -> (f32, f32) {
+    let n = r0.len().min(r1.len()).min(query.len());
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    let (whole, mut s0, mut s1) = {
+        use std::arch::x86_64::*;
+        // Each 32-bit lane gains at most 2 * 127 * 32767 per step, so flush to f32
+        // every 128 steps, before 2^31.
+        const FLUSH: usize = 128;
+        let whole = n / 16 * 16;
+        // SAFETY: every load reads 16 elements at an offset below `whole <= n`,
+        // inside all three slices; AVX2 is enabled at compile time (the cfg above).
+        let (a, b) = unsafe {
+            let (p0, p1, q) = (r0.as_ptr(), r1.as_ptr(), query.as_ptr());
+            let (mut f0, mut f1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+            for start in (0..whole).step_by(16 * FLUSH) {
+                let (mut a0, mut a1) = (_mm256_setzero_si256(), _mm256_setzero_si256());
+                for i in (start..whole.min(start + 16 * FLUSH)).step_by(16) {
+                    let qv = _mm256_loadu_si256(q.add(i) as *const __m256i);
+                    let w0 = _mm256_cvtepi8_epi16(_mm_loadu_si128(p0.add(i) as *const __m128i));
+                    let w1 = _mm256_cvtepi8_epi16(_mm_loadu_si128(p1.add(i) as *const __m128i));
+                    a0 = _mm256_add_epi32(a0, _mm256_madd_epi16(w0, qv));
+                    a1 = _mm256_add_epi32(a1, _mm256_madd_epi16(w1, qv));
+                }
+                f0 = _mm256_add_ps(f0, _mm256_cvtepi32_ps(a0));
+                f1 = _mm256_add_ps(f1, _mm256_cvtepi32_ps(a1));
+            }
+            let mut lanes = [0f32; 8];
+            _mm256_storeu_ps(lanes.as_mut_ptr(), f0);
+            let a: f32 = lanes.iter().sum();
+            _mm256_storeu_ps(lanes.as_mut_ptr(), f1);
+            (a, lanes.iter().sum::<f32>())
+        };
+        (whole, a, b)
+    };
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    let (whole, mut s0, mut s1) = (0, 0f32, 0f32);
+    for i in whole..n {
+        s0 += r0[i] as f32 * query[i] as f32;
+        s1 += r1[i] as f32 * query[i] as f32;
+    }
+    (s0, s1)
 }
 
 /// Two dot products against the same query.
@@ -154,8 +231,15 @@ pub fn score_many(db: &Database, queries: &[f32], scores: &mut Vec<f32>) {
                 let span = SPAN.min(dim - d0);
                 let wide = &mut wide[..n * span];
                 for (i, row) in wide.chunks_exact_mut(span).enumerate() {
-                    let at = (r0 + i) * dim + d0;
-                    db.descriptors[at..at + span].convert_to_f32_slice(row);
+                    let (r, at) = (r0 + i, (r0 + i) * dim + d0);
+                    match &db.descriptors {
+                        Rows::F16(h) => h[at..at + span].convert_to_f32_slice(row),
+                        Rows::I8 { values, scales } => {
+                            for (o, &q) in row.iter_mut().zip(&values[at..at + span]) {
+                                *o = scales[r] * q as f32;
+                            }
+                        }
+                    }
                 }
                 let tile = &mut tile[..n * span];
                 crate::simd::transpose(wide, n, span, tile);
@@ -218,15 +302,35 @@ mod tests {
                 db.push(&v, i as i64, i as i64, "");
             }
             let queries: Vec<f32> = (0..m * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let mut many = Vec::new();
-            score_many(&db, &queries, &mut many);
-            assert_eq!(many.len(), m * refs);
-            let mut one = Vec::new();
-            for q in 0..m {
-                score_one(&db, &queries[q * dim..(q + 1) * dim], &mut one);
-                for (r, (a, b)) in many[q * refs..(q + 1) * refs].iter().zip(&one).enumerate() {
-                    assert!((a - b).abs() <= 1e-3 * (dim as f32).sqrt(), "{refs}x{dim} q {q} r {r}: {a} vs {b}");
-                }
+            check(&db, &queries, m);
+            // 8-bit storage: the same agreement, and scores close to half precision
+            // (the quantisation error, relative to the row and query norms).
+            let mut half = Vec::new();
+            score_one(&db, &queries[..dim], &mut half);
+            db.set_storage(crate::database::Storage::I8);
+            check(&db, &queries, m);
+            let mut i8s = Vec::new();
+            score_one(&db, &queries[..dim], &mut i8s);
+            // Rounding to steps of max/127 (max about 1) is uniform noise of
+            // 1 / (127 sqrt 12) per element; times |query| = sqrt(dim / 3) for
+            // uniform(-1, 1) entries, and five standard deviations.
+            let tol = 5.0 / (127.0 * 12f32.sqrt()) * (dim as f32 / 3.0).sqrt() + 1e-3;
+            for (a, b) in half.iter().zip(&i8s) {
+                assert!((a - b).abs() <= tol, "{refs}x{dim}: i8 {b} vs f16 {a}");
+            }
+        }
+    }
+
+    fn check(db: &Database, queries: &[f32], m: usize) {
+        let (refs, dim) = (db.len(), db.dim);
+        let mut many = Vec::new();
+        score_many(db, queries, &mut many);
+        assert_eq!(many.len(), m * refs);
+        let mut one = Vec::new();
+        for q in 0..m {
+            score_one(db, &queries[q * dim..(q + 1) * dim], &mut one);
+            for (r, (a, b)) in many[q * refs..(q + 1) * refs].iter().zip(&one).enumerate() {
+                assert!((a - b).abs() <= 1e-3 * (dim as f32).sqrt(), "{refs}x{dim} q {q} r {r}: {a} vs {b}");
             }
         }
     }

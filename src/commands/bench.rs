@@ -12,7 +12,7 @@ use serde::Serialize;
 use crate::cli::BenchArgs;
 use crate::cnn::{zoo, Model, Network};
 use crate::config::LayerSetting;
-use crate::database::Database;
+use crate::database::{Database, Storage};
 use crate::encoder::{EncodeTimes, Encoder, EncoderSpec};
 use crate::error::{Error, Result};
 use crate::matcher;
@@ -165,6 +165,9 @@ pub struct ModelBench {
     /// Database bytes streamed per second by the single-query match, as a share of
     /// the machine's read bandwidth (the bound: one query reads each reference once).
     pub single_share_of_bandwidth: f64,
+    /// The same with the database held as 8-bit integers (`[match] storage = "i8"`).
+    pub m_m_single_i8: Stat,
+    pub single_i8_share_of_bandwidth: f64,
     /// Batched queries (a block of 256) against R = 1622, per pair.
     pub m_m_batched: Stat,
     pub batched_gflops: f64,
@@ -282,11 +285,12 @@ fn bench_model(
     let mut scores = Vec::new();
     let mut m_q = Vec::new();
     let mut single = Stat::default();
+    let mut single_i8 = Stat::default();
     let mut batched = Stat::default();
     let mut batched_gflops = 0.0;
     let mut u_m = 0.0;
     for &r in sizes {
-        let db = random_database(r, dim, 7 + r as u64);
+        let mut db = random_database(r, dim, 7 + r as u64);
         let q: Vec<f32> = db.descriptor_f32(0);
         let (cpu0, wall0) = (cpu_seconds(), Instant::now());
         let s = time_ms(|| matcher::score_one(&db, &q, &mut scores), 2, if quick { 5 } else { 15 });
@@ -301,6 +305,10 @@ fn bench_model(
             let pairs = (block * r) as f64;
             batched = Stat { median: s.median / pairs, min: s.min / pairs, max: s.max / pairs };
             batched_gflops = 2.0 * pairs * dim as f64 / (s.median * 1e6);
+            // The same database held as 8-bit integers (`[match] storage = "i8"`).
+            db.set_storage(Storage::I8);
+            let s = time_ms(|| matcher::score_one(&db, &q, &mut scores), 2, if quick { 5 } else { 15 });
+            single_i8 = Stat { median: s.median / r as f64, min: s.min / r as f64, max: s.max / r as f64 };
         }
     }
     let t_e = Stat::of(&te);
@@ -326,6 +334,8 @@ fn bench_model(
         database_bytes_per_reference: dim * 2,
         m_m_single: single,
         single_share_of_bandwidth: (dim * 2) as f64 / (single.median * 1e6) / bandwidth,
+        m_m_single_i8: single_i8,
+        single_i8_share_of_bandwidth: (dim + 4) as f64 / (single_i8.median * 1e6) / bandwidth,
         m_m_batched: batched,
         batched_gflops,
         batched_share_of_peak: batched_gflops / peak,
@@ -538,10 +548,12 @@ pub fn table(b: &Bench) -> String {
             m.regions_per_layer, m.n, m.m_e.median, m.m_e.min, m.m_e.max, m.m_v.median, m.m_v.min, m.m_v.max
         );
         s += &format!(
-            "  matching: single query {:.5} ms/pair ({:.0}% of memory bandwidth at {} B/reference), batched {:.6} ms/pair ({:.0} GFLOP/s = {:.0}% of peak)\n",
+            "  matching: single query {:.5} ms/pair ({:.0}% of memory bandwidth at {} B/reference; i8 storage {:.5} ms/pair, {:.0}%), batched {:.6} ms/pair ({:.0} GFLOP/s = {:.0}% of peak)\n",
             m.m_m_single.median,
             100.0 * m.single_share_of_bandwidth,
             m.database_bytes_per_reference,
+            m.m_m_single_i8.median,
+            100.0 * m.single_i8_share_of_bandwidth,
             m.m_m_batched.median,
             m.batched_gflops,
             100.0 * m.batched_share_of_peak

@@ -26,7 +26,8 @@ pub fn run(args: &MatchArgs) -> Result<()> {
     let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
     let out = job.output_dir()?;
     let db_path = args.database.clone().unwrap_or_else(|| out.join("reference.camaldb"));
-    let db = Database::load(&db_path)?;
+    let mut db = Database::load(&db_path)?;
+    db.set_storage(job.pipeline.storage);
     let cb = Arc::new(job.codebook()?);
     if db.identity != job.database_identity(&cb) {
         return Err(Error::Database {

@@ -13,7 +13,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
     let out = job.output_dir()?;
     let cb = Arc::new(job.codebook()?);
-    let db = job.database(&cb, &out.join("reference.camaldb"))?;
+    let mut db = job.database(&cb, &out.join("reference.camaldb"))?;
+    db.set_storage(job.pipeline.storage);
     let (summary, res) = match_and_report(&job, &db, &cb)?;
     print_summary(&summary, args.json);
     if !args.json {
