@@ -25,9 +25,12 @@ same N), --reference-frames M frames for the slow scikit-image reference regions
 
 Fairness rules. Each peer gets at most 2 threads (cv2.setNumThreads(2); onnxruntime
 intra_op_num_threads=2, inter_op_num_threads=1), OpenBLAS keeps its default (one thread per
-core), and nothing runs concurrently: camal first, then the peers one after another. Only the
-network forward is timed for the CNN (the input tensors are prepared beforehand). Frames are
-camal bench's: every third JPEG of sample_logs/query/ (192x144 RGB), the first N of them.
+core), and nothing runs concurrently: camal first, then the peers one after another. The CNN
+rows time only the network forward (input tensors prepared beforehand; their preparation has
+its own row), while camal's CNN figure also covers its resize, normalisation and copying out
+of the two layers. Frames are camal bench's: every third JPEG of sample_logs/query/
+(192x144 RGB), the first N of them. The machine may be shared: run it when nothing else
+does, and compare figures from one run only.
 
 Checks printed before the tables (and stored in the JSON):
   * the ONNX graphs pass onnx.checker; every layer's shape equals `camal model inspect`'s;
@@ -475,8 +478,6 @@ def check_fixture(peers, spec, log):
     x = ((img - np.float32(spec["input"]["mean"])) / np.float32(spec["input"]["std"])).transpose(2, 0, 1)[None]
     x = np.ascontiguousarray(x, np.float32)
     for peer in peers:
-        if peer is None:
-            continue
         outs = dict(zip(peer.outputs, peer(x)))
         for layer, out in outs.items():
             ref = fx.get(layer)
@@ -604,7 +605,10 @@ def bench_network(net, frames, args, log):
     except (OSError, subprocess.CalledProcessError) as e:
         log(f"{net['key']}: layer shapes vs camal model inspect", "skip", f"camal model inspect failed: {e}")
 
-    inputs = [preprocess(f, spec["input"]) for f in frames]
+    # Timed apart from the forward pass, which is what the CNN rows compare (camal's CNN
+    # figure includes its own resize and normalisation).
+    ms, inputs = time_each(lambda f: preprocess(f, spec["input"]), frames)
+    res["preprocess"] = stat(ms)
     peers = build_peers(net, model.SerializeToString(), shapes, inputs[0], res, log)
     if net["key"] == "default":
         check_fixture(list(peers.values()), spec, log)
@@ -670,6 +674,8 @@ def table_rows(res, cm, sgemm, camal_bench):
             rows.append(row(f"CNN to {layers}", peer, res["cnn"][peer], c("m_f")))
         else:
             rows.append([f"CNN to {layers}", peer, "could not run: " + res["errors"].get(peer, "?"), fmt_stat(c("m_f")), "n/a"])
+    rows.append(["input resize + normalise", "OpenCV resize + numpy", fmt_stat(res["preprocess"]),
+                 "inside camal's CNN figure", "n/a"])
     if "vlad" in res:
         nref = res["regions_reference"]["n"]
         rows.append(row("regions, 2 layers, N=300", f"skimage {skimage.__version__} reference ({nref} frames)",

@@ -21,19 +21,33 @@ pub fn rgb_to_tensor(rgb: &[u8], sw: usize, sh: usize, spec: &InputSpec, out: &m
     let fx = sw as f32 / dw as f32;
     let fy = sh as f32 / dh as f32;
     let plane = dw * dh;
-    for y in 0..dh {
-        let (y0, y1, wy) = tap(y, fy, sh);
-        for x in 0..dw {
+    TAPS.with_borrow_mut(|taps| {
+        // Column taps are the same for every row: byte offsets of the two source
+        // pixels and the weight of the second.
+        taps.clear();
+        taps.extend((0..dw).map(|x| {
             let (x0, x1, wx) = tap(x, fx, sw);
-            let p = |yy: usize, xx: usize, ch: usize| rgb[(yy * sw + xx) * 3 + ch] as f32;
+            (3 * x0, 3 * x1, wx)
+        }));
+        for y in 0..dh {
+            let (y0, y1, wy) = tap(y, fy, sh);
+            let (r0, r1) = (&rgb[y0 * sw * 3..(y0 + 1) * sw * 3], &rgb[y1 * sw * 3..(y1 + 1) * sw * 3]);
             for (c, &src_ch) in order.iter().enumerate() {
-                let top = p(y0, x0, src_ch) * (1.0 - wx) + p(y0, x1, src_ch) * wx;
-                let bot = p(y1, x0, src_ch) * (1.0 - wx) + p(y1, x1, src_ch) * wx;
-                let v = top * (1.0 - wy) + bot * wy;
-                out[c * plane + y * dw + x] = (v - spec.mean[c]) * inv[c];
+                let (mean, inv) = (spec.mean[c], inv[c]);
+                let dst = &mut out[c * plane + y * dw..c * plane + (y + 1) * dw];
+                for (o, &(a, b, wx)) in dst.iter_mut().zip(taps.iter()) {
+                    let top = r0[a + src_ch] as f32 * (1.0 - wx) + r0[b + src_ch] as f32 * wx;
+                    let bot = r1[a + src_ch] as f32 * (1.0 - wx) + r1[b + src_ch] as f32 * wx;
+                    *o = (top * (1.0 - wy) + bot * wy - mean) * inv;
+                }
             }
         }
-    }
+    });
+}
+
+thread_local! {
+    /// Column taps of the last resize, reused frame after frame.
+    static TAPS: std::cell::RefCell<Vec<(usize, usize, f32)>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// The two source samples and the weight of the second for destination index `d`.
