@@ -803,7 +803,7 @@ def main():
         res = results[net["key"]]
         tables.append((res["title"], table_rows(res, camal_model_entry(camal_bench, net["key"]), sgemm, camal_bench)))
     note = (f"{len(frames)} frames after {WARM} warm-up, medians with (min-max). camal: `{camal_cmd}` in the "
-            "same run. Times in ms, except SGEMM in GFLOP/s (camal's: median of 5), where peer/camal > 1 means "
+            "same run. Times in ms, except SGEMM in GFLOP/s (camal's: best of 9), where peer/camal > 1 means "
             "the peer is faster; for times > 1 means camal is faster. camal's figure in both matching rows is "
             f"its per-reference time of one query against R={REFERENCES} (its database holds f16).")
     print()
