@@ -54,6 +54,84 @@ fn product(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], layout: Layout, d
     }
 }
 
+/// `dst[m x n] = a[m x k] * b[k x n]` on blocks of wider row-major matrices: `b`'s
+/// rows are `ldb` apart and `dst`'s `ldd` apart (`a` is packed, `m x k`).
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm_block(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    ldb: usize,
+    dst: &mut [f32],
+    ldd: usize,
+    threads: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(ldd >= n && dst.len() >= (m - 1) * ldd + n, "matrix blocks do not match");
+    // SAFETY: dst is exclusively borrowed and holds every element the product writes
+    // (asserted).
+    unsafe { sgemm_block_ptr(m, n, k, a, b, ldb, dst.as_mut_ptr(), ldd, threads) }
+}
+
+/// [`sgemm_block`] writing through a pointer, so that threads can fill disjoint
+/// column blocks of one matrix.
+///
+/// # Safety
+/// `dst` must be valid for writes of `m` rows of `n` floats, `ldd` apart, and nothing
+/// else may access those elements during the call.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn sgemm_block_ptr(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    ldb: usize,
+    dst: *mut f32,
+    ldd: usize,
+    threads: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        a.len() >= m * k && ldb >= n && ldd >= n && (k == 0 || b.len() >= (k - 1) * ldb + n),
+        "matrix blocks do not match"
+    );
+    let par =
+        if threads > 1 && m * n * k > 1 << 18 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: the assert bounds every index the kernel reads (a: m x k packed; b: k
+    // rows of n at stride ldb); the caller guarantees the writes; dst does not alias
+    // a or b (the caller's exclusive access).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            ldd as isize,
+            false,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            1,
+            ldb as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
 /// `dst[m x n] = a[m x k] * b[k x n]`.
 pub fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f32], threads: usize) {
     product(m, n, k, a, b, Layout { lda: k, b_transposed: false, accumulate: false }, dst, threads)

@@ -362,7 +362,8 @@ fn region_fast_path_selects_as_labelling_everything_on_real_features() {
 #[test]
 fn strided_grouped_convolutions_match_the_naive_implementation() {
     // Stride 3 and 4 (CaffeNet's conv1), odd widths, asymmetric padding and groups:
-    // the column-phase unfolding and the side-by-side groups, on 1, 2 and 3 threads.
+    // the column-phase unfolding, the side-by-side groups and the column blocks of
+    // large outputs, on 1, 2 and 3 threads.
     // A 1x1 convolution first widens the 3 input channels to `c`.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
     let cases = [
@@ -371,6 +372,9 @@ fn strided_grouped_convolutions_match_the_naive_implementation() {
         (4, 17, 23, 6, 5, 3, [1, 2, 2, 0], 2),
         (6, 9, 10, 6, 3, 2, [1, 1, 1, 1], 3),
         (4, 12, 13, 4, 4, 4, [3, 1, 0, 2], 2),
+        // Outputs above the epilogue block (64 Ki floats): column blocks, in the 1x1
+        // layer too.
+        (4, 130, 131, 8, 3, 1, [1, 1, 1, 1], 2),
     ];
     for (case, &(c, h, w, out, k, s, pad, g)) in cases.iter().enumerate() {
         let w0 = rand_vec(&mut rng, c * 3, -0.5, 0.5);

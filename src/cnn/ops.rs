@@ -129,7 +129,42 @@ impl Conv {
                     self.im2col(xg, pg, xs, os, col, threads);
                     col
                 };
-                sgemm(ocg, n, k, &self.weight[g * ocg * k..(g + 1) * ocg * k], rhs, dst, threads);
+                let w = &self.weight[g * ocg * k..(g + 1) * ocg * k];
+                // Column blocks small enough that the block's output is still in cache
+                // when its bias and activation are applied: one pass over memory
+                // instead of two, which is most of the time of the large, shallow
+                // layers.
+                let nb = if ocg * n <= EPILOGUE_FLOATS { n } else { (EPILOGUE_FLOATS / ocg).max(256) / 16 * 16 };
+                let bias = &self.bias[g * ocg..(g + 1) * ocg];
+                if nb >= n {
+                    crate::gemm::sgemm(ocg, n, k, w, rhs, dst, threads);
+                    for (row, &b) in dst.chunks_mut(n).zip(bias) {
+                        apply(row, b, self.act);
+                    }
+                    return;
+                }
+                // Blocks side by side on the threads, each a single-threaded product:
+                // no synchronisation inside a block.
+                assert!(dst.len() >= ocg * n);
+                let out = SendPtr(dst.as_mut_ptr());
+                let block = |n0: usize| {
+                    let w_n = nb.min(n - n0);
+                    let out = &out;
+                    // SAFETY: dst holds ocg rows of n (asserted) and is exclusively
+                    // borrowed for this call; each block writes only its own columns
+                    // n0..n0 + w_n of each row, disjoint from every other block's.
+                    unsafe {
+                        crate::gemm::sgemm_block_ptr(ocg, w_n, k, w, &rhs[n0..], n, out.0.add(n0), n, 1);
+                        for (c, &b) in bias.iter().enumerate() {
+                            apply(std::slice::from_raw_parts_mut(out.0.add(c * n + n0), w_n), b, self.act);
+                        }
+                    }
+                };
+                if threads > 1 {
+                    (0..n).into_par_iter().step_by(nb).for_each(block);
+                } else {
+                    (0..n).step_by(nb).for_each(block);
+                }
             };
             let col_len = if self.is_pointwise() { 0 } else { k * n };
             if self.groups > 1 && threads > 1 {
@@ -147,15 +182,6 @@ impl Conv {
                 for (g, dst) in out.chunks_mut(ocg * n).enumerate() {
                     group(g, dst, col, threads);
                 }
-            }
-            let bias_act = |(c, plane): (usize, &mut [f32])| {
-                let b = self.bias[c];
-                apply(plane, b, self.act);
-            };
-            if threads > 1 && os.len() > 1 << 15 {
-                out.par_chunks_mut(n).enumerate().for_each(bias_act);
-            } else {
-                out.chunks_mut(n).enumerate().for_each(bias_act);
             }
         }
     }
@@ -349,6 +375,18 @@ fn split_phases(x: &[f32], xs: Shape, sw: usize, phases: &mut [f32], threads: us
         rows.enumerate().for_each(split);
     }
 }
+
+/// A pointer that may be shared between threads that write disjoint parts of what
+/// it points to.
+struct SendPtr(*mut f32);
+// SAFETY: only used for disjoint writes, each justified where it is dereferenced.
+unsafe impl Send for SendPtr {}
+// SAFETY: as above.
+unsafe impl Sync for SendPtr {}
+
+/// Output floats of a convolution block whose bias and activation are applied while
+/// it is in cache (256 KiB).
+const EPILOGUE_FLOATS: usize = 1 << 16;
 
 /// Outputs the depthwise kernel keeps in registers at a time.
 const DW_BLOCK: usize = 32;
