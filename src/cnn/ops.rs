@@ -332,10 +332,14 @@ impl Conv {
                 }
                 out.copy_from_slice(&a);
             }
-            for oy in 0..os.h {
-                let orow = &mut o[oy * os.w..(oy + 1) * os.w];
-                orow.copy_from_slice(&acc[oy * qw..oy * qw + os.w]);
-                apply(orow, self.bias[c], self.act);
+            // Out of the padded rows with bias and activation in one pass.
+            let (b, act) = (self.bias[c], self.act);
+            for (orow, arow) in o.chunks_exact_mut(os.w).zip(acc.chunks(qw)) {
+                match act {
+                    Activation::None => orow.iter_mut().zip(arow).for_each(|(o, &a)| *o = a + b),
+                    Activation::Relu => orow.iter_mut().zip(arow).for_each(|(o, &a)| *o = (a + b).max(0.0)),
+                    Activation::Relu6 => orow.iter_mut().zip(arow).for_each(|(o, &a)| *o = (a + b).clamp(0.0, 6.0)),
+                }
             }
         };
         // One scratch buffer per group of channels, reused channel after channel so it
