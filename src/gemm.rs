@@ -54,31 +54,9 @@ fn product(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], layout: Layout, d
     }
 }
 
-/// `dst[m x n] = a[m x k] * b[k x n]` on blocks of wider row-major matrices: `b`'s
-/// rows are `ldb` apart and `dst`'s `ldd` apart (`a` is packed, `m x k`).
-#[allow(clippy::too_many_arguments)]
-pub fn sgemm_block(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[f32],
-    b: &[f32],
-    ldb: usize,
-    dst: &mut [f32],
-    ldd: usize,
-    threads: usize,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    assert!(ldd >= n && dst.len() >= (m - 1) * ldd + n, "matrix blocks do not match");
-    // SAFETY: dst is exclusively borrowed and holds every element the product writes
-    // (asserted).
-    unsafe { sgemm_block_ptr(m, n, k, a, b, ldb, dst.as_mut_ptr(), ldd, threads) }
-}
-
-/// [`sgemm_block`] writing through a pointer, so that threads can fill disjoint
-/// column blocks of one matrix.
+/// `dst[m x n] = a[m x k] * b[k x n]` on blocks of wider row-major matrices (`b`'s
+/// rows `ldb` apart, `dst`'s `ldd` apart; `a` packed `m x k`), writing through a
+/// pointer so that threads can fill disjoint column blocks of one matrix.
 ///
 /// # Safety
 /// `dst` must be valid for writes of `m` rows of `n` floats, `ldd` apart, and nothing
