@@ -1,8 +1,10 @@
 //! The matcher stage (METHOD.md 1.6): cosine scores of a query against every
 //! reference (descriptors are unit length, so a dot product), best K kept.
 //!
-//! One query is a matrix-vector product; queries known in advance are scored in
-//! blocks as one GEMM, which is what makes batched matching compute-bound.
+//! One query is a matrix-vector product, bound by memory bandwidth: its kernels
+//! (F16C for half-precision rows, integer multiply-adds for 8-bit ones) widen the
+//! database rows in registers as they stream in. Queries known in advance are scored
+//! in blocks as GEMMs, which is what makes batched matching compute-bound.
 
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
