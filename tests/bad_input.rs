@@ -119,6 +119,7 @@ fn bad_values_in_pipeline_are_named() {
         ("[match]\ntop_k = 0\n", "top_k"),
         ("[model]\ninput_size = [4, 4]\n", "input_size"),
         ("[ground_truth]\ntolerance = -1\n", "tolerance"),
+        ("[match]\nstorage = \"f8\"\n", "storage"),
     ] {
         let p = pipeline(&root, extra);
         let (_, err) = fails(&[os("run"), p.as_os_str()]);
@@ -206,4 +207,36 @@ fn vocab_trains_a_codebook_that_a_pipeline_can_name() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     // The run used the named codebook, not one trained and cached in the output folder.
     assert!(!root.join("out/codebook.safetensors").exists());
+}
+
+#[test]
+fn eight_bit_storage_matches_as_half_precision() {
+    // `[match] storage = "i8"` changes how the database is held while matching, not
+    // what matches: the same references, scores within the quantisation error.
+    let (_d, root) = workspace();
+    let mut tops = Vec::new();
+    for storage in ["f16", "i8"] {
+        let p = pipeline(&root, &format!("[match]\nstorage = \"{storage}\"\n"));
+        let out = root.join(format!("out-{storage}"));
+        let run = camal()
+            .args([os("run"), p.as_os_str(), os("--output"), out.as_os_str(), os("--no-mcap"), os("--no-rerun")])
+            .output()
+            .unwrap();
+        assert!(run.status.success(), "{storage}: {}", String::from_utf8_lossy(&run.stderr));
+        let csv = std::fs::read_to_string(out.join("matches.csv")).unwrap();
+        let rows: Vec<(String, f32)> = csv
+            .lines()
+            .skip(1)
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                (f[2].to_string(), f[4].parse().unwrap())
+            })
+            .collect();
+        tops.push(rows);
+    }
+    assert_eq!(tops[0].len(), 4);
+    for ((r16, s16), (r8, s8)) in tops[0].iter().zip(&tops[1]) {
+        assert_eq!(r16, r8);
+        assert!((s16 - s8).abs() < 2e-3, "{s16} vs {s8}");
+    }
 }
