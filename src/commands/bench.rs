@@ -227,15 +227,20 @@ fn sample_frames(count: usize) -> Result<Vec<Frame>> {
     Ok(frames)
 }
 
-fn bench_model(
-    name: &str,
-    spec: Arc<EncoderSpec>,
-    frames: &[Frame],
+/// What every model's measurement shares: the frames, the codebook size, and the
+/// machine figures its shares are taken of.
+struct Setup<'a> {
+    frames: &'a [Frame],
     words: usize,
+    /// SGEMM peak, GFLOP/s.
     peak: f64,
+    /// Read bandwidth, GB/s.
     bandwidth: f64,
     quick: bool,
-) -> Result<ModelBench> {
+}
+
+fn bench_model(name: &str, spec: Arc<EncoderSpec>, setup: &Setup) -> Result<ModelBench> {
+    let Setup { frames, words, peak, bandwidth, quick } = *setup;
     let mut enc = Encoder::new(spec.clone());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     enc.set_threads(cores);
@@ -443,15 +448,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     eprintln!("default model ...");
     let model = Model::embedded()?;
     let spec = Arc::new(EncoderSpec::new(&model, &layers(&["b9.dw", "b10.dw"], 30.0), 300, None)?);
-    models.push(bench_model(
-        "camal default (EfficientNet-Lite0 b9.dw + b10.dw)",
-        spec.clone(),
-        &frames,
-        128,
-        peak,
-        bandwidth,
-        quick,
-    )?);
+    let setup = Setup { frames: &frames, words: 128, peak, bandwidth, quick };
+    models.push(bench_model("camal default (EfficientNet-Lite0 b9.dw + b10.dw)", spec.clone(), &setup)?);
 
     eprintln!("HybridNet architecture ...");
     let hn = zoo::hybridnet();
@@ -464,15 +462,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         300,
         "random".into(),
     )?);
-    models.push(bench_model(
-        "camal HybridNet architecture (random weights) conv3 + conv4",
-        hspec,
-        &frames,
-        128,
-        peak,
-        bandwidth,
-        quick,
-    )?);
+    models.push(bench_model("camal HybridNet architecture (random weights) conv3 + conv4", hspec, &setup)?);
 
     let stream = if args.no_stream {
         None

@@ -16,7 +16,7 @@ use crate::pipeline::{FrameTimes, Item, Product};
 use crate::sink::attention::AttentionRenderer;
 use crate::sink::csv::{MatchesCsv, QueryResult};
 use crate::sink::mcap::{MatchMessage, McapSink, TimingMessage, TopEntry};
-use crate::sink::review::Review;
+use crate::sink::review::{MatchView, Review};
 use crate::sink::{median, Summary, Timing};
 use crate::source::McapLog;
 use crate::vlad::Codebook;
@@ -155,17 +155,16 @@ impl Writers<'_> {
                 let runner_up = r.top.get(1).map(|c| c.score).unwrap_or(f32::NAN);
                 let correct = self.gt.map(|g| g.is_correct(p.index, best.reference));
                 let row = &self.scores[i * refs..(i + 1) * refs];
-                self.review.matched(
-                    p.seq,
-                    p.stamp_ns,
-                    best.reference,
-                    best.score,
+                let view = MatchView {
+                    seq: p.seq,
+                    stamp_ns: p.stamp_ns,
+                    best: best.reference,
+                    score: best.score,
                     runner_up,
                     correct,
-                    row,
-                    &p.times,
-                    per_query,
-                )?;
+                    scores: row,
+                };
+                self.review.matched(&view, &p.times, per_query)?;
             }
             self.times.push(&p.times);
             self.match_ms.push(per_query);

@@ -8,6 +8,7 @@
 //! `match/score`, `match/runner_up`, `match/correct`, `match/reference_index`,
 //! `timing/<stage>`, `eval/pr_curve`, `eval/summary`, `eval/similarity`.
 
+use super::review::MatchView;
 use crate::cnn::Shape;
 use crate::error::{Error, Result};
 use crate::pipeline::FrameTimes;
@@ -208,17 +209,8 @@ impl RerunSink {
 
     /// Logs a query's match: the best reference's image, the scores, correctness, the
     /// best reference index; and remembers the scores for the similarity matrix.
-    #[allow(clippy::too_many_arguments)]
-    pub fn log_match(
-        &mut self,
-        seq: usize,
-        stamp_ns: i64,
-        best: usize,
-        score: f32,
-        runner_up: f32,
-        correct: Option<bool>,
-        scores: &[f32],
-    ) -> Result<()> {
+    pub fn log_match(&mut self, m: &MatchView) -> Result<()> {
+        let MatchView { seq, stamp_ns, best, score, runner_up, correct, scores } = *m;
         self.set_time(seq, stamp_ns);
         if let Some(img) = self.reference_images.get(best) {
             self.rec

@@ -14,6 +14,23 @@ use crate::pipeline::{FrameTimes, Item};
 use crate::source;
 use crate::source::FrameSource;
 
+/// One query's match, as the review shows it.
+#[derive(Debug, Clone, Copy)]
+pub struct MatchView<'a> {
+    /// Position of the query in the stream (the `frame` timeline).
+    pub seq: usize,
+    pub stamp_ns: i64,
+    /// The best reference and its score.
+    pub best: usize,
+    pub score: f32,
+    /// The second best score (NaN with one reference).
+    pub runner_up: f32,
+    /// Whether the best reference is right, when there is ground truth.
+    pub correct: Option<bool>,
+    /// The query's scores against every reference.
+    pub scores: &'a [f32],
+}
+
 /// Zero or more open recordings.
 #[derive(Default)]
 pub struct Review {
@@ -91,25 +108,13 @@ impl Review {
     }
 
     /// A query's match and its stage times.
-    #[allow(clippy::too_many_arguments)]
-    pub fn matched(
-        &mut self,
-        seq: usize,
-        stamp_ns: i64,
-        best: usize,
-        score: f32,
-        runner_up: f32,
-        correct: Option<bool>,
-        scores: &[f32],
-        times: &FrameTimes,
-        match_ms: f64,
-    ) -> Result<()> {
+    pub fn matched(&mut self, m: &MatchView, times: &FrameTimes, match_ms: f64) -> Result<()> {
         #[cfg(feature = "rerun")]
         for s in &mut self.sinks {
-            s.log_match(seq, stamp_ns, best, score, runner_up, correct, scores)?;
-            s.log_timing(seq, stamp_ns, times, match_ms)?;
+            s.log_match(m)?;
+            s.log_timing(m.seq, m.stamp_ns, times, match_ms)?;
         }
-        let _ = (seq, stamp_ns, best, score, runner_up, correct, scores, times, match_ms);
+        let _ = (m, times, match_ms);
         Ok(())
     }
 
