@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use camal::cnn::Model;
-use camal::config::LayerSetting;
+use camal::encoder::LayerSetting;
 use camal::database::Database;
 use camal::encoder::EncoderSpec;
 use camal::regions::{LayerRegions, RegionExtractor};

@@ -4,7 +4,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use camal::config::LayerSetting;
+use camal::encoder::LayerSetting;
 use camal::encoder::EncoderSpec;
 use camal::source::{FrameSource, ImageFolder};
 

@@ -63,10 +63,10 @@ pub struct InfoArgs {
 /// Overrides shared by the commands that read a pipeline file.
 #[derive(Debug, Args, Clone, Default)]
 pub struct PipelineOverrides {
-    /// Reference traverse (an image folder), instead of the pipeline's.
+    /// Reference traverse (an image folder or an MCAP log), instead of the pipeline's.
     #[arg(long, value_name = "PATH")]
     pub reference: Option<PathBuf>,
-    /// Query traverse (an image folder), instead of the pipeline's.
+    /// Query traverse (an image folder or an MCAP log), instead of the pipeline's.
     #[arg(long, value_name = "PATH")]
     pub query: Option<PathBuf>,
     /// Ground truth CSV (`query_index,reference_indices`).

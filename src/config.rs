@@ -6,13 +6,14 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::cnn::caffe::CaffeFiles;
 use crate::cnn::model::ModelRef;
+use crate::encoder::LayerSetting;
 use crate::error::{Error, Result};
 use crate::eval::GroundTruth;
 use crate::pipeline::Options;
+use crate::sink::RerunTarget;
 use crate::source::{Selection, StampSource};
 
 /// A pipeline file as written.
@@ -52,17 +53,6 @@ pub struct RerunSection {
     /// Start the `rerun` viewer found on PATH and stream to it.
     #[serde(default)]
     pub spawn: bool,
-}
-
-/// Where a Rerun recording goes.
-#[derive(Debug, Clone, PartialEq)]
-pub enum RerunTarget {
-    /// An `.rrd` file.
-    Save(PathBuf),
-    /// A running viewer (gRPC proxy URL; None: the viewer's local default).
-    Connect(Option<String>),
-    /// Start the `rerun` viewer found on PATH and stream to it.
-    Spawn,
 }
 
 #[derive(Debug, Clone, Deserialize, Default)]
@@ -148,20 +138,6 @@ impl ModelSection {
 
 fn default_model() -> String {
     crate::cnn::model::DEFAULT_MODEL_NAME.to_string()
-}
-
-/// One layer a pipeline reads regions from.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct LayerSetting {
-    pub name: String,
-    /// Activation scale before the integer quantisation (1.0 for Caffe models).
-    #[serde(default = "one")]
-    pub scale: f32,
-}
-
-fn one() -> f32 {
-    1.0
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -368,7 +344,6 @@ pub struct Pipeline {
     pub output: PathBuf,
     pub selection: Selection,
     pub runtime: Options,
-    pub bad_frames: BadFrames,
     pub write_mcap: bool,
     pub attention: bool,
     pub copy_input: bool,
@@ -389,26 +364,6 @@ impl GroundTruthSpec {
             GroundTruthSpec::Tolerance(t) => Ok(GroundTruth::Tolerance(*t)),
             GroundTruthSpec::File(p) => GroundTruth::from_csv(p),
         }
-    }
-}
-
-/// The settings that determine descriptors; hashed into the pipeline identity.
-#[derive(Debug, Serialize)]
-pub struct EncoderSettings<'a> {
-    pub model_identity: &'a str,
-    pub input_size: [usize; 2],
-    pub layers: &'a [LayerSetting],
-    pub n: usize,
-    pub words: usize,
-    pub codebook_identity: &'a str,
-}
-
-impl EncoderSettings<'_> {
-    pub fn json(&self) -> String {
-        serde_json::to_string(self).unwrap_or_default()
-    }
-    pub fn identity(&self) -> String {
-        format!("sha256:{:x}", Sha256::digest(self.json().as_bytes()))
     }
 }
 
@@ -465,21 +420,10 @@ impl Pipeline {
             p => Some(rel(&PathBuf::from(p))),
         };
         let (model, model_base) = file.model.resolve(base, ov).map_err(bad)?;
-        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
         let rt = &file.runtime;
-        let auto = |v: usize| v.max(1);
-        // Measured on 2 cores: two single-threaded CNN workers run 1.4x the frames of
-        // one worker using both cores (small convolutions do not split well), so by
-        // default every core gets its own CNN worker.
-        let cnn = if rt.cnn == 0 { cores } else { rt.cnn };
-        let runtime = Options {
-            decoders: auto(rt.decoders),
-            cnn,
-            regions: auto(rt.regions),
-            vlad: auto(rt.vlad),
-            cnn_threads: if rt.cnn_threads == 0 { (cores / cnn).max(1) } else { rt.cnn_threads },
-            skip_bad_frames: false,
-        };
+        let bad_frames = ov.bad_frames.unwrap_or(rt.bad_frames);
+        let runtime =
+            Options::new([rt.decoders, rt.cnn, rt.regions, rt.vlad, rt.cnn_threads], bad_frames == BadFrames::Skip);
         let every = ov.every.or(file.input.every).unwrap_or(1);
         if every == 0 {
             return Err(bad("[input] every must be at least 1".into()));
@@ -512,7 +456,6 @@ impl Pipeline {
                 .unwrap_or_else(|| base.join("camal-out")),
             selection,
             runtime,
-            bad_frames: ov.bad_frames.unwrap_or(file.runtime.bad_frames),
             write_mcap: file.output.mcap && !ov.no_mcap,
             attention: file.output.attention,
             copy_input: file.output.copy_input || ov.copy_input,

@@ -52,7 +52,8 @@ pub struct Database {
     pub stamps_ns: Vec<i64>,
     /// Source names (file names, or `topic` for logs).
     pub names: Vec<String>,
-    /// Pipeline identity (see `config::Pipeline::identity`); matching refuses another.
+    /// Pipeline identity (see [`crate::encoder::EncoderSettings::identity`]); matching
+    /// refuses another.
     pub identity: String,
     /// The settings that produced it, as JSON, for people reading the file.
     pub settings: String,
@@ -109,6 +110,15 @@ impl Database {
         self.frame_indices.push(frame_index);
         self.stamps_ns.push(stamp_ns);
         self.names.push(name.to_string());
+    }
+
+    /// The half-precision descriptors as a `references x dim` matrix view (None when
+    /// held as 8-bit integers).
+    pub fn descriptors_f16(&self) -> Option<ndarray::ArrayView2<'_, f16>> {
+        match &self.descriptors {
+            Rows::F16(h) => ndarray::ArrayView2::from_shape((self.len(), self.dim), h).ok(),
+            Rows::I8 { .. } => None,
+        }
     }
 
     /// One reference's descriptor as f32.

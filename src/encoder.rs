@@ -5,13 +5,54 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
 use crate::cnn::preprocess::rgb_to_tensor;
 use crate::cnn::spec::InputSpec;
 use crate::cnn::{Model, Network, Shape, Workspace};
-use crate::config::{EncoderSettings, LayerSetting};
 use crate::error::{Error, Result};
 use crate::regions::{LayerRegions, RegionExtractor};
+use crate::timing::{ms_since as ms, FrameTimes};
 use crate::vlad::{Codebook, VladEncoder};
+
+/// One layer a pipeline reads regions from (a `[[layers]]` entry of a pipeline file).
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LayerSetting {
+    pub name: String,
+    /// Activation scale before the integer quantisation (1.0 for Caffe models).
+    #[serde(default = "one")]
+    pub scale: f32,
+}
+
+fn one() -> f32 {
+    1.0
+}
+
+/// The settings that determine descriptors; hashed into database identities, so a
+/// database is only ever matched by the pipeline that built it.
+#[derive(Debug, Serialize)]
+pub struct EncoderSettings<'a> {
+    pub model_identity: &'a str,
+    pub input_size: [usize; 2],
+    pub layers: &'a [LayerSetting],
+    pub n: usize,
+    pub words: usize,
+    pub codebook_identity: &'a str,
+}
+
+impl EncoderSettings<'_> {
+    /// The settings as JSON, for people reading a database or an output log.
+    pub fn json(&self) -> String {
+        serde_json::to_string(self).unwrap_or_default()
+    }
+
+    /// The SHA-256 of [`EncoderSettings::json`].
+    pub fn identity(&self) -> String {
+        format!("sha256:{:x}", Sha256::digest(self.json().as_bytes()))
+    }
+}
 
 /// Everything encoders share: the built network and the region settings.
 #[derive(Debug)]
@@ -58,7 +99,7 @@ impl EncoderSpec {
         let shapes: Vec<Shape> = layer_ids.iter().map(|&id| network.shape_of(id)).collect();
         let dim = shapes[0].c;
         if let Some((l, s)) = layers.iter().zip(&shapes).find(|(_, s)| s.c != dim) {
-            return Err(Error::Invalid(format!(
+            return Err(Error::Layers(format!(
                 "layer {:?} has {} channels but {:?} has {dim}: the layers of one pipeline must have the same channel count",
                 l.name, s.c, layers[0].name
             )));
@@ -123,6 +164,20 @@ impl EncoderSpec {
         }
     }
 
+    /// The region layers' activations in `features` (as [`EncoderSpec::cnn`] fills
+    /// it), one `channels x height x width` view per layer.
+    pub fn layer_views<'a>(&self, features: &'a [f32]) -> Vec<ndarray::ArrayView3<'a, f32>> {
+        let mut at = 0;
+        self.shapes
+            .iter()
+            .filter_map(|s| {
+                let v = features.get(at..at + s.len())?;
+                at += s.len();
+                ndarray::ArrayView3::from_shape((s.c, s.h, s.w), v).ok()
+            })
+            .collect()
+    }
+
     /// The settings that determine descriptors, for identities.
     pub fn settings<'a>(&'a self, words: usize, codebook_identity: &'a str) -> EncoderSettings<'a> {
         EncoderSettings {
@@ -151,18 +206,6 @@ pub struct Encoder {
     threads: usize,
 }
 
-/// Milliseconds of the three encoding stages for one frame.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct EncodeTimes {
-    pub cnn: f64,
-    pub regions: f64,
-    pub vlad: f64,
-}
-
-fn ms(t: Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1e3
-}
-
 impl Encoder {
     pub fn new(spec: Arc<EncoderSpec>) -> Encoder {
         let ws = spec.network.workspace();
@@ -189,7 +232,7 @@ impl Encoder {
 
     /// CNN and regions on an RGB8 image; the stacked regional descriptors are then in
     /// [`Encoder::rows`].
-    pub fn regions(&mut self, rgb: &[u8], width: usize, height: usize, times: &mut EncodeTimes) {
+    pub fn regions(&mut self, rgb: &[u8], width: usize, height: usize, times: &mut FrameTimes) {
         let t = Instant::now();
         self.spec.cnn(&mut self.ws, rgb, width, height, self.threads, &mut self.features);
         times.cnn = ms(t);
@@ -219,6 +262,14 @@ impl Encoder {
         &self.rows
     }
 
+    /// [`Encoder::rows`] as a `rows x dim` matrix view.
+    pub fn rows_view(&self) -> ndarray::ArrayView2<'_, f32> {
+        let dim = self.spec.dim.max(1);
+        ndarray::ArrayView2::from_shape((self.rows.len() / dim, dim), &self.rows).unwrap_or_else(|_| {
+            ndarray::ArrayView2::from_shape((0, dim), &[]).expect("an empty view always has a valid shape")
+        })
+    }
+
     /// The selected regions of each layer for the last frame.
     pub fn layer_regions(&self) -> &[LayerRegions] {
         &self.layers
@@ -232,7 +283,7 @@ impl Encoder {
         height: usize,
         codebook: &Codebook,
         out: &mut [f32],
-        times: &mut EncodeTimes,
+        times: &mut FrameTimes,
     ) {
         self.regions(rgb, width, height, times);
         let t = Instant::now();

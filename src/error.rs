@@ -40,6 +40,34 @@ pub enum Error {
     Damaged { path: PathBuf, frames: usize, reason: String },
     #[error("interrupted (Ctrl-C) after {frames} frames; results so far were written")]
     Interrupted { frames: usize },
+    #[error("interrupted (Ctrl-C) while {doing}; nothing was written")]
+    InterruptedBefore { doing: &'static str },
+    #[error("{path}: {reason}")]
+    Input { path: PathBuf, reason: String },
+    #[error("{path}: {reason}")]
+    Output { path: PathBuf, reason: String },
+    #[error("{path}: cannot write MCAP: {source}")]
+    WriteMcap {
+        path: PathBuf,
+        #[source]
+        source: mcap::McapError,
+    },
+    #[error("rerun: {what}: {source}")]
+    Rerun {
+        what: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    #[error("cannot encode {what}: {reason}")]
+    Encode { what: &'static str, reason: String },
+    #[error("{0}")]
+    Usage(String),
+    #[error("layer {layer:?}: {reason}")]
+    Layer { layer: String, reason: String },
+    #[error("{0}")]
+    Layers(String),
+    #[error("cannot train a codebook: {0}")]
+    Training(String),
     #[error("{0}")]
     Invalid(String),
 }

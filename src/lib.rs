@@ -3,12 +3,18 @@
 //! A frame flows one way through the stages, each a module:
 //!
 //! ```text
-//! source (image folders) -> decode -> cnn -> regions -> vlad -> matcher -> eval / outputs
+//! source (image folders, MCAP logs) -> decode -> cnn -> regions -> vlad
+//!     -> matcher -> sequence -> sink (matches.csv, results.mcap, Rerun, summary.json)
 //! ```
 //!
-//! [`pipeline`] runs decode and the encoder stages concurrently over bounded channels;
-//! [`encoder`] is one worker's CNN + regions + VLAD; [`database`] stores a reference
-//! traverse; [`commands`] are the CLI's jobs, built from these parts.
+//! Where things happen: a frame is read and decoded in [`source`], encoded by the
+//! [`encoder`] (CNN, regions, VLAD; [`pipeline`] runs those stages concurrently over
+//! bounded channels), matched against the [`database`] by the [`matcher`], followed
+//! along the route by the [`sequence`] stage, and written by [`sink::Outputs`];
+//! [`eval`] scores it, [`timing`] measures it. [`config`] resolves pipeline files;
+//! [`commands`] are the CLI's jobs, wiring these parts together.
+//!
+//! Modules lower in that stack never import ones above them.
 
 pub mod cli;
 pub mod cnn;
@@ -26,6 +32,8 @@ pub mod simd;
 pub mod sink;
 pub mod source;
 pub mod tensorfile;
+pub mod timing;
+pub mod variants;
 pub mod vlad;
 
 pub use error::{Error, Result};

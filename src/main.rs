@@ -44,7 +44,7 @@ fn main() -> ExitCode {
             eprintln!("error: {e}");
             ExitCode::from(match e {
                 Error::Damaged { .. } => 3,
-                Error::Interrupted { .. } => 130,
+                Error::Interrupted { .. } | Error::InterruptedBefore { .. } => 130,
                 _ => 1,
             })
         }

@@ -268,6 +268,103 @@ pub fn top_k(scores: &[f32], k: usize, order: &mut Vec<u32>, out: &mut Vec<Candi
     out.extend(order.iter().map(|&r| Candidate { reference: r as usize, score: scores[r as usize] }));
 }
 
+/// Queries are matched in blocks of this many by default: one pass over the database
+/// per block instead of per query (the database is far larger than the caches), while
+/// memory stays bounded whatever the length of the query log.
+pub const BLOCK: usize = 32;
+
+/// One query matched by a [`BlockMatcher`]: what the caller attached to it, its scores
+/// against every reference, and the best candidates.
+#[derive(Debug)]
+pub struct Matched<'a, T> {
+    pub tag: T,
+    pub scores: &'a [f32],
+    /// The best `top_k` references, best first.
+    pub top: &'a [Candidate],
+    /// This query's share of the block's matching time.
+    pub ms: f64,
+}
+
+/// The matcher stage of a stream: queries arrive one by one and are scored in blocks
+/// (GEMMs) against the database, then handed on in arrival order with their scores and
+/// top candidates. Buffers are reused from block to block.
+#[derive(Debug)]
+pub struct BlockMatcher<T> {
+    block_size: usize,
+    top_k: usize,
+    block: Vec<f32>,
+    tags: Vec<T>,
+    scores: Vec<f32>,
+    order: Vec<u32>,
+    top: Vec<Candidate>,
+}
+
+impl<T> BlockMatcher<T> {
+    /// A matcher keeping `top_k` candidates, scoring `block_size` queries at a time.
+    pub fn new(top_k: usize, block_size: usize) -> Self {
+        let block_size = block_size.max(1);
+        BlockMatcher {
+            block_size,
+            top_k: top_k.max(1),
+            block: Vec::new(),
+            tags: Vec::with_capacity(block_size),
+            scores: Vec::new(),
+            order: Vec::new(),
+            top: Vec::new(),
+        }
+    }
+
+    /// Queries waiting for their block.
+    pub fn pending(&self) -> usize {
+        self.tags.len()
+    }
+
+    /// Adds a query; when the block is full, scores it and calls `done` for each of
+    /// its queries in order.
+    pub fn push<E>(
+        &mut self,
+        db: &Database,
+        descriptor: &[f32],
+        tag: T,
+        done: &mut impl FnMut(Matched<'_, T>) -> Result<(), E>,
+    ) -> Result<(), E> {
+        self.block.extend_from_slice(descriptor);
+        self.tags.push(tag);
+        if self.tags.len() >= self.block_size {
+            self.flush(db, done)?;
+        }
+        Ok(())
+    }
+
+    /// Scores the queries waiting (a partial block at the end of a stream).
+    pub fn flush<E>(
+        &mut self,
+        db: &Database,
+        done: &mut impl FnMut(Matched<'_, T>) -> Result<(), E>,
+    ) -> Result<(), E> {
+        if self.tags.is_empty() {
+            return Ok(());
+        }
+        let t = std::time::Instant::now();
+        score_many(db, &self.block, &mut self.scores);
+        let ms = t.elapsed().as_secs_f64() * 1e3 / self.tags.len() as f64;
+        self.block.clear();
+        let refs = db.len();
+        let mut first_error = None;
+        for (i, tag) in self.tags.drain(..).enumerate() {
+            if first_error.is_some() {
+                continue;
+            }
+            let row = &self.scores[i * refs..(i + 1) * refs];
+            top_k(row, self.top_k, &mut self.order, &mut self.top);
+            if let Err(e) = done(Matched { tag, scores: row, top: &self.top, ms }) {
+                first_error = Some(e);
+            }
+        }
+        first_error.map_or(Ok(()), Err)
+    }
+}
+
 /// Matches every query (`m x dim`) against the database, in blocks of queries so the
 /// score matrix stays small whatever the counts.
 pub fn match_all(db: &Database, queries: &[f32], k: usize) -> Vec<Vec<Candidate>> {

@@ -8,9 +8,10 @@
 //! One [`Item`] per frame carries everything the stages fill in (pixels, activations,
 //! regions, descriptor, times); items are recycled through a pool, so in steady state
 //! no stage allocates. Bounded channels give backpressure: memory stays flat whatever
-//! the length of the log. The first error (or Ctrl-C) stops the source; what is in
-//! flight drains; the sink receives every frame before the failing one, and the error
-//! comes back after them.
+//! the length of the log. The first error (or an interrupt) stops the source; what is
+//! in flight drains; the sink receives every frame before the failing one, and the
+//! error comes back after them. Matching, the sequence stage and the outputs run on
+//! the caller's thread, in the sink (see `commands::match_`).
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -24,10 +25,17 @@ use crate::encoder::EncoderSpec;
 use crate::error::{Error, Result};
 use crate::regions::{LayerRegions, RegionExtractor};
 use crate::source::{decode, Frame, FrameSource, RawFrame};
+use crate::timing::{ms_since as ms, FrameTimes};
 use crate::vlad::{Codebook, VladEncoder};
 
-/// Set by the Ctrl-C handler; every running pipeline stops its source when it is.
+/// Set by the signal handler; every running pipeline (by default) stops its source
+/// when it is.
 pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// The cores this process may use: the one place camal asks the machine.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
 
 /// What the pipeline produces per frame.
 #[derive(Debug, Clone)]
@@ -36,17 +44,6 @@ pub enum Product {
     Rows,
     /// The VLAD descriptor.
     Descriptor(Arc<Codebook>),
-}
-
-/// Milliseconds each stage spent on one frame, and the time it waited in queues.
-#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
-pub struct FrameTimes {
-    pub decode: f64,
-    pub cnn: f64,
-    pub regions: f64,
-    pub vlad: f64,
-    /// Time spent in channels between stages (waiting for a free worker).
-    pub queued: f64,
 }
 
 /// One frame on its way through the stages; delivered to the sink in input order.
@@ -69,7 +66,7 @@ pub struct Item {
     sent: Option<Instant>,
 }
 
-/// Workers per stage.
+/// Workers per stage, and how a pass treats bad frames and interrupts.
 #[derive(Debug, Clone, Copy)]
 pub struct Options {
     pub decoders: usize,
@@ -78,17 +75,58 @@ pub struct Options {
     pub vlad: usize,
     /// Threads inside each CNN worker's convolutions.
     pub cnn_threads: usize,
-    /// Frames that cannot be decoded are reported to `on_skip` and left out, instead of
-    /// stopping the pass.
+    /// Frames that cannot be decoded are reported as [`Event::Skipped`] and left out,
+    /// instead of stopping the pass.
     pub skip_bad_frames: bool,
+    /// The flag that interrupts the pass (the signal handler's, unless a test or an
+    /// embedding program brings its own).
+    pub interrupt: &'static AtomicBool,
+}
+
+impl Default for Options {
+    /// One worker per stage but the CNN: one single-threaded CNN worker per core.
+    /// Measured on 2 cores, two single-threaded CNN workers run 1.4x the frames of one
+    /// worker using both cores (small convolutions do not split well).
+    fn default() -> Self {
+        Options::new([0; 5], false)
+    }
 }
 
 impl Options {
-    /// A default split for this machine: one worker per stage, the CNN using every core.
-    pub fn for_machine() -> Options {
-        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        Options { decoders: 1, cnn: 1, regions: 1, vlad: 1, cnn_threads: cores, skip_bad_frames: false }
+    /// Workers `[decoders, cnn, regions, vlad, cnn_threads]`, 0 meaning the default
+    /// ([`Options::default`]'s split for this machine).
+    pub fn new(workers: [usize; 5], skip_bad_frames: bool) -> Options {
+        let [decoders, cnn, regions, vlad, cnn_threads] = workers;
+        let cores = cores();
+        let cnn = if cnn == 0 { cores } else { cnn };
+        Options {
+            decoders: decoders.max(1),
+            cnn,
+            regions: regions.max(1),
+            vlad: vlad.max(1),
+            cnn_threads: if cnn_threads == 0 { (cores / cnn).max(1) } else { cnn_threads },
+            skip_bad_frames,
+            interrupt: &INTERRUPTED,
+        }
     }
+}
+
+/// What a pass runs over and what it produces.
+pub struct Pass<'a> {
+    pub source: &'a dyn FrameSource,
+    /// Which of the source's frames to read, by index.
+    pub keep: &'a (dyn Fn(usize) -> bool + Sync),
+    pub spec: Arc<EncoderSpec>,
+    pub product: Product,
+}
+
+/// Progress of a pass, for a progress bar or a log.
+#[derive(Debug)]
+pub enum Event<'a> {
+    /// A frame reached the sink.
+    Delivered,
+    /// A frame could not be decoded and was left out (`skip_bad_frames`).
+    Skipped(&'a Error),
 }
 
 /// Totals of one pass.
@@ -96,10 +134,6 @@ impl Options {
 pub struct Stats {
     pub frames: usize,
     pub wall_s: f64,
-}
-
-fn ms(t: Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1e3
 }
 
 fn waited(item: &mut Item) {
@@ -144,20 +178,18 @@ fn stage<'s, S, I, W>(
     }
 }
 
-/// Streams the frames of `source` whose index passes `keep` through the stages,
-/// calling `sink` with each finished item in input order. Returns after every
-/// delivered frame; a source, stage or sink error (or Ctrl-C) comes back then.
-#[allow(clippy::too_many_arguments)]
+/// Streams the frames of the pass's source through the stages, calling `sink` with
+/// each finished item in input order and `events` as frames are delivered or skipped.
+/// Returns after every delivered frame; a source, stage or sink error (or an
+/// interrupt) comes back then.
 pub fn run(
-    source: &dyn FrameSource,
-    keep: &(dyn Fn(usize) -> bool + Sync),
-    spec: Arc<EncoderSpec>,
-    product: Product,
-    opts: Options,
-    progress: &indicatif::ProgressBar,
+    pass: Pass<'_>,
+    opts: &Options,
     mut sink: impl FnMut(&Item) -> Result<()>,
-    on_skip: &mut dyn FnMut(&Error),
+    events: &mut dyn FnMut(Event<'_>),
 ) -> Result<Stats> {
+    let Pass { source, keep, spec, product } = pass;
+    let interrupt = opts.interrupt;
     let start = Instant::now();
     let stop = AtomicBool::new(false);
     let source_error: Mutex<Option<Error>> = Mutex::new(None);
@@ -178,7 +210,7 @@ pub fn run(
             s.spawn(move || {
                 let mut seq = 0usize;
                 let res = source.stream(keep, &mut |raw| {
-                    if stop.load(Ordering::Relaxed) || INTERRUPTED.load(Ordering::Relaxed) {
+                    if stop.load(Ordering::Relaxed) || interrupt.load(Ordering::Relaxed) {
                         return false;
                     }
                     let mut item = pool_rx.try_recv().unwrap_or_default();
@@ -262,13 +294,13 @@ pub fn run(
                 }
                 let res = match item.error.take() {
                     Some(e @ (Error::Image { .. } | Error::Message { .. })) if opts.skip_bad_frames => {
-                        on_skip(&e);
+                        events(Event::Skipped(&e));
                         let _ = pool_tx.try_send(item);
                         continue;
                     }
                     Some(e) => Err(e),
                     None => {
-                        progress.inc(1);
+                        events(Event::Delivered);
                         sink(&item)
                     }
                 };
@@ -297,8 +329,221 @@ pub fn run(
     if let Some(e) = source_error.into_inner().unwrap_or_else(|p| p.into_inner()) {
         return Err(e);
     }
-    if INTERRUPTED.load(Ordering::Relaxed) {
+    if interrupt.load(Ordering::Relaxed) {
         return Err(Error::Interrupted { frames: delivered });
     }
     Ok(Stats { frames: delivered, wall_s: start.elapsed().as_secs_f64() })
+}
+
+#[cfg(test)]
+mod tests {
+    //! The pipeline on small fake stages: an in-memory source of tiny PNGs (some
+    //! corrupt), a one-convolution network, regions as the product.
+
+    use std::path::PathBuf;
+    use std::sync::atomic::AtomicUsize;
+
+    use super::*;
+    use crate::cnn::spec::{Activation, ChannelOrder, InputSpec, LayerSpec, NetworkSpec, Op, Padding};
+    use crate::cnn::{Network, WeightSource};
+    use crate::encoder::LayerSetting;
+    use crate::source::Payload;
+
+    struct Ones;
+
+    impl WeightSource for Ones {
+        fn get(&mut self, name: &str) -> Option<(Vec<usize>, Vec<f32>)> {
+            name.ends_with(".weight").then(|| (vec![4, 3, 3, 3], vec![0.05; 108]))
+        }
+    }
+
+    fn spec() -> Arc<EncoderSpec> {
+        let input = InputSpec {
+            height: 16,
+            width: 16,
+            channel_order: ChannelOrder::Rgb,
+            mean: [0.0; 3],
+            std: [1.0 / 255.0; 3],
+        };
+        let net = NetworkSpec {
+            name: "tiny".into(),
+            input: input.clone(),
+            layers: vec![LayerSpec {
+                name: "c".into(),
+                inputs: vec!["input".into()],
+                op: Op::Conv {
+                    out_channels: 4,
+                    kernel: [3, 3],
+                    stride: [1, 1],
+                    padding: Padding::Explicit([1; 4]),
+                    groups: 1,
+                    bias: false,
+                    batch_norm: None,
+                    activation: Activation::Relu,
+                },
+            }],
+        };
+        let network = Network::build(&net, &mut Ones, 16, 16, &["c".to_string()]).unwrap();
+        let layers = [LayerSetting { name: "c".into(), scale: 1.0 }];
+        Arc::new(EncoderSpec::from_network(network, input, &layers, 5, "tiny".into()).unwrap())
+    }
+
+    /// `n` frames as files in a temporary folder; those in `bad` are not images.
+    struct Frames {
+        _dir: tempfile::TempDir,
+        files: Vec<PathBuf>,
+        /// Stop emitting (as a damaged log would) after this many frames.
+        damaged_after: Option<usize>,
+    }
+
+    impl Frames {
+        fn new(n: usize, bad: &[usize]) -> Frames {
+            let dir = tempfile::tempdir().unwrap();
+            let files = (0..n)
+                .map(|i| {
+                    let p = dir.path().join(format!("{i:03}.png"));
+                    if bad.contains(&i) {
+                        std::fs::write(&p, b"not a png").unwrap();
+                    } else {
+                        let img = image::RgbImage::from_fn(12, 10, |x, y| {
+                            image::Rgb([(x * 20 + i as u32) as u8, (y * 25) as u8, (i * 7) as u8])
+                        });
+                        img.save(&p).unwrap();
+                    }
+                    p
+                })
+                .collect();
+            Frames { _dir: dir, files, damaged_after: None }
+        }
+    }
+
+    impl FrameSource for Frames {
+        fn describe(&self) -> String {
+            "frames".into()
+        }
+        fn len_hint(&self) -> Option<usize> {
+            Some(self.files.len())
+        }
+        fn fingerprint(&self) -> String {
+            String::new()
+        }
+        fn stream(&self, keep: &dyn Fn(usize) -> bool, emit: &mut dyn FnMut(RawFrame) -> bool) -> Result<()> {
+            for (i, p) in self.files.iter().enumerate() {
+                if self.damaged_after == Some(i) {
+                    return Err(Error::Damaged { path: "frames".into(), frames: i, reason: "cut".into() });
+                }
+                if keep(i) && !emit(RawFrame { index: i, stamp_ns: i as i64, name: "f".into(), payload: Payload::File(p.clone()) }) {
+                    break;
+                }
+            }
+            Ok(())
+        }
+    }
+
+    fn options(workers: usize, skip: bool, interrupt: &'static AtomicBool) -> Options {
+        let mut o = Options::new([workers, workers, workers, workers, 1], skip);
+        o.interrupt = interrupt;
+        o
+    }
+
+    /// Runs a pass, returning the delivered frame indices, skipped count and result.
+    fn run_pass(
+        src: &Frames,
+        opts: &Options,
+        mut on_item: impl FnMut(&Item) -> Result<()>,
+    ) -> (Vec<usize>, usize, Result<Stats>) {
+        let mut seen = Vec::new();
+        let mut skipped = 0;
+        let pass = Pass { source: src, keep: &|_| true, spec: spec(), product: Product::Rows };
+        let res = run(
+            pass,
+            opts,
+            |item| {
+                seen.push(item.frame.index);
+                on_item(item)
+            },
+            &mut |e| {
+                if let Event::Skipped(_) = e {
+                    skipped += 1
+                }
+            },
+        );
+        (seen, skipped, res)
+    }
+
+    static NEVER: AtomicBool = AtomicBool::new(false);
+
+    #[test]
+    fn frames_arrive_in_order_with_several_workers_per_stage() {
+        let src = Frames::new(40, &[]);
+        for workers in [1, 2, 3] {
+            let (seen, skipped, res) = run_pass(&src, &options(workers, false, &NEVER), |item| {
+                assert_eq!(item.rows.len(), 5 * 4, "N rows of K channels");
+                Ok(())
+            });
+            assert_eq!(res.unwrap().frames, 40);
+            assert_eq!(seen, (0..40).collect::<Vec<_>>(), "{workers} workers per stage");
+            assert_eq!(skipped, 0);
+        }
+    }
+
+    #[test]
+    fn the_first_bad_frame_stops_the_pass_after_every_frame_before_it() {
+        let src = Frames::new(30, &[11, 17]);
+        let (seen, _, res) = run_pass(&src, &options(3, false, &NEVER), |_| Ok(()));
+        assert_eq!(seen, (0..11).collect::<Vec<_>>());
+        let e = res.unwrap_err();
+        assert!(matches!(&e, Error::Image { path, .. } if path.ends_with("011.png")), "{e}");
+    }
+
+    #[test]
+    fn a_sink_error_stops_the_pass_and_comes_back() {
+        let src = Frames::new(30, &[]);
+        let (seen, _, res) = run_pass(&src, &options(2, false, &NEVER), |item| {
+            if item.frame.index == 7 {
+                Err(Error::Usage("sink says no".into()))
+            } else {
+                Ok(())
+            }
+        });
+        assert_eq!(seen, (0..8).collect::<Vec<_>>(), "the failing frame was delivered, nothing after it");
+        assert!(matches!(res, Err(Error::Usage(m)) if m == "sink says no"));
+    }
+
+    #[test]
+    fn bad_frames_are_skipped_and_counted_when_asked() {
+        let src = Frames::new(25, &[3, 4, 20]);
+        let (seen, skipped, res) = run_pass(&src, &options(2, true, &NEVER), |_| Ok(()));
+        assert_eq!(res.unwrap().frames, 22);
+        assert_eq!(skipped, 3);
+        let expected: Vec<usize> = (0..25).filter(|i| ![3, 4, 20].contains(i)).collect();
+        assert_eq!(seen, expected, "indices keep their source positions");
+    }
+
+    #[test]
+    fn a_damaged_source_delivers_the_frames_before_the_damage() {
+        let mut src = Frames::new(20, &[]);
+        src.damaged_after = Some(13);
+        let (seen, _, res) = run_pass(&src, &options(2, false, &NEVER), |_| Ok(()));
+        assert_eq!(seen, (0..13).collect::<Vec<_>>());
+        assert!(matches!(res, Err(Error::Damaged { frames: 13, .. })));
+    }
+
+    #[test]
+    fn an_interrupt_drains_the_frames_in_flight_in_order() {
+        static STOP: AtomicBool = AtomicBool::new(false);
+        let src = Frames::new(200, &[]);
+        let delivered = AtomicUsize::new(0);
+        let (seen, _, res) = run_pass(&src, &options(2, false, &STOP), |item| {
+            if item.frame.index == 5 {
+                STOP.store(true, Ordering::SeqCst);
+            }
+            delivered.fetch_add(1, Ordering::SeqCst);
+            Ok(())
+        });
+        let n = seen.len();
+        assert!((6..200).contains(&n), "stopped early, after the frames in flight: {n}");
+        assert_eq!(seen, (0..n).collect::<Vec<_>>(), "no frame lost or reordered while draining");
+        assert!(matches!(res, Err(Error::Interrupted { frames }) if frames == n));
+    }
 }

@@ -110,10 +110,10 @@ impl TensorFile {
         let mut views = Vec::with_capacity(self.tensors.len());
         for (name, t) in &self.tensors {
             let view = TensorView::new(t.dtype(), t.shape().to_vec(), t.bytes())
-                .map_err(|e| Error::Invalid(format!("tensor {name}: {e}")))?;
+                .map_err(|e| Error::Encode { what: "tensor file", reason: format!("tensor {name}: {e}") })?;
             views.push((name.clone(), view));
         }
-        safetensors::serialize(views, Some(self.metadata.clone())).map_err(|e| Error::Invalid(e.to_string()))
+        safetensors::serialize(views, Some(self.metadata.clone())).map_err(|e| Error::Encode { what: "tensor file", reason: e.to_string() })
     }
 
     /// Writes atomically (temporary file then rename), so an interrupted write never

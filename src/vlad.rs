@@ -216,10 +216,23 @@ impl KMeans {
     /// Trains a codebook on `rows` (`n x dim`): k-means++ seeding, then Lloyd
     /// iterations with parallel assignment.
     pub fn train(&self, rows: &[f32], dim: usize, identity: String) -> Result<(Codebook, KMeansReport)> {
+        self.train_with_progress(rows, dim, identity, &mut |_| true)
+    }
+
+    /// [`KMeans::train`], calling `progress` with the number of finished iterations
+    /// (0 after seeding); training stops with [`crate::Error::Interrupted`] when it
+    /// returns false, so a long training honours Ctrl-C within one iteration.
+    pub fn train_with_progress(
+        &self,
+        rows: &[f32],
+        dim: usize,
+        identity: String,
+        progress: &mut dyn FnMut(usize) -> bool,
+    ) -> Result<(Codebook, KMeansReport)> {
         let n = rows.len() / dim;
         let v = self.words;
         if n < v {
-            return Err(crate::Error::Invalid(format!(
+            return Err(crate::Error::Training(format!(
                 "k-means needs at least {v} training rows for {v} words, got {n} (use more images, or fewer words)"
             )));
         }
@@ -270,6 +283,9 @@ impl KMeans {
         let mut assign = Vec::new();
         let mut report = KMeansReport { iterations: 0, inertia: 0.0, converged: false };
         for it in 0..self.max_iterations {
+            if !progress(it) {
+                return Err(crate::Error::InterruptedBefore { doing: "training the codebook" });
+            }
             cb.assign(rows, &mut dots, &mut assign);
             let mut sums = vec![0.0f64; v * dim];
             let mut counts = vec![0usize; v];

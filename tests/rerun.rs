@@ -36,6 +36,10 @@ fn sample_recording_has_every_entity() {
         .args(["--queries", "50", "--layers", "b9.dw", "b10.dw"])
         .output()
         .unwrap();
+    if check.status.code() == Some(77) {
+        eprintln!("skipped the rerun-sdk check: {}", String::from_utf8_lossy(&check.stdout).trim());
+        return;
+    }
     assert!(
         check.status.success(),
         "{}\n{}",

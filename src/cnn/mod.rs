@@ -126,7 +126,7 @@ impl Network {
             if !needed[i] {
                 continue;
             }
-            let bad = |reason: String| Error::Invalid(format!("layer {:?}: {reason}", l.name));
+            let bad = |reason: String| Error::Layer { layer: l.name.clone(), reason };
             let mut inputs = Vec::new();
             for name in &l.inputs {
                 let id = *by_name.get(name).ok_or_else(|| bad(format!("input {name:?} is not an earlier layer")))?;

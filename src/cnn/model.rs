@@ -118,17 +118,23 @@ impl Model {
             let files = CaffeFiles::discover(&p)?;
             let dir = files.prototxt.parent().unwrap_or(Path::new(".")).display().to_string();
             if files.weights.is_none() {
-                return Err(Error::Invalid(format!(
-                    "{dir}: no .caffemodel beside {} ({})",
-                    files.prototxt.display(),
-                    super::caffe::WEIGHTS_HELP
-                )));
+                return Err(Error::Model {
+                    path: dir.into(),
+                    reason: format!(
+                        "no .caffemodel beside {} ({})",
+                        files.prototxt.display(),
+                        super::caffe::WEIGHTS_HELP
+                    ),
+                });
             }
             if files.mean.is_none() {
-                return Err(Error::Invalid(format!(
-                    "{dir}: no mean file (.npy or .binaryproto) beside {}; name one (or [B, G, R] values) in a pipeline's [model] mean",
-                    files.prototxt.display()
-                )));
+                return Err(Error::Model {
+                    path: dir.into(),
+                    reason: format!(
+                        "no mean file (.npy or .binaryproto) beside {}; name one (or [B, G, R] values) in a pipeline's [model] mean",
+                        files.prototxt.display()
+                    ),
+                });
             }
             // The discovered paths already start at `base`.
             return Self::caffe(&files, Path::new(""));
@@ -181,7 +187,7 @@ impl Model {
         };
         let mut src = FileWeights(file);
         Network::build(&self.spec, &mut src, height, width, outputs).map_err(|e| match e {
-            Error::Invalid(reason) => Error::Model { path: PathBuf::from(&self.source), reason },
+            e @ Error::Layer { .. } => Error::Model { path: PathBuf::from(&self.source), reason: e.to_string() },
             e => e,
         })
     }

@@ -39,7 +39,7 @@ pub fn run(args: &InspectArgs) -> Result<()> {
     let (mut h, mut w) = (model.spec.input.height, model.spec.input.width);
     if let Some(s) = &args.input_size {
         let parsed = s.split_once('x').and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?)));
-        (h, w) = parsed.ok_or_else(|| Error::Invalid(format!("--input-size {s:?}: expected HxW, e.g. 224x224")))?;
+        (h, w) = parsed.ok_or_else(|| Error::Usage(format!("--input-size {s:?}: expected HxW, e.g. 224x224")))?;
     }
     let used: Vec<String> = match pipeline {
         Some(p) => p.layers.into_iter().map(|l| l.name).collect(),

@@ -23,15 +23,21 @@ use crate::config::{Overrides, Pipeline};
 use crate::database::Database;
 use crate::encoder::EncoderSpec;
 use crate::error::{Error, Result};
-use crate::pipeline::{self, FrameTimes, Item, Product};
+use crate::pipeline::{self, Event, Item, Pass, Product};
+use crate::timing::Times;
 use crate::source::{self, FrameSource};
 use crate::vlad::{Codebook, KMeans};
 
 /// A progress bar on stderr; hidden when stderr is not a terminal.
 pub fn progress(len: usize, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len as u64);
-    if let Ok(style) = ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} {per_sec} eta {eta}") {
-        pb.set_style(style.progress_chars("=> "));
+    if let Ok(style) = ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} {rate} eta {eta}") {
+        let style = style
+            .with_key("rate", |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                let _ = write!(w, "{:.1}/s", s.per_sec());
+            })
+            .progress_chars("=> ");
+        pb.set_style(style);
     }
     pb.set_message(what.to_string());
     pb
@@ -42,27 +48,6 @@ pub struct Job {
     pub pipeline: Pipeline,
     pub model: Model,
     pub spec: Arc<EncoderSpec>,
-}
-
-/// Per-frame stage times of one pass.
-#[derive(Debug, Default, Clone)]
-pub struct Times {
-    pub decode: Vec<f64>,
-    pub cnn: Vec<f64>,
-    pub regions: Vec<f64>,
-    pub vlad: Vec<f64>,
-    pub queued: Vec<f64>,
-    pub wall_s: f64,
-}
-
-impl Times {
-    pub fn push(&mut self, t: &FrameTimes) {
-        self.decode.push(t.decode);
-        self.cnn.push(t.cnn);
-        self.regions.push(t.regions);
-        self.vlad.push(t.vlad);
-        self.queued.push(t.queued);
-    }
 }
 
 impl Job {
@@ -108,12 +93,14 @@ impl Job {
         mut sink: impl FnMut(&Item) -> Result<()>,
     ) -> (Result<pipeline::Stats>, usize) {
         let pb = progress(src.len_hint().unwrap_or(0), what);
-        let mut opts = self.pipeline.runtime;
-        opts.skip_bad_frames = self.pipeline.bad_frames == crate::config::BadFrames::Skip;
         let mut skipped = 0;
-        let res = pipeline::run(src, keep, self.spec.clone(), product, opts, &pb, |item| sink(item), &mut |e| {
-            skipped += 1;
-            pb.suspend(|| eprintln!("warning: skipped frame: {e}"));
+        let pass = Pass { source: src, keep, spec: self.spec.clone(), product };
+        let res = pipeline::run(pass, &self.pipeline.runtime, |item| sink(item), &mut |event| match event {
+            Event::Delivered => pb.inc(1),
+            Event::Skipped(e) => {
+                skipped += 1;
+                pb.suspend(|| eprintln!("warning: skipped frame: {e}"));
+            }
         });
         pb.finish_and_clear();
         (res, skipped)
@@ -170,8 +157,13 @@ impl Job {
         });
         match res {
             Ok(_) | Err(Error::Damaged { .. }) if used > 0 => {}
-            Ok(_) => return Err(Error::Invalid(format!("{}: no frames to train a codebook on", images.describe()))),
-            Err(e) => return Err(annotate(e, "while extracting codebook training features")),
+            Ok(_) => {
+                return Err(Error::Input {
+                    path: images.describe().into(),
+                    reason: "no frames to train a codebook on".into(),
+                })
+            }
+            Err(e) => return Err(e),
         }
         let count = rows.len() / dim;
         if count > v.train_rows {
@@ -186,7 +178,14 @@ impl Job {
         }
         let km = KMeans { words: v.words, max_iterations: v.iterations, seed: v.seed, ..KMeans::default() };
         let t = Instant::now();
-        let (cb, rep) = km.train(&rows, dim, self.training_key(images))?;
+        let pb = progress(v.iterations, "k-means");
+        let interrupt = self.pipeline.runtime.interrupt;
+        let trained = km.train_with_progress(&rows, dim, self.training_key(images), &mut |it| {
+            pb.set_position(it as u64);
+            !interrupt.load(std::sync::atomic::Ordering::Relaxed)
+        });
+        pb.finish_and_clear();
+        let (cb, rep) = trained?;
         eprintln!(
             "codebook: {} words from {} regional features of {} frames, {} k-means iterations{} in {:.1} s",
             v.words,
@@ -277,7 +276,7 @@ impl Job {
         });
         times.wall_s = res?.wall_s;
         if db.is_empty() {
-            return Err(Error::Invalid(format!("{}: no reference frames", reference.describe())));
+            return Err(Error::Input { path: reference.describe().into(), reason: "no reference frames".into() });
         }
         Ok((db, times))
     }
@@ -296,13 +295,5 @@ impl Job {
         db.save(path)?;
         eprintln!("database: {} references encoded in {:.1} s, saved to {}", db.len(), times.wall_s, path.display());
         Ok(db)
-    }
-}
-
-/// Adds what the program was doing to an error's message.
-fn annotate(e: Error, doing: &str) -> Error {
-    match e {
-        Error::Invalid(m) => Error::Invalid(format!("{m} ({doing})")),
-        e => e,
     }
 }

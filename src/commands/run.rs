@@ -15,12 +15,12 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let cb = Arc::new(job.codebook()?);
     let mut db = job.database(&cb, &out.join("reference.camaldb"))?;
     db.set_storage(job.pipeline.storage);
-    let (summary, res) = match_and_report(&job, &db, &cb)?;
-    print_summary(&summary, args.json);
+    let outcome = match_and_report(&job, &db, &cb)?;
+    print_summary(&outcome.summary, args.json);
     if !args.json {
         let mcap =
             if job.pipeline.write_mcap { format!(", {}", out.join("results.mcap").display()) } else { String::new() };
         println!("wrote {}, {}{mcap}", out.join("matches.csv").display(), out.join("summary.json").display());
     }
-    res
+    outcome.result()
 }

@@ -1,6 +1,7 @@
 //! Attention heatmaps: where the network looked. The selected regions of each layer,
 //! weighted by energy, are summed over their boxes on the feature grid, upsampled to
-//! the image and blended over it as a colour map.
+//! the image and blended over it as a colour map. The MCAP heatmaps and the Rerun
+//! attention layers share the grid, the colour map and the JPEG encoder defined here.
 
 use crate::cnn::Shape;
 use crate::error::{Error, Result};
@@ -15,10 +16,39 @@ pub struct AttentionRenderer {
     rgb: Vec<u8>,
 }
 
-/// The "turbo"-like colour of `t` in 0..1 (blue, cyan, yellow, red).
-fn colour(t: f32) -> [f32; 3] {
+/// The "turbo"-like colour of `t` in 0..1 (blue, cyan, yellow, red), channels in 0..1.
+pub fn colour(t: f32) -> [f32; 3] {
     let c = |x: f32| (1.5 - (4.0 * t - x).abs()).clamp(0.0, 1.0);
     [c(3.0), c(2.0), c(1.0)]
+}
+
+/// [`colour`] as 8-bit RGB.
+pub fn colour8(t: f32) -> [u8; 3] {
+    colour(t).map(|c| (c * 255.0) as u8)
+}
+
+/// The attention of one layer on its feature grid (`shape.h x shape.w`, into `grid`):
+/// each selected region adds its energy over its box. Returns the grid's maximum.
+pub fn grid(layer: &LayerRegions, shape: Shape, grid: &mut Vec<f32>) -> f32 {
+    grid.clear();
+    grid.resize(shape.h * shape.w, 0.0);
+    for r in &layer.regions {
+        let [y0, x0, y1, x1] = r.bbox.map(|v| v as usize);
+        for y in y0..y1.min(shape.h) {
+            for x in x0..x1.min(shape.w) {
+                grid[y * shape.w + x] += r.energy;
+            }
+        }
+    }
+    grid.iter().fold(0f32, |m, v| m.max(*v))
+}
+
+/// Encodes RGB8 pixels as a JPEG (quality 80) into `out`.
+pub fn encode_jpeg(rgb: &[u8], width: usize, height: usize, out: &mut Vec<u8>) -> Result<()> {
+    out.clear();
+    let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut *out, 80);
+    image::ImageEncoder::write_image(enc, rgb, width as u32, height as u32, image::ExtendedColorType::Rgb8)
+        .map_err(|e| Error::Encode { what: "JPEG image", reason: e.to_string() })
 }
 
 impl AttentionRenderer {
@@ -33,17 +63,7 @@ impl AttentionRenderer {
         self.heat.clear();
         self.heat.resize(w * h, 0.0);
         for (l, s) in layers.iter().zip(shapes) {
-            self.grid.clear();
-            self.grid.resize(s.h * s.w, 0.0);
-            for r in &l.regions {
-                let [y0, x0, y1, x1] = r.bbox.map(|v| v as usize);
-                for y in y0..y1.min(s.h) {
-                    for x in x0..x1.min(s.w) {
-                        self.grid[y * s.w + x] += r.energy;
-                    }
-                }
-            }
-            let max = self.grid.iter().fold(0f32, |m, v| m.max(*v));
+            let max = grid(l, *s, &mut self.grid);
             if max <= 0.0 {
                 continue;
             }
@@ -86,15 +106,6 @@ impl AttentionRenderer {
                 self.rgb.push(v.round().clamp(0.0, 255.0) as u8);
             }
         }
-        out.clear();
-        let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut *out, 80);
-        image::ImageEncoder::write_image(
-            enc,
-            &self.rgb,
-            frame.width as u32,
-            frame.height as u32,
-            image::ExtendedColorType::Rgb8,
-        )
-        .map_err(|e| Error::Invalid(format!("cannot encode attention heatmap: {e}")))
+        encode_jpeg(&self.rgb, frame.width, frame.height, out)
     }
 }

@@ -1,19 +1,15 @@
-//! `matches.csv`: one row per query, streamed as results come.
+//! `matches.csv`: one row per query, streamed as results come. `reference_index`,
+//! `score` and the `top_*` lists are the final answer (with the sequence stage on: its
+//! match, confidence and candidates); `image_*` the single-image match.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use super::QueryResult;
 use crate::error::{Error, Result};
-use crate::matcher::Candidate;
 
-/// One query's result.
-#[derive(Debug, Clone)]
-pub struct QueryResult {
-    pub query_index: usize,
-    pub query_stamp_ns: i64,
-    /// Best first.
-    pub top: Vec<Candidate>,
-}
+/// The header line.
+pub const HEADER: &str = "query_index,query_stamp_ns,reference_index,reference_stamp_ns,score,top_references,top_scores,image_reference_index,image_score";
 
 /// The `matches.csv` writer.
 pub struct MatchesCsv {
@@ -26,26 +22,28 @@ impl MatchesCsv {
     pub fn create(path: &Path) -> Result<MatchesCsv> {
         let f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
         let mut w = std::io::BufWriter::new(f);
-        writeln!(w, "query_index,query_stamp_ns,reference_index,reference_stamp_ns,score,top_references,top_scores")
-            .map_err(|e| Error::io(path, e))?;
+        writeln!(w, "{HEADER}").map_err(|e| Error::io(path, e))?;
         Ok(MatchesCsv { path: path.to_path_buf(), w })
     }
 
     /// Writes one query's row.
     pub fn write(&mut self, r: &QueryResult, reference_stamps: &[i64]) -> Result<()> {
-        let best = r.top[0];
-        let refs: Vec<String> = r.top.iter().map(|c| c.reference.to_string()).collect();
-        let scores: Vec<String> = r.top.iter().map(|c| format!("{:.6}", c.score)).collect();
+        let (best, image) = (r.best(), r.image_best());
+        let refs: Vec<String> = r.top().iter().map(|c| c.reference.to_string()).collect();
+        let scores: Vec<String> = r.top().iter().map(|c| format!("{:.6}", c.score)).collect();
+        let stamp = |i: usize| reference_stamps.get(i).copied().unwrap_or(-1);
         writeln!(
             self.w,
-            "{},{},{},{},{:.6},{},{}",
+            "{},{},{},{},{:.6},{},{},{},{:.6}",
             r.query_index,
             r.query_stamp_ns,
             best.reference,
-            reference_stamps[best.reference],
+            stamp(best.reference),
             best.score,
             refs.join(";"),
-            scores.join(";")
+            scores.join(";"),
+            image.reference,
+            image.score
         )
         .map_err(|e| Error::io(&self.path, e))
     }

@@ -1,162 +1,104 @@
-//! Where results go: `matches.csv` ([`csv`]), `results.mcap` ([`mcap`]), attention
-//! heatmaps ([`attention`]), and here `summary.json` and the printed report.
+//! Where results go. [`Outputs`] takes every query's final answer, in frame order, and
+//! fans it out to the writers: `matches.csv` ([`csv`]), `results.mcap` ([`mcap`],
+//! with attention heatmaps from [`attention`]), the Rerun recordings ([`review`]),
+//! then evaluates and writes `summary.json` ([`summary`]) when the stream ends.
+//!
+//! The types shared by the writers live here: [`QueryResult`] (one query's answer),
+//! [`MatchView`] (what the review shows of it) and [`RerunTarget`].
 
 pub mod attention;
 pub mod csv;
 pub mod mcap;
+mod outputs;
 #[cfg(feature = "rerun")]
 pub mod rerun;
 pub mod review;
+pub mod summary;
 
-use std::path::Path;
+use std::path::PathBuf;
 
-use serde::Serialize;
+pub use outputs::{Outcome, OutputPaths, Outputs, RunFacts};
+pub use summary::{Quality, Summary};
 
-use crate::error::{Error, Result};
-use crate::eval::Metrics;
+use crate::matcher::Candidate;
+use crate::timing::FrameTimes;
 
-/// Per-stage times in milliseconds (medians over frames), METHOD.md 3.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
-pub struct Timing {
-    /// M_f: CNN forward per frame.
-    pub cnn: f64,
-    /// M_e: region extraction per frame.
-    pub regions: f64,
-    /// M_v: VLAD encoding per frame.
-    pub vlad: f64,
-    /// t_e = M_f + M_e + M_v.
-    pub encode: f64,
-    /// M_m: one descriptor comparison (single-query matching time / references).
-    pub match_per_reference: f64,
-    /// M_q = t_e + M_m * R.
-    pub retrieval: f64,
-    /// Reading and decoding one image.
-    pub decode: f64,
-    /// Time a frame waited in the pipeline's queues.
-    pub queued: f64,
+/// Where a Rerun recording goes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RerunTarget {
+    /// An `.rrd` file.
+    Save(PathBuf),
+    /// A running viewer (gRPC proxy URL; None: the viewer's local default).
+    Connect(Option<String>),
+    /// Start the `rerun` viewer found on PATH and stream to it.
+    Spawn,
 }
 
-/// `summary.json`.
-#[derive(Debug, Clone, Serialize)]
-pub struct Summary {
-    pub queries: usize,
-    pub references: usize,
-    pub recall_at: Option<std::collections::BTreeMap<String, f64>>,
-    pub auc_pr: Option<f64>,
-    pub extended_precision: Option<f64>,
-    pub timing_ms: Timing,
-    pub frames_per_second: f64,
-    pub descriptor_floats: usize,
-    pub model: String,
-    pub pipeline: String,
-    /// Frames that could not be decoded and were skipped (`--bad-frames skip`).
-    pub skipped_frames: usize,
-    /// Set when the query log was damaged: results cover the frames before the damage.
-    pub input_damage: Option<String>,
+/// The sequence stage's answer for one query.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SequenceAnswer {
+    /// The reference the robot is at.
+    pub reference: usize,
+    /// The probability that `reference` is right, in 0..1 (0.5 or more: confident).
+    pub confidence: f32,
+    /// Candidates ranked by the sequence belief, best first (scores are posterior
+    /// probabilities).
+    pub top: Vec<Candidate>,
 }
 
-impl Summary {
-    pub fn new(queries: usize, references: usize, metrics: Option<&Metrics>, timing: Timing) -> Summary {
-        Summary {
-            queries,
-            references,
-            recall_at: metrics.map(|m| m.recall_at.iter().map(|(n, r)| (n.to_string(), *r)).collect()),
-            auc_pr: metrics.map(|m| m.auc_pr),
-            extended_precision: metrics.map(|m| m.extended_precision),
-            timing_ms: timing,
-            frames_per_second: 0.0,
-            descriptor_floats: 0,
-            model: String::new(),
-            pipeline: String::new(),
-            skipped_frames: 0,
-            input_damage: None,
+/// One query's answer, as the outputs write it.
+#[derive(Debug, Clone, Default)]
+pub struct QueryResult {
+    /// Position in the stream (the `frame` timeline).
+    pub seq: usize,
+    /// The frame's index in its traverse.
+    pub query_index: usize,
+    pub query_stamp_ns: i64,
+    /// Topic or file name.
+    pub source: String,
+    pub times: FrameTimes,
+    /// The single-image candidates, best first (cosine scores).
+    pub image_top: Vec<Candidate>,
+    /// The sequence stage's answer, when it is on.
+    pub sequence: Option<SequenceAnswer>,
+}
+
+impl QueryResult {
+    /// The final answer's candidates: the sequence stage's when on, else the image's.
+    pub fn top(&self) -> &[Candidate] {
+        match &self.sequence {
+            Some(s) => &s.top,
+            None => &self.image_top,
         }
     }
 
-    pub fn write(&self, path: &Path) -> Result<()> {
-        let json = serde_json::to_string_pretty(self).map_err(|e| Error::Invalid(e.to_string()))?;
-        std::fs::write(path, json + "\n").map_err(|e| Error::io(path, e))
+    /// The final answer and its score (the confidence with the sequence stage on).
+    pub fn best(&self) -> Candidate {
+        match &self.sequence {
+            Some(s) => Candidate { reference: s.reference, score: s.confidence },
+            None => self.image_top.first().copied().unwrap_or(Candidate { reference: 0, score: f32::NAN }),
+        }
     }
 
-    /// The summary as a Markdown table, for the Rerun recording.
-    pub fn markdown(&self) -> String {
-        let t = &self.timing_ms;
-        let mut s = String::from("# camal run\n\n| | |\n|---|---|\n");
-        s += &format!("| queries | {} |\n| references | {} |\n", self.queries, self.references);
-        if let Some(r) = &self.recall_at {
-            for k in ["1", "5", "10"] {
-                s += &format!("| R@{k} | {:.3} |\n", r[k]);
-            }
-            s += &format!(
-                "| AUC-PR | {:.3} |\n| EP | {:.3} |\n",
-                self.auc_pr.unwrap_or(0.0),
-                self.extended_precision.unwrap_or(0.0)
-            );
-        }
-        for (k, v) in [
-            ("M_f (CNN)", t.cnn),
-            ("M_e (regions)", t.regions),
-            ("M_v (VLAD)", t.vlad),
-            ("t_e (encode)", t.encode),
-            ("M_q (retrieval)", t.retrieval),
-        ] {
-            s += &format!("| {k} | {v:.2} ms |\n");
-        }
-        s += &format!(
-            "| M_m (per reference) | {:.5} ms |\n| throughput | {:.1} frames/s |\n",
-            t.match_per_reference, self.frames_per_second
-        );
-        s += &format!("\nmodel: {}\n\npipeline: {}\n", self.model, self.pipeline);
-        s
-    }
-
-    /// The human report printed at the end of a run.
-    pub fn report(&self) -> String {
-        let mut s = String::new();
-        s += &format!("queries {}   references {}\n", self.queries, self.references);
-        match &self.recall_at {
-            Some(r) => {
-                s += &format!(
-                    "R@1 {:.3}   R@5 {:.3}   R@10 {:.3}   AUC-PR {:.3}   EP {:.3}\n",
-                    r["1"],
-                    r["5"],
-                    r["10"],
-                    self.auc_pr.unwrap_or(0.0),
-                    self.extended_precision.unwrap_or(0.0)
-                );
-            }
-            None => s += "no ground truth: recognition quality not evaluated\n",
-        }
-        let t = &self.timing_ms;
-        s += &format!(
-            "per frame (median ms): M_f {:.2}  M_e {:.2}  M_v {:.2}  t_e {:.2}  M_m {:.5}/reference  M_q {:.2} (R = {})\n",
-            t.cnn, t.regions, t.vlad, t.encode, t.match_per_reference, t.retrieval, self.references
-        );
-        s += &format!(
-            "throughput {:.1} frames/s (decode {:.2} ms/frame, queued {:.2} ms/frame)\n",
-            self.frames_per_second, t.decode, t.queued
-        );
-        if self.skipped_frames > 0 {
-            s += &format!("skipped {} undecodable frames\n", self.skipped_frames);
-        }
-        if let Some(d) = &self.input_damage {
-            s += &format!("input damaged: {d}\n");
-        }
-        s
+    /// The single-image best match.
+    pub fn image_best(&self) -> Candidate {
+        self.image_top.first().copied().unwrap_or(Candidate { reference: 0, score: f32::NAN })
     }
 }
 
-/// Median of a sample (0 when empty).
-pub fn median(v: &[f64]) -> f64 {
-    if v.is_empty() {
-        return 0.0;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let n = s.len();
-    if n % 2 == 1 {
-        s[n / 2]
-    } else {
-        (s[n / 2 - 1] + s[n / 2]) / 2.0
-    }
+/// One query's match, as the review shows it.
+#[derive(Debug, Clone, Copy)]
+pub struct MatchView<'a> {
+    /// Position of the query in the stream (the `frame` timeline).
+    pub seq: usize,
+    pub stamp_ns: i64,
+    /// The final answer and its score.
+    pub best: usize,
+    pub score: f32,
+    /// The second best score (NaN with one reference).
+    pub runner_up: f32,
+    /// Whether the best reference is right, when there is ground truth.
+    pub correct: Option<bool>,
+    /// The sequence confidence, when the stage is on.
+    pub confidence: Option<f32>,
 }

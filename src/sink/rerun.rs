@@ -8,29 +8,22 @@
 //! `match/score`, `match/runner_up`, `match/correct`, `match/reference_index`,
 //! `timing/<stage>`, `eval/pr_curve`, `eval/summary`, `eval/similarity`.
 
-use super::review::MatchView;
+use super::attention::{colour8 as colour, encode_jpeg, grid};
+use super::{MatchView, RerunTarget as Target};
 use crate::cnn::Shape;
 use crate::error::{Error, Result};
-use crate::pipeline::FrameTimes;
 use crate::regions::LayerRegions;
 use crate::source::Frame;
+use crate::timing::FrameTimes;
 
-pub use crate::config::RerunTarget as Target;
-
-fn rr_err(e: impl std::fmt::Display) -> Error {
-    Error::Invalid(format!("rerun: {e}"))
+fn rr_err<E: std::error::Error + Send + Sync + 'static>(e: E) -> Error {
+    Error::Rerun { what: "cannot log to the recording".into(), source: Box::new(e) }
 }
 
 /// How many of each layer's strongest regions are drawn as boxes.
 const BOXES: usize = 12;
 /// The similarity matrix image is at most this many pixels a side.
 const SIM_MAX: usize = 512;
-
-/// The colour of `t` in 0..1 (blue, cyan, yellow, red).
-fn colour(t: f32) -> [u8; 3] {
-    let c = |x: f32| ((1.5 - (4.0 * t - x).abs()).clamp(0.0, 1.0) * 255.0) as u8;
-    [c(3.0), c(2.0), c(1.0)]
-}
 
 /// A recording being written.
 pub struct RerunSink {
@@ -39,6 +32,7 @@ pub struct RerunSink {
     shapes: Vec<Shape>,
     jpeg: Vec<u8>,
     heat: Vec<u8>,
+    grid: Vec<f32>,
     references: usize,
     /// Max-pooled similarity matrix, `sim_rows x sim_cols`.
     sim: Vec<f32>,
@@ -67,14 +61,22 @@ impl RerunSink {
                 if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
                     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
                 }
-                builder.save(p).map_err(|e| Error::Invalid(format!("{}: cannot write recording: {e}", p.display())))?
+                builder.save(p).map_err(|e| Error::Rerun {
+                    what: format!("{}: cannot write the recording", p.display()),
+                    source: Box::new(e),
+                })?
             }
-            Target::Connect(None) => builder.connect_grpc().map_err(rr_err)?,
-            Target::Connect(Some(url)) => builder.connect_grpc_opts(url.clone()).map_err(rr_err)?,
-            Target::Spawn => builder.spawn().map_err(|e| {
-                Error::Invalid(format!(
-                    "rerun: cannot start the viewer (is `rerun` on PATH? pip install rerun-sdk==0.36.3): {e}"
-                ))
+            Target::Connect(None) => builder.connect_grpc().map_err(|e| Error::Rerun {
+                what: "cannot connect to the viewer at its default address".into(),
+                source: Box::new(e),
+            })?,
+            Target::Connect(Some(url)) => builder.connect_grpc_opts(url.clone()).map_err(|e| Error::Rerun {
+                what: format!("cannot connect to the viewer at {url}"),
+                source: Box::new(e),
+            })?,
+            Target::Spawn => builder.spawn().map_err(|e| Error::Rerun {
+                what: "cannot start the viewer (is `rerun` on PATH? pip install rerun-sdk==0.36.3)".into(),
+                source: Box::new(e),
             })?,
         };
         let sim_rows = expected_queries.clamp(1, SIM_MAX);
@@ -85,6 +87,7 @@ impl RerunSink {
             shapes: shapes.to_vec(),
             jpeg: Vec::new(),
             heat: Vec::new(),
+            grid: Vec::new(),
             references,
             sim: vec![f32::NEG_INFINITY; sim_rows * sim_cols],
             sim_rows,
@@ -124,25 +127,18 @@ impl RerunSink {
             .map_err(rr_err)
     }
 
-    fn encode_jpeg(rgb: &[u8], w: usize, h: usize, out: &mut Vec<u8>) -> Result<()> {
-        out.clear();
-        let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut *out, 80);
-        image::ImageEncoder::write_image(enc, rgb, w as u32, h as u32, image::ExtendedColorType::Rgb8)
-            .map_err(|e| Error::Invalid(format!("cannot encode JPEG: {e}")))
-    }
-
     /// A JPEG thumbnail (at most 320 pixels wide) of a reference frame, to show it
     /// when it is matched.
     pub fn thumbnail(f: &Frame) -> Result<Vec<u8>> {
         let mut out = Vec::new();
         if f.width > 320 {
             let img = image::RgbImage::from_raw(f.width as u32, f.height as u32, f.rgb.clone())
-                .ok_or_else(|| Error::Invalid("frame size does not match its pixels".into()))?;
+                .ok_or(Error::Encode { what: "thumbnail", reason: "frame size does not match its pixels".into() })?;
             let h = (f.height * 320 / f.width).max(1) as u32;
             let small = image::imageops::resize(&img, 320, h, image::imageops::FilterType::Triangle);
-            Self::encode_jpeg(small.as_raw(), 320, h as usize, &mut out)?;
+            encode_jpeg(small.as_raw(), 320, h as usize, &mut out)?;
         } else {
-            Self::encode_jpeg(&f.rgb, f.width, f.height, &mut out)?;
+            encode_jpeg(&f.rgb, f.width, f.height, &mut out)?;
         }
         Ok(out)
     }
@@ -155,7 +151,7 @@ impl RerunSink {
     /// Logs a query frame: its image and the attention of each layer.
     pub fn log_query(&mut self, seq: usize, frame: &Frame, layers: &[LayerRegions]) -> Result<()> {
         self.set_time(seq, frame.stamp_ns);
-        Self::encode_jpeg(&frame.rgb, frame.width, frame.height, &mut self.jpeg)?;
+        encode_jpeg(&frame.rgb, frame.width, frame.height, &mut self.jpeg)?;
         self.rec
             .log(
                 "query/image",
@@ -165,18 +161,9 @@ impl RerunSink {
         for ((name, l), s) in self.layer_names.iter().zip(layers).zip(&self.shapes) {
             // The heat map at feature-grid resolution, coloured, alpha = heat; a scale
             // transform lays it over the image, and the boxes (children) follow it.
-            let mut grid = vec![0f32; s.h * s.w];
-            for r in &l.regions {
-                let [y0, x0, y1, x1] = r.bbox.map(|v| v as usize);
-                for y in y0..y1.min(s.h) {
-                    for x in x0..x1.min(s.w) {
-                        grid[y * s.w + x] += r.energy;
-                    }
-                }
-            }
-            let max = grid.iter().fold(0f32, |m, v| m.max(*v)).max(f32::MIN_POSITIVE);
+            let max = grid(l, *s, &mut self.grid).max(f32::MIN_POSITIVE);
             self.heat.clear();
-            for v in &grid {
+            for v in &self.grid {
                 let t = v / max;
                 let [r, g, b] = colour(t);
                 self.heat.extend_from_slice(&[r, g, b, (t * 190.0) as u8]);
@@ -207,10 +194,20 @@ impl RerunSink {
         Ok(())
     }
 
-    /// Logs a query's match: the best reference's image, the scores, correctness, the
-    /// best reference index; and remembers the scores for the similarity matrix.
+    /// Remembers a query's scores for the similarity matrix (max-pooled).
+    pub fn add_scores(&mut self, seq: usize, scores: &[f32]) {
+        let row = (seq * self.sim_rows / self.expected_queries).min(self.sim_rows - 1);
+        for (r, &s) in scores.iter().enumerate() {
+            let col = r * self.sim_cols / self.references.max(1);
+            let cell = &mut self.sim[row * self.sim_cols + col.min(self.sim_cols - 1)];
+            *cell = cell.max(s);
+        }
+    }
+
+    /// Logs a query's answer: the best reference's image, the scores, correctness, the
+    /// best reference index, and the sequence confidence.
     pub fn log_match(&mut self, m: &MatchView) -> Result<()> {
-        let MatchView { seq, stamp_ns, best, score, runner_up, correct, scores } = *m;
+        let MatchView { seq, stamp_ns, best, score, runner_up, correct, confidence } = *m;
         self.set_time(seq, stamp_ns);
         if let Some(img) = self.reference_images.get(best) {
             self.rec
@@ -226,26 +223,16 @@ impl RerunSink {
         if let Some(c) = correct {
             self.rec.log("match/correct", &rerun::Scalars::single(if c { 1.0 } else { 0.0 })).map_err(rr_err)?;
         }
-        let row = (seq * self.sim_rows / self.expected_queries).min(self.sim_rows - 1);
-        for (r, &s) in scores.iter().enumerate() {
-            let col = r * self.sim_cols / self.references.max(1);
-            let cell = &mut self.sim[row * self.sim_cols + col.min(self.sim_cols - 1)];
-            *cell = cell.max(s);
+        if let Some(c) = confidence {
+            self.rec.log("match/confidence", &rerun::Scalars::single(c as f64)).map_err(rr_err)?;
         }
         Ok(())
     }
 
     /// Logs a frame's stage times.
-    pub fn log_timing(&self, seq: usize, stamp_ns: i64, t: &FrameTimes, match_ms: f64) -> Result<()> {
+    pub fn log_timing(&self, seq: usize, stamp_ns: i64, t: &FrameTimes) -> Result<()> {
         self.set_time(seq, stamp_ns);
-        for (k, v) in [
-            ("decode", t.decode),
-            ("cnn", t.cnn),
-            ("regions", t.regions),
-            ("vlad", t.vlad),
-            ("match", match_ms),
-            ("queued", t.queued),
-        ] {
+        for (k, v) in t.stages() {
             self.rec.log(format!("timing/{k}").as_str(), &rerun::Scalars::single(v)).map_err(rr_err)?;
         }
         Ok(())

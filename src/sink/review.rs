@@ -5,31 +5,13 @@
 use std::sync::Arc;
 
 use crate::cnn::Shape;
-use crate::config::RerunTarget;
-#[cfg(not(feature = "rerun"))]
-use crate::error::Error;
+use super::{MatchView, RerunTarget};
 use crate::error::Result;
-use crate::pipeline::{FrameTimes, Item};
+use crate::pipeline::Item;
+use crate::timing::FrameTimes;
 #[cfg(feature = "rerun")]
 use crate::source;
 use crate::source::FrameSource;
-
-/// One query's match, as the review shows it.
-#[derive(Debug, Clone, Copy)]
-pub struct MatchView<'a> {
-    /// Position of the query in the stream (the `frame` timeline).
-    pub seq: usize,
-    pub stamp_ns: i64,
-    /// The best reference and its score.
-    pub best: usize,
-    pub score: f32,
-    /// The second best score (NaN with one reference).
-    pub runner_up: f32,
-    /// Whether the best reference is right, when there is ground truth.
-    pub correct: Option<bool>,
-    /// The query's scores against every reference.
-    pub scores: &'a [f32],
-}
 
 /// Zero or more open recordings.
 #[derive(Default)]
@@ -81,10 +63,9 @@ impl Review {
         {
             // A pipeline file that asks for a recording still runs on such a build.
             let _ = (reference, layer_names, shapes, expected_queries);
-            let why = Error::Invalid(
-                "this camal was built without the `rerun` feature (rebuild with default features)".into(),
+            eprintln!(
+                "warning: no Rerun recording: this camal was built without the `rerun` feature (rebuild with default features)"
             );
-            eprintln!("warning: no Rerun recording: {why}");
             Ok(Review::default())
         }
     }
@@ -107,14 +88,24 @@ impl Review {
         Ok(())
     }
 
-    /// A query's match and its stage times.
-    pub fn matched(&mut self, m: &MatchView, times: &FrameTimes, match_ms: f64) -> Result<()> {
+    /// A query's scores against every reference, as they are computed (the
+    /// similarity matrix).
+    pub fn scores(&mut self, seq: usize, row: &[f32]) {
+        #[cfg(feature = "rerun")]
+        for s in &mut self.sinks {
+            s.add_scores(seq, row);
+        }
+        let _ = (seq, row);
+    }
+
+    /// A query's final answer and its stage times.
+    pub fn matched(&mut self, m: &MatchView, times: &FrameTimes) -> Result<()> {
         #[cfg(feature = "rerun")]
         for s in &mut self.sinks {
             s.log_match(m)?;
-            s.log_timing(m.seq, m.stamp_ns, times, match_ms)?;
+            s.log_timing(m.seq, m.stamp_ns, times)?;
         }
-        let _ = (m, times, match_ms);
+        let _ = (m, times);
         Ok(())
     }
 

@@ -27,7 +27,7 @@ impl ImageFolder {
     pub fn open(root: &Path) -> Result<ImageFolder> {
         if !root.is_dir() {
             let reason = if root.exists() { "is not a folder of images" } else { "does not exist" };
-            return Err(Error::Invalid(format!("{}: {reason}", root.display())));
+            return Err(Error::Input { path: root.to_path_buf(), reason: reason.into() });
         }
         let mut files = Vec::new();
         for entry in std::fs::read_dir(root).map_err(|e| Error::io(root, e))? {
@@ -41,6 +41,14 @@ impl ImageFolder {
         }
         files.sort_by(|a, b| a.file_name().cmp(&b.file_name()));
         Ok(ImageFolder { root: root.to_path_buf(), files })
+    }
+
+    /// Keeps every `n`-th image (the first, the n+1-th, ...); frame indices are
+    /// positions after this selection, as for logs.
+    pub fn keep_every(&mut self, n: usize) {
+        if n > 1 {
+            self.files = self.files.iter().step_by(n).cloned().collect();
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -57,17 +65,7 @@ impl ImageFolder {
         use sha2::{Digest, Sha256};
         let mut h = Sha256::new();
         for f in &self.files {
-            // Canonical, so the same folder named by another relative path matches.
-            let canon = std::fs::canonicalize(f).unwrap_or_else(|_| f.clone());
-            h.update(canon.to_string_lossy().as_bytes());
-            if let Ok(m) = std::fs::metadata(f) {
-                h.update(m.len().to_le_bytes());
-                if let Ok(t) = m.modified() {
-                    if let Ok(d) = t.duration_since(std::time::UNIX_EPOCH) {
-                        h.update(d.as_nanos().to_le_bytes());
-                    }
-                }
-            }
+            super::hash_file_identity(&mut h, f);
         }
         format!("sha256:{:x}", h.finalize())
     }

@@ -229,7 +229,7 @@ impl McapLog {
         self.selected = chosen.iter().filter_map(|c| Some((c.id, c.kind?))).collect();
         if let (Some(s), Some(e)) = (sel.start_s, sel.end_s) {
             if e <= s {
-                return Err(Error::Invalid(format!("--end ({e} s) must be after --start ({s} s)")));
+                return Err(Error::Usage(format!("--end ({e} s) must be after --start ({s} s)")));
             }
         }
         self.selection = Selection { every: sel.every.max(1), ..sel.clone() };
@@ -376,15 +376,7 @@ impl FrameSource for McapLog {
 
     fn fingerprint(&self) -> String {
         let mut h = Sha256::new();
-        // Canonical, so the same log named by another relative path is the same input.
-        let canon = std::fs::canonicalize(&self.path).unwrap_or_else(|_| self.path.clone());
-        h.update(canon.to_string_lossy().as_bytes());
-        h.update((self.map.len() as u64).to_le_bytes());
-        if let Ok(m) = std::fs::metadata(&self.path).and_then(|m| m.modified()) {
-            if let Ok(d) = m.duration_since(std::time::UNIX_EPOCH) {
-                h.update(d.as_nanos().to_le_bytes());
-            }
-        }
+        super::hash_file_identity(&mut h, &self.path);
         h.update(format!("{:?}{:?}", self.selected.keys().collect::<Vec<_>>(), self.selection).as_bytes());
         format!("sha256:{:x}", h.finalize())
     }

@@ -65,6 +65,20 @@ pub trait FrameSource: Sync {
     fn stream(&self, keep: &dyn Fn(usize) -> bool, emit: &mut dyn FnMut(RawFrame) -> bool) -> Result<()>;
 }
 
+/// Feeds a file's identity for cache checks into `h`: its canonical path (so the same
+/// file named by another relative path matches), size and modification time.
+fn hash_file_identity(h: &mut sha2::Sha256, path: &Path) {
+    use sha2::Digest;
+    let canon = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+    h.update(canon.to_string_lossy().as_bytes());
+    if let Ok(m) = std::fs::metadata(path) {
+        h.update(m.len().to_le_bytes());
+        if let Ok(Ok(d)) = m.modified().map(|t| t.duration_since(std::time::UNIX_EPOCH)) {
+            h.update(d.as_nanos().to_le_bytes());
+        }
+    }
+}
+
 /// Decodes a raw frame's pixels into `frame` (reusing its buffer).
 pub fn decode(raw: &RawFrame, frame: &mut Frame) -> Result<()> {
     frame.index = raw.index;
@@ -93,13 +107,26 @@ pub fn decode(raw: &RawFrame, frame: &mut Frame) -> Result<()> {
     }
 }
 
-/// Opens a traverse: a folder of images, or an MCAP log (with `selection`).
+/// Opens a traverse: a folder of images (every `selection.every`-th file), or an MCAP
+/// log (with `selection`). Image folders have no clock and no topics: a time range or
+/// a topic is refused for them rather than ignored.
 pub fn open(path: &Path, selection: &Selection) -> Result<Box<dyn FrameSource>> {
     if path.is_dir() {
-        Ok(Box::new(ImageFolder::open(path)?))
+        if selection.start_s.is_some() || selection.end_s.is_some() {
+            return Err(Error::Usage(format!(
+                "{}: --start/--end select by log time, but an image folder has no clock (use --every, or an MCAP log)",
+                path.display()
+            )));
+        }
+        if !selection.topics.is_empty() {
+            return Err(Error::Usage(format!("{}: --topic applies to MCAP logs, not image folders", path.display())));
+        }
+        let mut folder = ImageFolder::open(path)?;
+        folder.keep_every(selection.every);
+        Ok(Box::new(folder))
     } else if path.is_file() {
         Ok(Box::new(McapLog::open(path, selection)?))
     } else {
-        Err(Error::Invalid(format!("{}: does not exist", path.display())))
+        Err(Error::Input { path: path.to_path_buf(), reason: "does not exist".into() })
     }
 }

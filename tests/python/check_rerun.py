@@ -7,6 +7,10 @@ import sys
 
 import rerun as rr
 
+# Exit status meaning "cannot check here" (the Rust test then skips with this script's
+# message), as opposed to a failed check.
+CANNOT_CHECK = 77
+
 
 def main():
     ap = argparse.ArgumentParser()
@@ -14,6 +18,12 @@ def main():
     ap.add_argument("--queries", type=int, required=True)
     ap.add_argument("--layers", nargs="+", required=True)
     args = ap.parse_args()
+
+    try:
+        import datafusion  # noqa: F401  (rr.server's dataset reader needs it)
+    except ImportError:
+        print("rerun-sdk's reader needs the [datafusion] extra: pip install 'rerun-sdk[datafusion]==0.36.3'")
+        return CANNOT_CHECK
 
     with rr.server.Server(host="127.0.0.1", datasets={"camal": [args.path]}) as server:
         ds = server.client().get_dataset("camal")
@@ -34,7 +44,7 @@ def main():
                  "match/correct", "match/reference_index"]
     per_frame += [f"query/attention/{l}" for l in args.layers]
     per_frame += [f"query/attention/{l}/boxes" for l in args.layers]
-    per_frame += [f"timing/{s}" for s in ["decode", "cnn", "regions", "vlad", "match", "queued"]]
+    per_frame += [f"timing/{s}" for s in ["decode", "cnn", "regions", "vlad", "match", "sequence", "queued"]]
     counts = {}
     for e in per_frame:
         counts[e] = rows(table, e)

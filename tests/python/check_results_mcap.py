@@ -40,7 +40,7 @@ def main():
                     assert message.log_time == obj["query_stamp_ns"]
                     matches.append(obj)
                 elif channel.topic == "/camal/timing":
-                    for k in ["decode", "cnn", "regions", "vlad", "match", "queued"]:
+                    for k in ["decode", "cnn", "regions", "vlad", "match", "sequence", "queued"]:
                         assert isinstance(obj[k], (int, float)), f"timing lacks {k}"
                 elif channel.topic == "/camal/attention":
                     assert schema.name == "foxglove.CompressedImage"

@@ -1,0 +1,286 @@
+//! The fan-out to every writer of a matching run, and the end of the run: evaluation,
+//! `summary.json`, finalising each file whatever happened to the stream.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use super::attention::AttentionRenderer;
+use super::csv::MatchesCsv;
+use super::mcap::{MatchMessage, McapSink, TimingMessage, TopEntry};
+use super::review::Review;
+use super::{MatchView, Quality, QueryResult, Summary};
+use crate::cnn::Shape;
+use crate::database::Database;
+use crate::error::{Error, Result};
+use crate::eval::{evaluate, GroundTruth, Metrics};
+use crate::pipeline::{Item, Stats};
+use crate::source::McapLog;
+use crate::timing::Times;
+
+/// What a run writes, and where.
+pub struct OutputPaths {
+    /// The output directory (`matches.csv`, `summary.json`, `results.mcap`).
+    pub dir: PathBuf,
+    /// The `camal` metadata record of `results.mcap`; None: no MCAP output.
+    pub mcap_metadata: Option<BTreeMap<String, String>>,
+    /// Attention heatmaps in `results.mcap`.
+    pub attention: bool,
+    /// Copy this log's messages (these topics, or all) into `results.mcap`.
+    pub copy_input: Option<(PathBuf, Vec<String>)>,
+}
+
+/// How a run ended: its summary, and what stopped it early if anything did (a damaged
+/// log, a bad frame, an interrupt). Every output holds the results before the stop.
+#[derive(Debug)]
+pub struct Outcome {
+    pub summary: Summary,
+    pub stopped: Option<Error>,
+}
+
+impl Outcome {
+    /// Ok when the whole stream was processed, else what stopped it.
+    pub fn result(self) -> Result<()> {
+        self.stopped.map_or(Ok(()), Err)
+    }
+}
+
+/// The facts of a run the outputs do not see themselves.
+#[derive(Debug, Default)]
+pub struct RunFacts {
+    /// M_m, measured on the single-query path (ms per reference).
+    pub match_per_reference: f64,
+    pub skipped_frames: usize,
+    pub descriptor_floats: usize,
+    pub model: String,
+    pub pipeline: String,
+    /// The sequence stage's settings, when it is on.
+    pub sequence: Option<serde_json::Value>,
+}
+
+/// What evaluation needs of one query.
+struct Scored {
+    query_index: usize,
+    top: Vec<usize>,
+    best: f64,
+    image_top: Vec<usize>,
+    image_best: f64,
+}
+
+/// Every writer of a matching run. Answers arrive in frame order through
+/// [`Outputs::push`]; [`Outputs::finish`] evaluates and closes everything.
+pub struct Outputs<'a> {
+    db: &'a Database,
+    gt: Option<GroundTruth>,
+    dir: PathBuf,
+    csv: MatchesCsv,
+    mcap: Option<McapSink>,
+    copy_input: Option<(PathBuf, Vec<String>)>,
+    review: Review,
+    attention: Option<(AttentionRenderer, Vec<u8>, Vec<Shape>)>,
+    scored: Vec<Scored>,
+    sequence_on: bool,
+    times: Times,
+}
+
+impl<'a> Outputs<'a> {
+    /// Creates the files. `shapes` are the region layers' feature-map shapes (for the
+    /// heatmaps); `review` the open Rerun recordings.
+    pub fn open(
+        paths: OutputPaths,
+        db: &'a Database,
+        gt: Option<GroundTruth>,
+        shapes: &[Shape],
+        review: Review,
+    ) -> Result<Outputs<'a>> {
+        let csv = MatchesCsv::create(&paths.dir.join("matches.csv"))?;
+        let mcap = match paths.mcap_metadata {
+            Some(meta) => Some(McapSink::create(&paths.dir.join("results.mcap"), meta)?),
+            None => None,
+        };
+        let attention =
+            (paths.attention && mcap.is_some()).then(|| (AttentionRenderer::new(), Vec::new(), shapes.to_vec()));
+        Ok(Outputs {
+            db,
+            gt,
+            dir: paths.dir,
+            csv,
+            mcap,
+            copy_input: paths.copy_input,
+            review,
+            attention,
+            scored: Vec::new(),
+            sequence_on: false,
+            times: Times::default(),
+        })
+    }
+
+    /// A query frame as it leaves the pipeline: its image and attention.
+    pub fn query(&mut self, item: &Item) -> Result<()> {
+        self.review.query(item)?;
+        if let (Some((renderer, jpeg, shapes)), Some(m)) = (&mut self.attention, &mut self.mcap) {
+            let layers: Vec<_> = item.layers.iter().collect();
+            renderer.render_jpeg(&item.frame, &layers, shapes, jpeg)?;
+            m.write_attention(jpeg, item.frame.stamp_ns, "camera")?;
+        }
+        Ok(())
+    }
+
+    /// A query's scores against every reference, as the matcher computes them.
+    pub fn scores(&mut self, seq: usize, row: &[f32]) {
+        self.review.scores(seq, row);
+    }
+
+    /// A query's final answer (in frame order).
+    pub fn push(&mut self, r: &QueryResult) -> Result<()> {
+        let db = self.db;
+        self.csv.write(r, &db.stamps_ns)?;
+        let best = r.best();
+        let image = r.image_best();
+        let correct = self.gt.as_ref().map(|g| g.is_correct(r.query_index, best.reference));
+        let stamp = |i: usize| db.stamps_ns.get(i).copied().unwrap_or(-1);
+        if let Some(m) = &mut self.mcap {
+            let log_time = r.query_stamp_ns.max(0) as u64;
+            let msg = MatchMessage {
+                query_index: r.query_index,
+                query_stamp_ns: r.query_stamp_ns,
+                source_topic: &r.source,
+                reference_index: best.reference,
+                reference_stamp_ns: stamp(best.reference),
+                reference_name: db.names.get(best.reference).map_or("", String::as_str),
+                score: best.score,
+                top: r
+                    .top()
+                    .iter()
+                    .map(|c| TopEntry {
+                        reference_index: c.reference,
+                        reference_stamp_ns: stamp(c.reference),
+                        score: c.score,
+                    })
+                    .collect(),
+                correct,
+                image_reference_index: image.reference,
+                image_score: image.score,
+                confidence: r.sequence.as_ref().map(|s| s.confidence),
+            };
+            m.write_match(&msg, log_time)?;
+            m.write_timing(&TimingMessage { query_index: r.query_index, times: &r.times }, log_time)?;
+        }
+        if self.review.is_active() {
+            let view = MatchView {
+                seq: r.seq,
+                stamp_ns: r.query_stamp_ns,
+                best: best.reference,
+                score: best.score,
+                runner_up: r.top().get(1).map(|c| c.score).unwrap_or(f32::NAN),
+                correct,
+                confidence: r.sequence.as_ref().map(|s| s.confidence),
+            };
+            self.review.matched(&view, &r.times)?;
+        }
+        self.sequence_on |= r.sequence.is_some();
+        self.scored.push(Scored {
+            query_index: r.query_index,
+            top: r.top().iter().map(|c| c.reference).collect(),
+            best: best.score as f64,
+            image_top: r.image_top.iter().map(|c| c.reference).collect(),
+            image_best: image.score as f64,
+        });
+        self.times.push(&r.times);
+        Ok(())
+    }
+
+    /// Answers written so far.
+    pub fn len(&self) -> usize {
+        self.scored.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.scored.is_empty()
+    }
+
+    /// Evaluates, writes `summary.json`, finalises every file (each even when another
+    /// fails) and reports how the stream ended.
+    pub fn finish(mut self, stream: Result<Stats>, facts: RunFacts) -> Result<Outcome> {
+        let db = self.db;
+        let (metrics, image_metrics) = match self.gt.as_ref().filter(|_| !self.scored.is_empty()) {
+            Some(gt) => {
+                let gt = by_position(gt, &self.scored);
+                let eval = |top: &dyn Fn(&Scored) -> &Vec<usize>, best: &dyn Fn(&Scored) -> f64| -> Metrics {
+                    let ranked: Vec<Vec<usize>> = self.scored.iter().map(|s| top(s).clone()).collect();
+                    let scores: Vec<f64> = self.scored.iter().map(best).collect();
+                    evaluate(&ranked, &scores, db.len(), &gt)
+                };
+                let m = eval(&|s| &s.top, &|s| s.best);
+                let image = self.sequence_on.then(|| eval(&|s| &s.image_top, &|s| s.image_best));
+                (Some(m), image)
+            }
+            None => (None, None),
+        };
+        let (wall_s, stopped) = match stream {
+            Ok(stats) => (stats.wall_s, None),
+            Err(e) => (0.0, Some(e)),
+        };
+        self.times.wall_s = wall_s;
+        let timing = self.times.summary(facts.match_per_reference, db.len());
+        let mut summary = Summary::new(self.scored.len(), db.len(), metrics.as_ref(), timing);
+        summary.single_image = image_metrics.as_ref().map(Quality::of);
+        summary.sequence = facts.sequence;
+        summary.frames_per_second = self.times.frames_per_second();
+        summary.descriptor_floats = facts.descriptor_floats;
+        summary.model = facts.model;
+        summary.pipeline = facts.pipeline;
+        summary.skipped_frames = facts.skipped_frames;
+        if let Some(e @ Error::Damaged { .. }) = &stopped {
+            summary.input_damage = Some(e.to_string());
+        }
+
+        let csv_done = self.csv.finish();
+        let mut mcap_done = Ok(());
+        if let Some(mut m) = self.mcap.take() {
+            if let Some((log, topics)) = &self.copy_input {
+                copy_input(&mut m, log, topics);
+            }
+            let mut meta = BTreeMap::new();
+            meta.insert("summary".to_string(), serde_json::to_string(&summary).unwrap_or_default());
+            mcap_done = m.finish(meta);
+        }
+        let review_done = std::mem::take(&mut self.review)
+            .finish(metrics.as_ref().map(|m| &m.curve), &summary.markdown());
+        summary.write(&self.dir.join("summary.json"))?;
+        review_done?;
+        csv_done?;
+        mcap_done?;
+        Ok(Outcome { summary, stopped })
+    }
+}
+
+/// Copies the query log into the output log; a failure there only warns, since the
+/// results are already safe.
+fn copy_input(m: &mut McapSink, log: &Path, topics: &[String]) {
+    match McapLog::open_all(log) {
+        Ok(log) => {
+            let topics = (!topics.is_empty()).then_some(topics);
+            if let Err(e) = m.copy_log(&log, topics) {
+                eprintln!("warning: copying the input log stopped: {e}");
+            }
+        }
+        Err(e) => eprintln!("warning: the input log was not copied: {e}"),
+    }
+}
+
+/// Ground truth is keyed by query frame index; answers are in stream order, which
+/// differs when frames were skipped. Re-key by position.
+fn by_position(gt: &GroundTruth, scored: &[Scored]) -> GroundTruth {
+    match gt {
+        GroundTruth::Tolerance(_) if scored.iter().enumerate().all(|(i, s)| s.query_index == i) => gt.clone(),
+        _ => GroundTruth::Lists(
+            scored
+                .iter()
+                .map(|s| match gt {
+                    GroundTruth::Tolerance(t) => (s.query_index.saturating_sub(*t)..=s.query_index + t).collect(),
+                    GroundTruth::Lists(l) => l.get(s.query_index).cloned().unwrap_or_default(),
+                })
+                .collect(),
+        ),
+    }
+}
