@@ -6,7 +6,6 @@
 //! forward pass allocates nothing.
 
 pub mod caffe;
-mod caffe_proto;
 pub mod model;
 pub mod ops;
 pub mod preprocess;

@@ -1,0 +1,167 @@
+//! `camal bench`: the paper's Table II on this machine. Per-stage medians (with min and
+//! max) after warm-up, the machine's SGEMM peak and the CNN's share of it, matching
+//! per reference pair (single and batched), retrieval time for growing databases, the
+//! battery figure, end-to-end streaming throughput, and peak memory.
+//!
+//! `machine` probes the machine, `model` measures one network configuration, `stream`
+//! the whole pipeline, and `report` lays the figures out; what they share (the sample
+//! statistics, the timer, the random databases) is here.
+
+mod machine;
+mod model;
+mod report;
+mod stream;
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::cli::BenchArgs;
+use crate::cnn::{zoo, Model, Network};
+use crate::config::LayerSetting;
+use crate::database::Database;
+use crate::encoder::EncoderSpec;
+use crate::error::Result;
+use crate::pipeline::Options;
+use machine::{cpu_model, read_bandwidth, sgemm_gflops};
+use model::{bench_model, sample_frames, Setup};
+use stream::bench_stream;
+
+pub use machine::peak_rss_mib;
+pub use model::ModelBench;
+pub use report::table;
+pub use stream::StreamBench;
+
+/// Median, min and max of a sample, in milliseconds.
+#[derive(Debug, Clone, Copy, Serialize, Default)]
+pub struct Stat {
+    pub median: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+impl Stat {
+    fn of(v: &[f64]) -> Stat {
+        if v.is_empty() {
+            return Stat::default();
+        }
+        let mut s = v.to_vec();
+        s.sort_by(f64::total_cmp);
+        Stat { median: crate::sink::median(&s), min: s[0], max: s[s.len() - 1] }
+    }
+}
+
+fn time_ms(mut f: impl FnMut(), warm: usize, n: usize) -> Stat {
+    for _ in 0..warm {
+        f();
+    }
+    let v: Vec<f64> = (0..n)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    Stat::of(&v)
+}
+
+/// A cheap deterministic generator for large random test data.
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next_f32(&mut self) -> f32 {
+        self.0 = self.0.wrapping_add(0x9e3779b97f4a7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+    }
+}
+
+fn random_database(r: usize, dim: usize, seed: u64) -> Database {
+    let mut g = SplitMix(seed);
+    let mut db = Database::new(dim, String::new(), String::new());
+    let mut d = vec![0.0f32; dim];
+    for i in 0..r {
+        d.iter_mut().for_each(|v| *v = g.next_f32());
+        let n = crate::simd::dot(&d, &d).sqrt();
+        d.iter_mut().for_each(|v| *v /= n);
+        db.push(&d, i as i64, i as i64, "");
+    }
+    db
+}
+
+/// Everything `camal bench` measures.
+#[derive(Debug, Serialize)]
+pub struct Bench {
+    pub cpu: String,
+    pub cores: usize,
+    pub sgemm_gflops: f64,
+    pub sgemm_gflops_one_thread: f64,
+    /// Read bandwidth of one pass over a buffer larger than the caches, all cores.
+    pub memory_read_gb_s: f64,
+    pub models: Vec<ModelBench>,
+    pub stream: Option<StreamBench>,
+    pub peak_rss_mib: f64,
+}
+
+/// Runs the command.
+pub fn run(args: &BenchArgs) -> Result<()> {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let quick = args.quick;
+    eprintln!("measuring SGEMM peak ...");
+    let peak = sgemm_gflops(2048, cores);
+    let peak1 = sgemm_gflops(1024, 1);
+    // The size of the largest benchmark database: far beyond the caches.
+    let bandwidth = read_bandwidth(256 << 20);
+    let frames = sample_frames(args.frames.max(4))?;
+
+    let mut models = Vec::new();
+    let layers = |names: &[&str], scale: f32| -> Vec<LayerSetting> {
+        names.iter().map(|n| LayerSetting { name: n.to_string(), scale }).collect()
+    };
+    eprintln!("default model ...");
+    let model = Model::embedded()?;
+    let spec = Arc::new(EncoderSpec::new(&model, &layers(&["b9.dw", "b10.dw"], 30.0), 300, None)?);
+    let setup = Setup { frames: &frames, words: 128, peak, bandwidth, quick };
+    models.push(bench_model("camal default (EfficientNet-Lite0 b9.dw + b10.dw)", spec.clone(), &setup)?);
+
+    eprintln!("HybridNet architecture ...");
+    let hn = zoo::hybridnet();
+    let net =
+        Network::build(&hn, &mut zoo::RandomWeights::new(&hn, zoo::BENCH_SEED), 227, 227, &["conv4".to_string()])?;
+    let hspec = Arc::new(EncoderSpec::from_network(
+        net,
+        hn.input.clone(),
+        &layers(&["conv3", "conv4"], 1.0),
+        300,
+        "random".into(),
+    )?);
+    models.push(bench_model("camal HybridNet architecture (random weights) conv3 + conv4", hspec, &setup)?);
+
+    let stream = if args.no_stream {
+        None
+    } else {
+        eprintln!("streaming pipeline ...");
+        // The pipeline's default split: a single-threaded CNN worker per core.
+        let opts = Options { decoders: 1, cnn: cores, regions: 1, vlad: 1, cnn_threads: 1, skip_bad_frames: false };
+        Some(bench_stream(spec, opts, 128)?)
+    };
+    let bench = Bench {
+        cpu: cpu_model(),
+        cores,
+        sgemm_gflops: peak,
+        sgemm_gflops_one_thread: peak1,
+        memory_read_gb_s: bandwidth,
+        models,
+        stream,
+        peak_rss_mib: peak_rss_mib(),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&bench).unwrap_or_default());
+    } else {
+        print!("{}", table(&bench));
+    }
+    Ok(())
+}
