@@ -6,9 +6,9 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use camal::cnn::Model;
-use camal::encoder::LayerSetting;
 use camal::database::Database;
 use camal::encoder::EncoderSpec;
+use camal::encoder::LayerSetting;
 use camal::regions::{LayerRegions, RegionExtractor};
 use camal::source::{FrameSource, ImageFolder};
 use camal::vlad::{Codebook, VladEncoder};

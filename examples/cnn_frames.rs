@@ -4,8 +4,8 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use camal::encoder::LayerSetting;
 use camal::encoder::EncoderSpec;
+use camal::encoder::LayerSetting;
 use camal::source::{FrameSource, ImageFolder};
 
 fn main() {

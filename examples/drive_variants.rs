@@ -13,10 +13,7 @@ use camal::variants::{Kind, Variant};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    anyhow::ensure!(
-        (4..=5).contains(&args.len()),
-        "usage: drive_variants REFERENCE_DIR QUERY_DIR OUT_DIR [SEED]"
-    );
+    anyhow::ensure!((4..=5).contains(&args.len()), "usage: drive_variants REFERENCE_DIR QUERY_DIR OUT_DIR [SEED]");
     let (reference, query, out) = (PathBuf::from(&args[1]), PathBuf::from(&args[2]), PathBuf::from(&args[3]));
     let seed: u64 = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(1);
     let frames = ImageFolder::open(&reference)?.len().min(ImageFolder::open(&query)?.len());

@@ -27,12 +27,12 @@ fn main() -> anyhow::Result<()> {
                     let sid = match &m.channel.schema {
                         Some(s) => w
                             .add_schema(&s.name, &s.encoding, &s.data)
-                            .map_err(|e| camal::Error::Invalid(e.to_string()))?,
+                            .map_err(|e| camal::Error::WriteMcap { path: (&args[2]).into(), source: e })?,
                         None => 0,
                     };
                     let id = w
                         .add_channel(sid, &m.channel.topic, &m.channel.message_encoding, &m.channel.metadata)
-                        .map_err(|e| camal::Error::Invalid(e.to_string()))?;
+                        .map_err(|e| camal::Error::WriteMcap { path: (&args[2]).into(), source: e })?;
                     channels.insert(m.channel.id, id);
                     id
                 }
@@ -44,7 +44,8 @@ fn main() -> anyhow::Result<()> {
                 log_time: m.log_time + shift,
                 publish_time: m.publish_time + shift,
             };
-            w.write_to_known_channel(&h, &m.data).map_err(|e| camal::Error::Invalid(e.to_string()))
+            w.write_to_known_channel(&h, &m.data)
+                .map_err(|e| camal::Error::WriteMcap { path: (&args[2]).into(), source: e })
         })?;
     }
     w.finish()?;

@@ -46,6 +46,10 @@ pub struct BenchArgs {
     /// Skip the streaming-pipeline measurement.
     #[arg(long)]
     pub no_stream: bool,
+    /// The drive to measure on (an MCAP log or an image folder); default: the sample
+    /// drive of the checkout camal was built from, else generated frames.
+    #[arg(long, value_name = "PATH")]
+    pub log: Option<std::path::PathBuf>,
     /// Print all figures as JSON.
     #[arg(long)]
     pub json: bool,

@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
 use crate::cnn::caffe::CaffeFiles;
 use crate::cnn::model::ModelRef;

@@ -62,14 +62,15 @@ pub enum Error {
     Encode { what: &'static str, reason: String },
     #[error("{0}")]
     Usage(String),
+    /// A file the run needs is not there.
+    #[error("{path}: {what}")]
+    Missing { path: PathBuf, what: String },
     #[error("layer {layer:?}: {reason}")]
     Layer { layer: String, reason: String },
     #[error("{0}")]
     Layers(String),
     #[error("cannot train a codebook: {0}")]
     Training(String),
-    #[error("{0}")]
-    Invalid(String),
 }
 
 /// The library's result alias.

@@ -337,11 +337,7 @@ impl<T> BlockMatcher<T> {
     }
 
     /// Scores the queries waiting (a partial block at the end of a stream).
-    pub fn flush<E>(
-        &mut self,
-        db: &Database,
-        done: &mut impl FnMut(Matched<'_, T>) -> Result<(), E>,
-    ) -> Result<(), E> {
+    pub fn flush<E>(&mut self, db: &Database, done: &mut impl FnMut(Matched<'_, T>) -> Result<(), E>) -> Result<(), E> {
         if self.tags.is_empty() {
             return Ok(());
         }

@@ -432,7 +432,14 @@ mod tests {
                 if self.damaged_after == Some(i) {
                     return Err(Error::Damaged { path: "frames".into(), frames: i, reason: "cut".into() });
                 }
-                if keep(i) && !emit(RawFrame { index: i, stamp_ns: i as i64, name: "f".into(), payload: Payload::File(p.clone()) }) {
+                if keep(i)
+                    && !emit(RawFrame {
+                        index: i,
+                        stamp_ns: i as i64,
+                        name: "f".into(),
+                        payload: Payload::File(p.clone()),
+                    })
+                {
                     break;
                 }
             }

@@ -113,7 +113,8 @@ impl TensorFile {
                 .map_err(|e| Error::Encode { what: "tensor file", reason: format!("tensor {name}: {e}") })?;
             views.push((name.clone(), view));
         }
-        safetensors::serialize(views, Some(self.metadata.clone())).map_err(|e| Error::Encode { what: "tensor file", reason: e.to_string() })
+        safetensors::serialize(views, Some(self.metadata.clone()))
+            .map_err(|e| Error::Encode { what: "tensor file", reason: e.to_string() })
     }
 
     /// Writes atomically (temporary file then rename), so an interrupted write never

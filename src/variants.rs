@@ -91,7 +91,8 @@ impl Variant {
             }
             Kind::Jumps => {
                 let len = frames / 4;
-                let mut starts: Vec<usize> = (0..3).map(|i| i * frames / 3 + rng.random_range(0..frames / 12)).collect();
+                let mut starts: Vec<usize> =
+                    (0..3).map(|i| i * frames / 3 + rng.random_range(0..frames / 12)).collect();
                 // Shuffled, and never in route order.
                 starts.rotate_left(rng.random_range(1..3));
                 (starts.iter().flat_map(|&s| s..(s + len).min(frames)).collect(), all)
@@ -103,9 +104,7 @@ impl Variant {
         }
         let ground_truth = query
             .iter()
-            .map(|&q| {
-                (q.saturating_sub(tolerance)..=(q + tolerance).min(last)).filter_map(|r| position[r]).collect()
-            })
+            .map(|&q| (q.saturating_sub(tolerance)..=(q + tolerance).min(last)).filter_map(|r| position[r]).collect())
             .collect();
         Variant { query, reference, ground_truth }
     }
@@ -121,7 +120,12 @@ impl Variant {
         if refs.len().min(queries.len()) <= needed {
             return Err(Error::Input {
                 path: query.to_path_buf(),
-                reason: format!("the variant needs {} aligned frames, the folders have {} and {}", needed + 1, refs.len(), queries.len()),
+                reason: format!(
+                    "the variant needs {} aligned frames, the folders have {} and {}",
+                    needed + 1,
+                    refs.len(),
+                    queries.len()
+                ),
             });
         }
         let copy = |files: &[PathBuf], picks: &[usize], dir: &Path, stem: &str| -> Result<()> {

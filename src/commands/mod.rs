@@ -24,8 +24,8 @@ use crate::database::Database;
 use crate::encoder::EncoderSpec;
 use crate::error::{Error, Result};
 use crate::pipeline::{self, Event, Item, Pass, Product};
-use crate::timing::Times;
 use crate::source::{self, FrameSource};
+use crate::timing::Times;
 use crate::vlad::{Codebook, KMeans};
 
 /// A progress bar on stderr; hidden when stderr is not a terminal.

@@ -117,7 +117,8 @@ impl McapSink {
 
     fn encode(&mut self, v: &impl Serialize) -> Result<()> {
         self.json.clear();
-        serde_json::to_writer(&mut self.json, v).map_err(|e| Error::Encode { what: "MCAP message", reason: e.to_string() })
+        serde_json::to_writer(&mut self.json, v)
+            .map_err(|e| Error::Encode { what: "MCAP message", reason: e.to_string() })
     }
 
     /// Writes a match at the query frame's time.

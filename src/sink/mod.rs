@@ -88,7 +88,7 @@ impl QueryResult {
 
 /// One query's match, as the review shows it.
 #[derive(Debug, Clone, Copy)]
-pub struct MatchView<'a> {
+pub struct MatchView {
     /// Position of the query in the stream (the `frame` timeline).
     pub seq: usize,
     pub stamp_ns: i64,

@@ -244,8 +244,8 @@ impl<'a> Outputs<'a> {
             meta.insert("summary".to_string(), serde_json::to_string(&summary).unwrap_or_default());
             mcap_done = m.finish(meta);
         }
-        let review_done = std::mem::take(&mut self.review)
-            .finish(metrics.as_ref().map(|m| &m.curve), &summary.markdown());
+        let review_done =
+            std::mem::take(&mut self.review).finish(metrics.as_ref().map(|m| &m.curve), &summary.markdown());
         summary.write(&self.dir.join("summary.json"))?;
         review_done?;
         csv_done?;

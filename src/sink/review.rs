@@ -4,14 +4,14 @@
 #[cfg(feature = "rerun")]
 use std::sync::Arc;
 
-use crate::cnn::Shape;
 use super::{MatchView, RerunTarget};
+use crate::cnn::Shape;
 use crate::error::Result;
 use crate::pipeline::Item;
-use crate::timing::FrameTimes;
 #[cfg(feature = "rerun")]
 use crate::source;
 use crate::source::FrameSource;
+use crate::timing::FrameTimes;
 
 /// Zero or more open recordings.
 #[derive(Default)]

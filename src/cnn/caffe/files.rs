@@ -54,11 +54,13 @@ impl CaffeFiles {
         };
         let several = |what: &str, v: &[PathBuf]| {
             let names: Vec<String> = v.iter().map(|p| p.display().to_string()).collect();
-            Error::Invalid(format!(
-                "{}: several {what} files ({}); name the one you mean (a pipeline's [model] section, or `camal model inspect WEIGHTS --prototxt PROTOTXT`)",
-                dir.display(),
-                names.join(", ")
-            ))
+            Error::Model {
+                path: dir.to_path_buf(),
+                reason: format!(
+                    "several {what} files ({}); name the one you mean (a pipeline's [model] section, or `camal model inspect WEIGHTS --prototxt PROTOTXT`)",
+                    names.join(", ")
+                ),
+            }
         };
         let prototxt = if let Some(p) = prototxt {
             p.to_path_buf()
@@ -70,10 +72,10 @@ impl CaffeFiles {
             match list(&["prototxt"]).as_slice() {
                 [p] => p.clone(),
                 [] => {
-                    return Err(Error::Invalid(format!(
-                        "{}: no .prototxt (the Caffe network definition) in this folder",
-                        dir.display()
-                    )))
+                    return Err(Error::Missing {
+                        path: dir.to_path_buf(),
+                        what: "no .prototxt (the Caffe network definition) in this folder".into(),
+                    })
                 }
                 v => return Err(several(".prototxt", v)),
             }
@@ -109,7 +111,7 @@ pub fn inspect_files(model: &str, prototxt: Option<&Path>) -> Result<Option<Caff
     match (caffe_path, prototxt) {
         (false, None) => Ok(None),
         (false, Some(proto)) if model == "default" => Ok(Some(CaffeFiles::discover(proto)?)),
-        (false, Some(_)) => Err(Error::Invalid(format!(
+        (false, Some(_)) => Err(Error::Usage(format!(
             "--prototxt goes with a .caffemodel; {model:?} is not one (a camal model file holds its own network)"
         ))),
         (true, None) => Ok(Some(CaffeFiles::discover(p)?)),

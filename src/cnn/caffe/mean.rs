@@ -23,10 +23,11 @@ pub enum Mean {
 /// The per-channel mean of a mean file, in file (channel) order: `.npy` or `.binaryproto`.
 pub fn load_mean(path: &Path) -> Result<[f32; 3]> {
     let bytes = std::fs::read(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => Error::Invalid(format!("{}: mean file not found", path.display())),
+        std::io::ErrorKind::NotFound => Error::Missing { path: path.to_path_buf(), what: "mean file not found".into() },
         _ => Error::io(path, e),
     })?;
-    let bad = |reason: String| Error::Invalid(format!("{}: not a usable mean file: {reason}", path.display()));
+    let bad =
+        |reason: String| Error::Model { path: path.to_path_buf(), reason: format!("not a usable mean file: {reason}") };
     if bytes.starts_with(b"\x93NUMPY") || has_ext(path, "npy") {
         npy_mean(&bytes).map_err(bad)
     } else if has_ext(path, "binaryproto") || has_ext(path, "pb") {

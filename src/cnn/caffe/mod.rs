@@ -105,7 +105,7 @@ impl CaffeModel {
     pub fn network(&self, spec: &NetworkSpec, height: usize, width: usize, outputs: &[String]) -> Result<Network> {
         for o in outputs {
             if let Some(why) = self.net.why_not(o) {
-                return Err(Error::Invalid(format!("{}: {why}", self.prototxt.display())));
+                return Err(Error::Model { path: self.prototxt.clone(), reason: why.to_string() });
             }
         }
         let mut src = Source { model: self, cached: None, error: None };
@@ -114,7 +114,7 @@ impl CaffeModel {
             return Err(e);
         }
         built.map_err(|e| match e {
-            Error::Invalid(reason) => Error::Model { path: self.prototxt.clone(), reason },
+            e @ Error::Layer { .. } => Error::Model { path: self.prototxt.clone(), reason: e.to_string() },
             e => e,
         })
     }

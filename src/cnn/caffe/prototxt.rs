@@ -49,11 +49,13 @@ impl CaffeNet {
     /// Reads and translates a prototxt file.
     pub fn load(path: &Path) -> Result<(CaffeNet, Vec<u8>)> {
         let bytes = std::fs::read(path).map_err(|e| match e.kind() {
-            std::io::ErrorKind::NotFound => Error::Invalid(format!(
-                "{}: Caffe network definition (prototxt) not found{}",
-                path.display(),
-                if path.is_relative() { " (relative paths start at the [model] dir or --model-dir)" } else { "" }
-            )),
+            std::io::ErrorKind::NotFound => Error::Missing {
+                path: path.to_path_buf(),
+                what: format!(
+                    "Caffe network definition (prototxt) not found{}",
+                    if path.is_relative() { " (relative paths start at the [model] dir or --model-dir)" } else { "" }
+                ),
+            },
             _ => Error::io(path, e),
         })?;
         let text = String::from_utf8_lossy(&bytes);

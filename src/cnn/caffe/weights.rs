@@ -49,9 +49,10 @@ impl CaffeWeights {
     /// Reads a caffemodel, hashing it into `hash`, and keeps the layers `net` convolves with.
     pub(super) fn load(path: &Path, net: &CaffeNet, hash: &mut Sha256) -> Result<CaffeWeights> {
         let bytes = std::fs::read(path).map_err(|e| match e.kind() {
-            std::io::ErrorKind::NotFound => {
-                Error::Invalid(format!("{}: Caffe weights (.caffemodel) not found. {WEIGHTS_HELP}", path.display()))
-            }
+            std::io::ErrorKind::NotFound => Error::Missing {
+                path: path.to_path_buf(),
+                what: format!("Caffe weights (.caffemodel) not found. {WEIGHTS_HELP}"),
+            },
             _ => Error::io(path, e),
         })?;
         hash_part(hash, &bytes);
@@ -113,7 +114,10 @@ impl CaffeWeights {
 impl CaffeModel {
     /// A convolution's weight and bias, checked against the prototxt.
     fn conv(&self, name: &str) -> Result<Decoded> {
-        let c = self.net.convs.get(name).ok_or_else(|| Error::Invalid(format!("no convolution {name:?}")))?;
+        let c = self.net.convs.get(name).ok_or_else(|| Error::Layer {
+            layer: name.to_string(),
+            reason: "no convolution of that name in the prototxt".into(),
+        })?;
         let shape = c.shape.to_vec();
         let Some(w) = &self.weights else {
             let n = shape.iter().product();

@@ -7,6 +7,7 @@
 //! the whole pipeline, and `report` lays the figures out; what they share (the sample
 //! statistics, the timer, the random databases) is here.
 
+mod input;
 mod machine;
 mod model;
 mod report;
@@ -19,9 +20,9 @@ use serde::Serialize;
 
 use crate::cli::BenchArgs;
 use crate::cnn::{zoo, Model, Network};
-use crate::config::LayerSetting;
 use crate::database::Database;
 use crate::encoder::EncoderSpec;
+use crate::encoder::LayerSetting;
 use crate::error::Result;
 use crate::pipeline::Options;
 use machine::{cpu_model, read_bandwidth, sgemm_gflops};
@@ -48,7 +49,7 @@ impl Stat {
         }
         let mut s = v.to_vec();
         s.sort_by(f64::total_cmp);
-        Stat { median: crate::sink::median(&s), min: s[0], max: s[s.len() - 1] }
+        Stat { median: crate::timing::median(&s), min: s[0], max: s[s.len() - 1] }
     }
 }
 
@@ -108,14 +109,15 @@ pub struct Bench {
 
 /// Runs the command.
 pub fn run(args: &BenchArgs) -> Result<()> {
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let cores = crate::pipeline::cores();
     let quick = args.quick;
+    let input = input::BenchInput::find(args.log.as_deref())?;
     eprintln!("measuring SGEMM peak ...");
     let peak = sgemm_gflops(2048, cores);
     let peak1 = sgemm_gflops(1024, 1);
     // The size of the largest benchmark database: far beyond the caches.
     let bandwidth = read_bandwidth(256 << 20);
-    let frames = sample_frames(args.frames.max(4))?;
+    let frames = sample_frames(&input.path, args.frames.max(4))?;
 
     let mut models = Vec::new();
     let layers = |names: &[&str], scale: f32| -> Vec<LayerSetting> {
@@ -145,8 +147,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     } else {
         eprintln!("streaming pipeline ...");
         // The pipeline's default split: a single-threaded CNN worker per core.
-        let opts = Options { decoders: 1, cnn: cores, regions: 1, vlad: 1, cnn_threads: 1, skip_bad_frames: false };
-        Some(bench_stream(spec, opts, 128)?)
+        let opts = Options::new([1, cores, 1, 1, 1], false);
+        Some(bench_stream(&input.path, spec, opts, 128)?)
     };
     let bench = Bench {
         cpu: cpu_model(),

@@ -11,10 +11,11 @@ use serde::Serialize;
 use super::machine::cpu_seconds;
 use super::{random_database, time_ms, Stat};
 use crate::database::Storage;
-use crate::encoder::{EncodeTimes, Encoder, EncoderSpec};
+use crate::encoder::{Encoder, EncoderSpec};
 use crate::error::{Error, Result};
 use crate::matcher;
-use crate::source::{self, Frame, FrameSource};
+use crate::source::{self, Frame};
+use crate::timing::FrameTimes;
 use crate::vlad::Codebook;
 
 /// The figures of one network configuration.
@@ -58,11 +59,11 @@ pub struct ModelBench {
     pub battery_mah: f64,
 }
 
-pub(super) fn sample_frames(count: usize) -> Result<Vec<Frame>> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs/query");
-    let folder = source::ImageFolder::open(&dir)?;
+/// Up to `count` decoded frames of the drive at `path` (every third).
+pub(super) fn sample_frames(path: &Path, count: usize) -> Result<Vec<Frame>> {
+    let drive = source::open(path, &source::Selection { every: 1, ..Default::default() })?;
     let mut frames = Vec::new();
-    folder.stream(&|i| i % 3 == 0, &mut |raw| {
+    drive.stream(&|i| i % 3 == 0, &mut |raw| {
         let mut f = Frame::default();
         if source::decode(&raw, &mut f).is_ok() {
             frames.push(f);
@@ -70,7 +71,7 @@ pub(super) fn sample_frames(count: usize) -> Result<Vec<Frame>> {
         frames.len() < count
     })?;
     if frames.is_empty() {
-        return Err(Error::Invalid(format!("{}: no frames to benchmark on", dir.display())));
+        return Err(Error::Input { path: path.to_path_buf(), reason: "no frames to benchmark on".into() });
     }
     Ok(frames)
 }
@@ -90,11 +91,11 @@ pub(super) struct Setup<'a> {
 pub(super) fn bench_model(name: &str, spec: Arc<EncoderSpec>, setup: &Setup) -> Result<ModelBench> {
     let Setup { frames, words, peak, bandwidth, quick } = *setup;
     let mut enc = Encoder::new(spec.clone());
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let cores = crate::pipeline::cores();
     enc.set_threads(cores);
     // Codebook: words drawn from real regional features of other frames (k-means
     // quality does not change the cost of encoding).
-    let mut t = EncodeTimes::default();
+    let mut t = FrameTimes::default();
     let mut pool = Vec::new();
     for f in frames.iter().rev().take(8) {
         enc.regions(&f.rgb, f.width, f.height, &mut t);
@@ -102,7 +103,7 @@ pub(super) fn bench_model(name: &str, spec: Arc<EncoderSpec>, setup: &Setup) -> 
     }
     let rows = pool.len() / spec.dim;
     if rows < words {
-        return Err(Error::Invalid(format!("{name}: only {rows} regional features for {words} words")));
+        return Err(Error::Training(format!("{name}: only {rows} regional features for {words} words")));
     }
     let step = rows / words;
     let centers: Vec<f32> =

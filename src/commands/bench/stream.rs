@@ -3,16 +3,16 @@
 
 use std::path::Path;
 use std::sync::Arc;
-use std::time::Instant;
 
 use serde::Serialize;
 
 use super::random_database;
 use crate::encoder::EncoderSpec;
-use crate::error::Result;
-use crate::matcher;
-use crate::pipeline::{self, Options, Product};
+use crate::error::{Error, Result};
+use crate::matcher::{self, BlockMatcher, Matched};
+use crate::pipeline::{self, Options, Pass, Product};
 use crate::source::{self, Selection};
+use crate::timing::{FrameTimes, Times};
 use crate::vlad::Codebook;
 
 /// The streaming pipeline's throughput.
@@ -31,21 +31,15 @@ pub struct StreamBench {
     pub serial_frames_per_second: f64,
 }
 
-pub(super) fn bench_stream(spec: Arc<EncoderSpec>, opts: Options, words: usize) -> Result<StreamBench> {
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let log_path = repo.join("sample_logs/query.mcap");
-    let log = source::McapLog::open(&log_path, &Selection { every: 1, ..Default::default() })?;
+pub(super) fn bench_stream(path: &Path, spec: Arc<EncoderSpec>, opts: Options, words: usize) -> Result<StreamBench> {
+    let log = source::open(path, &Selection { every: 1, ..Default::default() })?;
     // A codebook from the first frames' features, then the whole log through the
     // pipeline, matched in blocks against a database of the reference log's size.
     let mut rows = Vec::new();
-    let pb = indicatif::ProgressBar::hidden();
+    let pass = Pass { source: &*log, keep: &|i| i < 8, spec: spec.clone(), product: Product::Rows };
     pipeline::run(
-        &log,
-        &|i| i < 8,
-        spec.clone(),
-        Product::Rows,
-        opts,
-        &pb,
+        pass,
+        &opts,
         |it| {
             rows.extend(it.rows.chunks(spec.dim).filter(|r| r.iter().any(|&v| v != 0.0)).flatten().copied());
             Ok(())
@@ -53,59 +47,49 @@ pub(super) fn bench_stream(spec: Arc<EncoderSpec>, opts: Options, words: usize) 
         &mut |_| {},
     )?;
     let n = rows.len() / spec.dim;
+    if n == 0 {
+        return Err(Error::Input {
+            path: path.to_path_buf(),
+            reason: "its first frames have no regional features to build a codebook from".into(),
+        });
+    }
     let step = (n / words).max(1);
     let centers: Vec<f32> =
         (0..words).flat_map(|i| rows[(i * step % n) * spec.dim..((i * step % n) + 1) * spec.dim].to_vec()).collect();
     let cb = Arc::new(Codebook::new(words, spec.dim, centers, String::new()));
     let db = random_database(200, cb.descriptor_len(), 3);
-    let mut times: Vec<pipeline::FrameTimes> = Vec::new();
-    let mut block = Vec::new();
-    let mut scores = Vec::new();
-    let mut match_ms = Vec::new();
-    let stats = pipeline::run(
-        &log,
-        &|_| true,
-        spec.clone(),
-        Product::Descriptor(cb),
-        opts,
-        &pb,
-        |it| {
-            times.push(it.times);
-            block.extend_from_slice(&it.descriptor);
-            if block.len() == 32 * db.dim {
-                let t = Instant::now();
-                matcher::score_many(&db, &block, &mut scores);
-                match_ms.push(t.elapsed().as_secs_f64() * 1e3 / 32.0);
-                block.clear();
-            }
-            Ok(())
-        },
-        &mut |_| {},
-    )?;
-    let med = |f: &dyn Fn(&pipeline::FrameTimes) -> f64| crate::sink::median(&times.iter().map(f).collect::<Vec<_>>());
+    let mut times = Times::default();
+    let mut matcher = BlockMatcher::new(10, matcher::BLOCK);
+    let mut matched = |m: Matched<'_, FrameTimes>| -> Result<()> {
+        let mut t = m.tag;
+        t.matching = m.ms;
+        times.push(&t);
+        Ok(())
+    };
+    let pass = Pass { source: &*log, keep: &|_| true, spec: spec.clone(), product: Product::Descriptor(cb) };
+    let stats =
+        pipeline::run(pass, &opts, |it| matcher.push(&db, &it.descriptor, it.times, &mut matched), &mut |_| {})?;
+    matcher.flush(&db, &mut matched)?;
     let mut stage_ms = std::collections::BTreeMap::new();
-    stage_ms.insert("decode".to_string(), med(&|t| t.decode));
-    stage_ms.insert("cnn".to_string(), med(&|t| t.cnn));
-    stage_ms.insert("regions".to_string(), med(&|t| t.regions));
-    stage_ms.insert("vlad".to_string(), med(&|t| t.vlad));
-    stage_ms.insert("match".to_string(), crate::sink::median(&match_ms));
     let mut workers = std::collections::BTreeMap::new();
-    workers.insert("decode".to_string(), opts.decoders);
-    workers.insert("cnn".to_string(), opts.cnn);
-    workers.insert("regions".to_string(), opts.regions);
-    workers.insert("vlad".to_string(), opts.vlad);
-    workers.insert("match".to_string(), 1);
+    for (stage, count) in
+        [("decode", opts.decoders), ("cnn", opts.cnn), ("regions", opts.regions), ("vlad", opts.vlad), ("match", 1)]
+    {
+        let median = times.median(|t| t.stages().iter().find(|(k, _)| *k == stage).map_or(0.0, |(_, v)| *v));
+        stage_ms.insert(stage.to_string(), median);
+        workers.insert(stage.to_string(), count);
+    }
     let slowest = stage_ms.iter().map(|(k, v)| v / workers[k] as f64).fold(0.0, f64::max);
-    let fps = stats.frames as f64 / stats.wall_s;
-    let bound = 1e3 / slowest;
+    let fps = if stats.wall_s > 0.0 { stats.frames as f64 / stats.wall_s } else { 0.0 };
+    let bound = if slowest > 0.0 { 1e3 / slowest } else { 0.0 };
     Ok(StreamBench {
-        log: log_path.display().to_string(),
+        log: path.display().to_string(),
         frames: stats.frames,
         frames_per_second: fps,
-        serial_frames_per_second: 1e3 / stage_ms.values().sum::<f64>(),
+        serial_frames_per_second: 1e3 / stage_ms.values().sum::<f64>().max(1e-9),
         stage_ms,
         workers,
         bound_frames_per_second: bound,
-        share_of_bound: fps / bound,
+        share_of_bound: if bound > 0.0 { fps / bound } else { 0.0 },
     })
 }
