@@ -65,6 +65,14 @@ impl GroundTruth {
         }
     }
 
+    /// The middle one of query `q`'s correct references (of `references`), if any.
+    pub fn truth(&self, q: usize, references: usize) -> Option<usize> {
+        match self {
+            GroundTruth::Tolerance(_) => (q < references).then_some(q),
+            GroundTruth::Lists(l) => l.get(q).and_then(|v| v.get(v.len() / 2)).copied(),
+        }
+    }
+
     /// Checks the ground truth covers these counts (lists may not name a reference
     /// index past the database).
     pub fn check(&self, queries: usize, references: usize, path: &Path) -> Result<()> {

@@ -101,4 +101,6 @@ pub struct MatchView {
     pub correct: Option<bool>,
     /// The sequence confidence, when the stage is on.
     pub confidence: Option<f32>,
+    /// A correct reference (the middle one of the ground truth's), when known.
+    pub truth: Option<usize>,
 }

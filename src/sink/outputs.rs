@@ -174,6 +174,7 @@ impl<'a> Outputs<'a> {
                 runner_up: r.top().get(1).map(|c| c.score).unwrap_or(f32::NAN),
                 correct,
                 confidence: r.sequence.as_ref().map(|s| s.confidence),
+                truth: self.gt.as_ref().and_then(|g| g.truth(r.query_index, db.len())),
             };
             self.review.matched(&view, &r.times)?;
         }

@@ -5,8 +5,10 @@
 //!
 //! Entity tree (timelines `frame` and `log_time`):
 //! `query/image`, `query/attention/<layer>` (+ `/boxes`), `match/reference/image`,
-//! `match/score`, `match/runner_up`, `match/correct`, `match/reference_index`,
-//! `timing/<stage>`, `eval/pr_curve`, `eval/summary`, `eval/similarity`.
+//! `match/score`, `match/runner_up`, `match/correct`, `match/confidence` (sequence
+//! stage), `match/reference_index`, `timing/<stage>`, `eval/pr_curve`, `eval/summary`,
+//! and `eval/similarity` (the score matrix, growing with the drive, with the chosen
+//! path in `/path` and the ground truth in `/truth` drawn over it).
 
 use super::attention::{colour8 as colour, encode_jpeg, grid};
 use super::{MatchView, RerunTarget as Target};
@@ -39,6 +41,11 @@ pub struct RerunSink {
     sim_rows: usize,
     sim_cols: usize,
     expected_queries: usize,
+    /// Per row of the matrix image: the column of the chosen match and of the truth.
+    path: Vec<Option<f32>>,
+    truth: Vec<Option<f32>>,
+    /// Queries between two logs of the growing matrix.
+    sim_every: usize,
     /// Reference thumbnails (JPEG), logged as the matched reference of each query.
     reference_images: std::sync::Arc<Vec<Vec<u8>>>,
 }
@@ -93,6 +100,10 @@ impl RerunSink {
             sim_rows,
             sim_cols,
             expected_queries: expected_queries.max(1),
+            path: vec![None; sim_rows],
+            truth: vec![None; sim_rows],
+            // About 48 snapshots of the growing matrix whatever the drive's length.
+            sim_every: (expected_queries / 48).max(1),
             reference_images,
         };
         sink.blueprint()?;
@@ -196,7 +207,7 @@ impl RerunSink {
 
     /// Remembers a query's scores for the similarity matrix (max-pooled).
     pub fn add_scores(&mut self, seq: usize, scores: &[f32]) {
-        let row = (seq * self.sim_rows / self.expected_queries).min(self.sim_rows - 1);
+        let row = self.sim_row(seq);
         for (r, &s) in scores.iter().enumerate() {
             let col = r * self.sim_cols / self.references.max(1);
             let cell = &mut self.sim[row * self.sim_cols + col.min(self.sim_cols - 1)];
@@ -207,7 +218,7 @@ impl RerunSink {
     /// Logs a query's answer: the best reference's image, the scores, correctness, the
     /// best reference index, and the sequence confidence.
     pub fn log_match(&mut self, m: &MatchView) -> Result<()> {
-        let MatchView { seq, stamp_ns, best, score, runner_up, correct, confidence } = *m;
+        let MatchView { seq, stamp_ns, best, score, runner_up, correct, confidence, truth } = *m;
         self.set_time(seq, stamp_ns);
         if let Some(img) = self.reference_images.get(best) {
             self.rec
@@ -226,6 +237,60 @@ impl RerunSink {
         if let Some(c) = confidence {
             self.rec.log("match/confidence", &rerun::Scalars::single(c as f64)).map_err(rr_err)?;
         }
+        let row = self.sim_row(seq);
+        let col = |r: usize| (r * self.sim_cols / self.references.max(1)) as f32 + 0.5;
+        self.path[row] = Some(col(best));
+        self.truth[row] = truth.map(col);
+        if (seq + 1) % self.sim_every == 0 {
+            self.log_similarity()?;
+        }
+        Ok(())
+    }
+
+    fn sim_row(&self, seq: usize) -> usize {
+        (seq * self.sim_rows / self.expected_queries).min(self.sim_rows - 1)
+    }
+
+    /// Logs the similarity matrix so far (contrast stretched between the 2nd and the
+    /// 99.8th percentile of its scores) with the chosen path and the ground truth.
+    fn log_similarity(&self) -> Result<()> {
+        let mut finite: Vec<f32> = self.sim.iter().copied().filter(|v| v.is_finite()).collect();
+        if finite.len() < 2 {
+            return Ok(());
+        }
+        finite.sort_by(f32::total_cmp);
+        let at = |q: f64| finite[((finite.len() - 1) as f64 * q) as usize];
+        let (lo, hi) = (at(0.02), at(0.998));
+        let span = (hi - lo).max(f32::MIN_POSITIVE);
+        let grey: Vec<u8> = self
+            .sim
+            .iter()
+            .map(|v| if v.is_finite() { ((v - lo) / span * 255.0).clamp(0.0, 255.0) as u8 } else { 0 })
+            .collect();
+        self.rec
+            .log("eval/similarity", &rerun::Image::from_l8(grey, [self.sim_cols as u32, self.sim_rows as u32]))
+            .map_err(rr_err)?;
+        let points = |cols: &[Option<f32>]| -> Vec<[f32; 2]> {
+            cols.iter().enumerate().filter_map(|(r, c)| c.map(|c| [c, r as f32 + 0.5])).collect()
+        };
+        self.rec
+            .log(
+                "eval/similarity/truth",
+                &rerun::Points2D::new(points(&self.truth))
+                    .with_radii([1.5])
+                    .with_colors([rerun::Color::from_rgb(60, 220, 90)])
+                    .with_draw_order(2.0),
+            )
+            .map_err(rr_err)?;
+        self.rec
+            .log(
+                "eval/similarity/path",
+                &rerun::Points2D::new(points(&self.path))
+                    .with_radii([1.0])
+                    .with_colors([rerun::Color::from_rgb(255, 60, 40)])
+                    .with_draw_order(3.0),
+            )
+            .map_err(rr_err)?;
         Ok(())
     }
 
@@ -266,21 +331,8 @@ impl RerunSink {
                 .map_err(rr_err)?;
         }
         self.rec.log_static("eval/summary", &rerun::TextDocument::from_markdown(summary_markdown)).map_err(rr_err)?;
-        let (lo, hi) = self
-            .sim
-            .iter()
-            .filter(|v| v.is_finite())
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
-        if lo.is_finite() && hi > lo {
-            let grey: Vec<u8> =
-                self.sim.iter().map(|v| if v.is_finite() { ((v - lo) / (hi - lo) * 255.0) as u8 } else { 0 }).collect();
-            self.rec
-                .log_static(
-                    "eval/similarity",
-                    &rerun::Image::from_l8(grey, [self.sim_cols as u32, self.sim_rows as u32]),
-                )
-                .map_err(rr_err)?;
-        }
+        // The whole drive, at the last frame's time.
+        self.log_similarity()?;
         self.rec.flush_blocking().map_err(rr_err)?;
         Ok(())
     }

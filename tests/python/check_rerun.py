@@ -49,8 +49,11 @@ def main():
     for e in per_frame:
         counts[e] = rows(table, e)
         assert counts[e] == args.queries, f"/{e}: {counts[e]} rows, expected {args.queries}"
-    for e in ["eval/pr_curve", "eval/summary", "eval/similarity"]:
+    for e in ["eval/pr_curve", "eval/summary"]:
         assert rows(static, e) >= 1, f"/{e} missing"
+    # The score matrix grows with the drive: several snapshots, with the path and truth.
+    for e in ["eval/similarity", "eval/similarity/path", "eval/similarity/truth"]:
+        assert rows(table, e) >= 2, f"/{e}: {rows(table, e)} snapshots"
     assert "frame" in table.column_names and "log_time" in table.column_names, table.column_names
     print(f"ok: {len(per_frame)} per-frame entities x {args.queries} rows, eval/* present")
 
