@@ -1,6 +1,7 @@
 //! The `camal` binary: parse arguments, dispatch, map errors to exit codes.
 //!
-//! Exit codes: 0 success; 1 error; 2 usage error (clap); 3 the run finished on damaged
+//! Exit codes: 0 success; 1 error; 2 usage error (clap's, or options that do not fit
+//! the input); 3 the run finished on damaged
 //! input (a truncated or corrupt log): results for the frames before the damage were
 //! written; 130 interrupted by Ctrl-C (outputs finalised).
 
@@ -45,6 +46,7 @@ fn main() -> ExitCode {
             ExitCode::from(match e {
                 Error::Damaged { .. } => 3,
                 Error::Interrupted { .. } | Error::InterruptedBefore { .. } => 130,
+                Error::Usage(_) => 2,
                 _ => 1,
             })
         }

@@ -240,3 +240,20 @@ fn eight_bit_storage_matches_as_half_precision() {
         assert!((s16 - s8).abs() < 2e-3, "{s16} vs {s8}");
     }
 }
+
+#[test]
+fn time_ranges_and_topics_are_refused_for_image_folders_and_every_applies() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    for extra in [["--start", "1"], ["--end", "2"], ["--topic", "/camera"]] {
+        let (code, err) = fails(&[os("run"), p.as_os_str(), os(extra[0]), os(extra[1])]);
+        assert_eq!(code, 2, "a usage error: {err}");
+        assert!(err.contains("ref") && err.contains("folder"), "{err}");
+    }
+    let out =
+        camal().arg("run").arg(&p).args(["--every", "2", "--tolerance", "1", "--json", "--no-mcap"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["queries"], 2, "every other one of 4 query images");
+    assert_eq!(s["references"], 2);
+}
