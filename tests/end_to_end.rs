@@ -77,7 +77,7 @@ fn sample_run_recognises_the_night_drive() {
 }
 
 #[test]
-fn index_then_match_with_tolerance_and_json() {
+fn index_then_match_with_json() {
     let out = tempfile::tempdir().unwrap();
     let p = repo().join("pipelines/sample.toml");
     let idx = camal().arg("index").arg(&p).arg("--output").arg(out.path()).output().unwrap();
@@ -86,13 +86,12 @@ fn index_then_match_with_tolerance_and_json() {
     let m = camal()
         .arg("match")
         .arg(&p)
-        .args(["--tolerance", "1", "--json", "--no-rerun", "--output"])
+        .args(["--json", "--no-rerun", "--output"])
         .arg(out.path())
         .output()
         .unwrap();
     assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
     let s: serde_json::Value = serde_json::from_slice(&m.stdout).unwrap();
-    // Tolerance 1 on these aligned traverses is the same ground truth as the CSV.
     assert!(s["recall_at"]["1"].as_f64().unwrap() >= 0.95, "{s}");
     let db = camal::database::Database::load(&out.path().join("reference.camaldb")).unwrap();
     assert_eq!(db.len(), 200);

@@ -18,17 +18,46 @@ curb, paved sidewalk, crossings) and objects between camera and facade
 advances about 1/6 of the view width (at the facade) per frame, so
 consecutive frames overlap while places far apart look different.
 
-The query traverse sees the same places at night: much darker with a gamma
+The query traverse sees the same route at night: much darker with a gamma
 curve, bluish ambient light plus orange pools from the street lamps, bright
 lamp blobs, some lit windows, sensor noise, and a slightly different camera
-(position along the route jittered by up to 0.3 of a step, a few pixels of
-principal-point shift, ~6 % focal-length change).
+(a few pixels of principal-point shift, ~6 % focal-length change).
+
+The query is also driven differently, so that sequence matching has something
+to show.  Query frame k (k = 0..199, still 10 Hz) is taken at position p_k
+along the route, in reference-step units (p = i is where reference frame i
+was taken).  p runs from 0.30 to 198.70, so the query covers the whole
+reference route.  Its speed p_{k+1} - p_k varies smoothly between 0.5 and
+2.0 reference frames per query frame: seeded Gaussian-smoothed noise
+(sigma 9 frames), rescaled to [0, 1] and mapped to log speed, so the profile
+spans exactly 0.5..2.0 (a power on the noise is solved for so that the drive
+ends at 198.70).  Away from the stop the speed is 0.51..2.00 (mean 1.12).
+It goes like this:
+
+  query frames    speed [ref frames / query frame]
+  0..20           ~0.85
+  20..35          speeds up to 2.0 (top speed at frame 35, p = 39)
+  35..50          slows to ~1.1
+  50..90          1.05-1.5
+  90..114         slows from 1.0 to ~0.75
+  115..119        brakes (the 5 advances into the stop, sin^2 ramp)
+  120..134        STOP: speed 0 for 15 frames (1.5 s) at p = 137.04 (reference 137)
+  134..139        pulls away (5 advances, sin^2 ramp)
+  139..165        creeps, 0.51 (the slowest cruising speed) rising to ~1.1
+  165..199        1.05-1.37, up to p = 198.70
+
+During the stop, each frame has the same camera pose but new sensor noise, as
+a stopped robot sees it.  There is no per-frame position jitter any more: the
+speed profile already puts the query cameras between the reference
+positions, up to half a step from the nearest one.  The speed noise and the
+sensor noise are seeded, so a rerun gives identical files.
 
 Outputs (relative to the repository root)
 -----------------------------------------
 sample_logs/reference/frame-NNNNN.jpg   reference traverse, 200 JPEGs, 192x144, q85
-sample_logs/query/frame-NNNNN.jpg       query traverse, 200 JPEGs (query i = place of ref i)
-sample_logs/ground_truth.csv            query_index,reference_indices
+sample_logs/query/frame-NNNNN.jpg       query traverse, 200 JPEGs (query k at position p_k)
+sample_logs/ground_truth.csv            query_index,reference_indices: the reference
+                                        frames within +-1 of round(p_k), clipped to 0..199
 sample_logs/reference.mcap              same JPEGs as ROS 2 CompressedImage
 sample_logs/query.mcap                  (topic /camera/image/compressed)
 
@@ -42,8 +71,10 @@ How to rerun
 same numpy/Pillow/mcap versions gives byte-identical files (made with numpy 2.4.6,
 Pillow 13.0.0, mcap 1.6.0, mcap-ros2-support 0.6.0; other versions may differ in
 JPEG or float details, not in content).  After writing,
-the script reads the MCAP files back and prints a cheap distinctiveness
-self-check (normalised cross-correlation of 16x12 grey thumbnails).
+the script reads the MCAP files back, prints a summary of the query drive
+(range of p, cruising speeds, where the stop is) and a cheap distinctiveness
+self-check (normalised cross-correlation of 16x12 grey thumbnails, scored
+against the ground truth above).
 """
 
 import argparse
@@ -85,8 +116,19 @@ FPS = 10
 REF_START = "2025-06-01T12:00:00Z"
 QUERY_START = "2025-12-01T22:00:00Z"
 
+# Query drive: N_QUERY frames at positions p_k along the route, in reference-step units
+# (p = i is reference frame i's camera).  The speed p_{k+1} - p_k varies smoothly between
+# SPEED_MIN and SPEED_MAX (Gaussian-smoothed seeded noise, time scale SPEED_SMOOTH frames);
+# query frames STOP_FIRST .. STOP_FIRST + STOP_FRAMES - 1 stand still at one place, with
+# STOP_RAMP frames of braking before and of pulling away after.  The profile is scaled so
+# that the drive runs from P_START to P_END.
+N_QUERY = 200
+SPEED_MIN, SPEED_MAX = 0.5, 2.0  # reference frames per query frame, while cruising
+SPEED_SMOOTH = 9.0  # sigma of the Gaussian smoothing of the speed noise [frames]
+STOP_FIRST, STOP_FRAMES, STOP_RAMP = 120, 15, 5
+P_START, P_END = 0.3, 198.7
+
 # Query (night) camera changes.
-QUERY_JITTER = 0.3  # max |position jitter| as a fraction of STEP
 QUERY_SCALE = 1.06  # focal-length ratio query / reference
 QUERY_SHIFT = (4.0, -3.0)  # principal-point shift (du, dv) in px
 GT_RADIUS = 1  # reference frames within this many frames count as matches
@@ -893,6 +935,53 @@ def render_night(wd, cam_x, rng):
     return np.clip(img, 0, 1)
 
 
+def query_positions():
+    """Positions p_k (reference-step units) and advances v_k = p_{k+1} - p_k of the query.
+
+    log2 of the cruising speed is log2(SPEED_MIN) + log2(SPEED_MAX / SPEED_MIN) * s_k**g,
+    where s_k in [0, 1] is Gaussian-smoothed seeded noise rescaled to span [0, 1] (so the
+    slowest and fastest moments are exactly SPEED_MIN and SPEED_MAX) and g is solved for
+    so that the drive ends at P_END.  The speed is multiplied by a gate: 0 between the
+    stop frames, a sin^2 ramp over STOP_RAMP advances either side, 1 elsewhere.
+    """
+    rng = np.random.default_rng([SEED, 3])
+    n = N_QUERY - 1  # advances between consecutive frames
+    pad = int(4 * SPEED_SMOOTH)
+    white = rng.normal(0.0, 1.0, n + 2 * pad)
+    t = np.arange(-pad, pad + 1)
+    kern = np.exp(-0.5 * (t / SPEED_SMOOTH) ** 2)
+    u = np.convolve(white, kern / kern.sum(), mode="valid")
+    s = (u - u.min()) / (u.max() - u.min())
+    gate = np.ones(n)
+    s0, s1 = STOP_FIRST, STOP_FIRST + STOP_FRAMES - 1  # advances s0 .. s1-1 are 0
+    gate[s0:s1] = 0.0
+    ramp = np.sin(0.5 * np.pi * np.arange(1, STOP_RAMP + 1) / (STOP_RAMP + 1)) ** 2
+    gate[s0 - STOP_RAMP:s0] = ramp[::-1]
+    gate[s1:s1 + STOP_RAMP] = ramp
+    lo, hi = np.log2(SPEED_MIN), np.log2(SPEED_MAX)
+
+    def speeds(g):
+        return 2.0 ** (lo + (hi - lo) * s ** g) * gate
+
+    a, b = -3.0, 3.0  # bisection on log2(g): the distance falls as g grows
+    for _ in range(100):
+        m = 0.5 * (a + b)
+        a, b = (m, b) if speeds(2.0 ** m).sum() > P_END - P_START else (a, m)
+    v = speeds(2.0 ** (0.5 * (a + b)))
+    p = P_START + np.concatenate([[0.0], np.cumsum(v)])
+    assert len(p) == N_QUERY and np.all(np.diff(p) >= 0)
+    assert 0.0 <= p.min() and p.max() <= N_FRAMES - 1, (p.min(), p.max())
+    assert np.all(p[STOP_FIRST:STOP_FIRST + STOP_FRAMES] == p[STOP_FIRST])
+    # No position sits on a rounding tie, so the nearest reference frame is unambiguous.
+    assert np.abs(p - np.floor(p) - 0.5).min() > 1e-3
+    return p, v
+
+
+def query_places(p):
+    """The reference frame nearest to each query position."""
+    return np.floor(p + 0.5).astype(np.int64)
+
+
 def encode_jpeg(img):
     arr = np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)
     buf = io.BytesIO()
@@ -958,26 +1047,29 @@ def thumbs(jpegs):
     return np.stack(t)
 
 
-def recall_at_1(tq, tr):
+def recall_at_1(tq, tr, places):
     best = (tq @ tr.T).argmax(1)
-    return np.abs(best - np.arange(len(best))) <= GT_RADIUS
+    return np.abs(best - places) <= GT_RADIUS
 
 
-def self_check(ref_jpegs, qry_jpegs, geom_jpegs):
+def self_check(ref_jpegs, qry_jpegs, geom_jpegs, places):
     """Cheap sanity numbers; camal itself uses CNN features, not thumbnails."""
     tr, tq = thumbs(ref_jpegs), thumbs(qry_jpegs)
-    hits = recall_at_1(tq, tr)
-    hits_geom = recall_at_1(thumbs(geom_jpegs), tr)
-    n = len(hits)
+    hits = recall_at_1(tq, tr, places)
+    hits_geom = recall_at_1(thumbs(geom_jpegs), tr, places)
+    nq = len(hits)
+    stop = slice(STOP_FIRST, STOP_FIRST + STOP_FRAMES)
+    n = len(ref_jpegs)
     rr = tr @ tr.T
     ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     far = np.abs(ii - jj) > 5
     i_max, j_max = np.unravel_index(np.where(far, rr, -np.inf).argmax(), rr.shape)
     adj = np.array([rr[i, i + 1] for i in range(n - 1)])
     print("self-check (16x12 grey thumbnails, per-image standardised NCC):")
-    print(f"  query->reference R@1 (within +-{GT_RADIUS}): {hits.mean():.3f} ({hits.sum()}/{n})")
+    print(f"  query->reference R@1 (within +-{GT_RADIUS}): {hits.mean():.3f} ({hits.sum()}/{nq}); "
+          f"during the stop: {hits[stop].sum()}/{STOP_FRAMES}")
     print(f"  same, query camera but daylight (no condition change): {hits_geom.mean():.3f} "
-          f"({hits_geom.sum()}/{n})")
+          f"({hits_geom.sum()}/{nq})")
     mr = np.mean([np.asarray(Image.open(io.BytesIO(b)).convert("L")).mean() for b in ref_jpegs])
     mq = np.mean([np.asarray(Image.open(io.BytesIO(b)).convert("L")).mean() for b in qry_jpegs])
     print(f"  mean grey level: reference {mr:.1f}, query {mq:.1f} (of 255)")
@@ -997,17 +1089,20 @@ def main():
 
     rng = np.random.default_rng(SEED)
     wd = build_world(rng)
-    jit_rng = np.random.default_rng([SEED, 1])
-    jitter = jit_rng.uniform(-QUERY_JITTER, QUERY_JITTER, N_FRAMES) * STEP
+    qpos, qadv = query_positions()
+    places = query_places(qpos)
 
     ref_jpegs, qry_jpegs = [], []
     for i in range(N_FRAMES):
-        cam = X_START + i * STEP
-        ref_jpegs.append(encode_jpeg(render_day(wd, cam)))
-        noise_rng = np.random.default_rng([SEED, 2, i])
-        qry_jpegs.append(encode_jpeg(render_night(wd, cam + jitter[i], noise_rng)))
+        ref_jpegs.append(encode_jpeg(render_day(wd, X_START + i * STEP)))
         if (i + 1) % 50 == 0:
-            print(f"rendered {i + 1}/{N_FRAMES}", file=sys.stderr)
+            print(f"rendered reference {i + 1}/{N_FRAMES}", file=sys.stderr)
+    for k in range(N_QUERY):
+        # New sensor noise every frame, also while the camera stands still.
+        noise_rng = np.random.default_rng([SEED, 2, k])
+        qry_jpegs.append(encode_jpeg(render_night(wd, X_START + qpos[k] * STEP, noise_rng)))
+        if (k + 1) % 50 == 0:
+            print(f"rendered query {k + 1}/{N_QUERY}", file=sys.stderr)
 
     for sub, jp in (("reference", ref_jpegs), ("query", qry_jpegs)):
         d = os.path.join(out, sub)
@@ -1019,9 +1114,10 @@ def main():
                 fh.write(b)
     with open(os.path.join(out, "ground_truth.csv"), "w", newline="\n") as fh:
         fh.write("query_index,reference_indices\n")
-        for i in range(N_FRAMES):
-            refs = range(max(0, i - GT_RADIUS), min(N_FRAMES, i + GT_RADIUS + 1))
-            fh.write(f"{i},{';'.join(str(r) for r in refs)}\n")
+        for k in range(N_QUERY):
+            c = places[k]
+            refs = range(max(0, c - GT_RADIUS), min(N_FRAMES, c + GT_RADIUS + 1))
+            fh.write(f"{k},{';'.join(str(r) for r in refs)}\n")
     starts = {"reference": iso_to_ns(REF_START), "query": iso_to_ns(QUERY_START)}
     for sub, jp in (("reference", ref_jpegs), ("query", qry_jpegs)):
         write_mcap(os.path.join(out, f"{sub}.mcap"), jp, starts[sub])
@@ -1030,7 +1126,7 @@ def main():
     period = 1_000_000_000 // FPS
     for sub, jp in (("reference", ref_jpegs), ("query", qry_jpegs)):
         msgs = read_mcap(os.path.join(out, f"{sub}.mcap"))
-        assert len(msgs) == N_FRAMES, (sub, len(msgs))
+        assert len(msgs) == len(jp), (sub, len(msgs))
         for i, (lt, st, fid, fmt, data) in enumerate(msgs):
             assert lt == st == starts[sub] + i * period, (sub, i, lt, st)
             assert fid == "camera" and fmt == "jpeg" and data == jp[i], (sub, i)
@@ -1040,12 +1136,20 @@ def main():
         size = os.path.getsize(os.path.join(out, f"{sub}.mcap"))
         print(f"{sub}.mcap: {len(msgs)} messages, {size} bytes, first stamp {msgs[0][0]} ns, "
               f"JPEG {im.size[0]}x{im.size[1]} {im.mode}")
-    print(f"frames: {N_FRAMES} per traverse, {W}x{H}, step {STEP:.3f} m, "
+    print(f"frames: reference {N_FRAMES}, query {N_QUERY}, {W}x{H}, step {STEP:.3f} m, "
           f"{len(wd.buildings)} buildings, {len(wd.gaps)} side streets")
+    cruise = np.ones(N_QUERY - 1, bool)
+    cruise[STOP_FIRST - STOP_RAMP:STOP_FIRST + STOP_FRAMES - 1 + STOP_RAMP] = False
+    print(f"query drive: p from {qpos[0]:.2f} to {qpos[-1]:.2f} reference steps; cruising speed "
+          f"{qadv[cruise].min():.2f}..{qadv[cruise].max():.2f} (mean {qadv[cruise].mean():.2f}) "
+          f"reference frames per query frame")
+    print(f"  stop: query frames {STOP_FIRST}..{STOP_FIRST + STOP_FRAMES - 1} at p = "
+          f"{qpos[STOP_FIRST]:.2f} (reference {places[STOP_FIRST]}); braking from query frame "
+          f"{STOP_FIRST - STOP_RAMP}, cruising again from {STOP_FIRST + STOP_FRAMES - 1 + STOP_RAMP}")
     # Self-check only: the query cameras rendered in daylight (not written to disk).
-    geom_jpegs = [encode_jpeg(render_day(wd, X_START + i * STEP + jitter[i], query_camera=True))
-                  for i in range(N_FRAMES)]
-    self_check(ref_jpegs, qry_jpegs, geom_jpegs)
+    geom_jpegs = [encode_jpeg(render_day(wd, X_START + qpos[k] * STEP, query_camera=True))
+                  for k in range(N_QUERY)]
+    self_check(ref_jpegs, qry_jpegs, geom_jpegs, places)
 
 
 if __name__ == "__main__":
