@@ -83,13 +83,7 @@ fn index_then_match_with_json() {
     let idx = camal().arg("index").arg(&p).arg("--output").arg(out.path()).output().unwrap();
     assert!(idx.status.success(), "{}", String::from_utf8_lossy(&idx.stderr));
     assert!(out.path().join("reference.camaldb").is_file());
-    let m = camal()
-        .arg("match")
-        .arg(&p)
-        .args(["--json", "--no-rerun", "--output"])
-        .arg(out.path())
-        .output()
-        .unwrap();
+    let m = camal().arg("match").arg(&p).args(["--json", "--no-rerun", "--output"]).arg(out.path()).output().unwrap();
     assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
     let s: serde_json::Value = serde_json::from_slice(&m.stdout).unwrap();
     assert!(s["recall_at"]["1"].as_f64().unwrap() >= 0.95, "{s}");
