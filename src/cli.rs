@@ -94,10 +94,10 @@ pub struct PipelineOverrides {
     #[arg(long = "topic", value_name = "TOPIC")]
     pub topics: Vec<String>,
     /// Skip frames before this many seconds from the start of the log.
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true, value_parser = seconds)]
     pub start: Option<f64>,
     /// Stop at this many seconds from the start of the log.
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true, value_parser = seconds)]
     pub end: Option<f64>,
     /// Keep every N-th frame.
     #[arg(long, value_name = "N")]
@@ -250,4 +250,13 @@ impl PipelineOverrides {
             no_rerun: self.no_rerun,
         }
     }
+}
+
+/// A time in seconds from the start of a log: finite and not negative.
+fn seconds(s: &str) -> Result<f64, String> {
+    let v: f64 = s.trim().parse().map_err(|_| format!("{s:?} is not a number of seconds"))?;
+    if !v.is_finite() || v < 0.0 {
+        return Err(format!("{s} is not a time from the start of the log (a finite number of seconds, 0 or more)"));
+    }
+    Ok(v)
 }

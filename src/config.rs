@@ -16,6 +16,12 @@ use crate::pipeline::Options;
 use crate::sink::RerunTarget;
 use crate::source::{Selection, StampSource};
 
+/// Most regions per layer a pipeline may ask for (a 224 x 224 input's mid layers hold
+/// tens of thousands at most).
+const MAX_REGIONS: usize = 100_000;
+/// Most codebook words (the descriptor is words x channels floats).
+const MAX_WORDS: usize = 4096;
+
 /// A pipeline file as written.
 #[derive(Debug, Clone, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
@@ -391,11 +397,33 @@ impl Pipeline {
                 return Err(bad(format!("layer {:?}: scale must be a positive number, got {}", l.name, l.scale)));
             }
         }
-        if file.regions.n == 0 {
-            return Err(bad("[regions] n must be at least 1".into()));
+        // Upper bounds before anything is allocated: the regions a layer can hold are
+        // checked against the model's layers when the encoder is built.
+        if file.regions.n == 0 || file.regions.n > MAX_REGIONS {
+            return Err(bad(format!("[regions] n must be 1 to {MAX_REGIONS}, got {}", file.regions.n)));
         }
-        if file.vlad.words == 0 {
-            return Err(bad("[vlad] words must be at least 1".into()));
+        if file.vlad.words == 0 || file.vlad.words > MAX_WORDS {
+            return Err(bad(format!("[vlad] words must be 1 to {MAX_WORDS}, got {}", file.vlad.words)));
+        }
+        let rt = &file.runtime;
+        let limit = 4 * crate::pipeline::cores();
+        for (key, v) in [
+            ("decoders", rt.decoders),
+            ("cnn", rt.cnn),
+            ("regions", rt.regions),
+            ("vlad", rt.vlad),
+            ("cnn_threads", rt.cnn_threads),
+        ] {
+            if v > limit {
+                return Err(bad(format!(
+                    "[runtime] {key} = {v} is more than 4 per core ({limit} on this machine): more workers only wait"
+                )));
+            }
+        }
+        for (key, v) in [("start", ov.start.or(file.input.start)), ("end", ov.end.or(file.input.end))] {
+            if let Some(v) = v.filter(|v| !v.is_finite() || *v < 0.0) {
+                return Err(bad(format!("[input] {key} must be a finite number of seconds, 0 or more, got {v}")));
+            }
         }
         if file.matching.top_k == 0 {
             return Err(bad("[match] top_k must be at least 1".into()));
@@ -420,7 +448,6 @@ impl Pipeline {
             p => Some(rel(&PathBuf::from(p))),
         };
         let (model, model_base) = file.model.resolve(base, ov).map_err(bad)?;
-        let rt = &file.runtime;
         let bad_frames = ov.bad_frames.unwrap_or(rt.bad_frames);
         let runtime =
             Options::new([rt.decoders, rt.cnn, rt.regions, rt.vlad, rt.cnn_threads], bad_frames == BadFrames::Skip);

@@ -104,6 +104,19 @@ impl EncoderSpec {
                 l.name, s.c, layers[0].name
             )));
         }
+        for (l, s) in layers.iter().zip(&shapes) {
+            // Each pixel of each channel is in one region at most.
+            if n > s.len() {
+                return Err(Error::Layers(format!(
+                    "[regions] n = {n} is more than layer {:?} can hold ({} x {} x {} = {} activations)",
+                    l.name,
+                    s.c,
+                    s.h,
+                    s.w,
+                    s.len()
+                )));
+            }
+        }
         Ok(EncoderSpec { network, input, layers: layers.to_vec(), layer_ids, shapes, n, dim, model_identity })
     }
 

@@ -257,3 +257,57 @@ fn time_ranges_and_topics_are_refused_for_image_folders_and_every_applies() {
     assert_eq!(s["queries"], 2, "every other one of 4 query images");
     assert_eq!(s["references"], 2);
 }
+
+/// Issue 16, defect 7: values past what the model and the machine allow are refused
+/// before anything is allocated.
+#[test]
+fn values_past_what_the_model_and_machine_allow_are_refused_up_front() {
+    let (_d, root) = workspace();
+    let p = root.join("big.toml");
+    for (body, needle) in [
+        ("[regions]\nn = 100000000000\n", "[regions] n"),
+        ("[model]\ninput_size = [64, 64]\n[regions]\nn = 99999\n", "can hold"),
+        ("[vlad]\nwords = 1000000\n", "[vlad] words"),
+        ("[runtime]\ncnn = 100000\n", "[runtime] cnn"),
+    ] {
+        let text = format!(
+            "[input]\nreference = \"ref\"\nquery = \"query\"\n[[layers]]\nname = \"b9.dw\"\nscale = 10.0\n{body}[output]\ndir = \"out\"\n"
+        );
+        std::fs::write(&p, text).unwrap();
+        let (code, err) = fails(&[os("run"), p.as_os_str()]);
+        assert_eq!(code, 1, "{body}: {err}");
+        assert!(err.contains(needle), "{body}: {err}");
+    }
+}
+
+/// Issue 16, defect 9: times that are no times are refused at once, whichever way the
+/// option is spelled; `info` on a folder says what it is.
+#[test]
+fn bad_times_and_non_logs_are_refused_at_once() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    for args in [vec!["--start=-5"], vec!["--start", "-5"], vec!["--end", "nan"], vec!["--start", "inf"]] {
+        let mut all = vec![os("run"), p.as_os_str()];
+        all.extend(args.iter().map(|a| os(a)));
+        let (code, err) = fails(&all);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains("seconds"), "{args:?}: {err}");
+    }
+    let (code, err) = fails(&[os("info"), root.join("ref").as_os_str()]);
+    assert_eq!(code, 1);
+    assert!(err.contains("ref") && err.contains("folder"), "{err}");
+}
+
+/// An output directory that cannot be written is reported before the codebook is
+/// trained, not after.
+#[test]
+fn an_unwritable_output_is_reported_before_the_long_work() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let blocker = root.join("a-file");
+    std::fs::write(&blocker, b"x").unwrap();
+    let (_, err) = fails(&[os("run"), p.as_os_str(), os("--output"), blocker.join("out").as_os_str()]);
+    assert!(err.contains("a-file"), "{err}");
+    assert!(!root.join("out/codebook.safetensors").exists());
+    assert!(!err.contains("codebook:"), "failed before training: {err}");
+}

@@ -9,6 +9,7 @@ use crate::error::Result;
 /// Runs the command.
 pub fn run(args: &IndexArgs) -> Result<()> {
     let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
+    job.preflight(false)?;
     let out = job.output_dir()?;
     let path = args.database.clone().unwrap_or_else(|| out.join("reference.camaldb"));
     let cb = Arc::new(job.codebook()?);

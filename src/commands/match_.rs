@@ -24,6 +24,7 @@ use crate::vlad::Codebook;
 /// Runs the command.
 pub fn run(args: &MatchArgs) -> Result<()> {
     let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
+    job.preflight(true)?;
     let out = job.output_dir()?;
     let db_path = args.database.clone().unwrap_or_else(|| out.join("reference.camaldb"));
     let mut db = Database::load(&db_path)?;
@@ -102,6 +103,7 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
     };
     let mut down = Downstream { outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
     let mut matcher = BlockMatcher::new(p.top_k, matcher::BLOCK);
+    let started = Instant::now();
     let (res, skipped) = job.stream(&*query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
         down.outputs.query(item)?;
         let f = &item.frame;
@@ -121,7 +123,9 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         (Err(e), _) | (Ok(_), Err(e)) => Err(e),
         (Ok(s), Ok(())) => Ok(s),
     };
+    let wall_s = started.elapsed().as_secs_f64();
     let facts = RunFacts {
+        wall_s,
         match_per_reference: match_per_reference(db),
         skipped_frames: skipped,
         descriptor_floats: cb.descriptor_len(),

@@ -106,6 +106,33 @@ impl Job {
         (res, skipped)
     }
 
+    /// What can be checked before the long work (codebook training, encoding): the
+    /// output directory is writable, the ground truth reads, the traverses exist.
+    pub fn preflight(&self, needs_query: bool) -> Result<()> {
+        let out = self.output_dir()?;
+        let probe = out.join(format!(".camal-write-check-{}", std::process::id()));
+        std::fs::write(&probe, b"").map_err(|e| Error::Output {
+            path: out.clone(),
+            reason: format!("the output directory is not writable: {e}"),
+        })?;
+        let _ = std::fs::remove_file(&probe);
+        if let Some(g) = self.pipeline.ground_truth.as_ref().filter(|_| needs_query) {
+            g.load()?;
+        }
+        if let Some(r) = &self.pipeline.reference {
+            if !r.exists() {
+                return Err(Error::Input { path: r.clone(), reason: "the reference traverse does not exist".into() });
+            }
+        }
+        if needs_query {
+            let q = self.query_path()?;
+            if !q.exists() {
+                return Err(Error::Input { path: q.to_path_buf(), reason: "the query traverse does not exist".into() });
+            }
+        }
+        Ok(())
+    }
+
     /// Creates the output directory.
     pub fn output_dir(&self) -> Result<PathBuf> {
         let d = &self.pipeline.output;

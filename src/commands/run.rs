@@ -11,6 +11,7 @@ use crate::error::Result;
 /// Runs the command.
 pub fn run(args: &RunArgs) -> Result<()> {
     let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
+    job.preflight(true)?;
     let out = job.output_dir()?;
     let cb = Arc::new(job.codebook()?);
     let mut db = job.database(&cb, &out.join("reference.camaldb"))?;

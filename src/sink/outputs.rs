@@ -55,6 +55,8 @@ pub struct RunFacts {
     pub pipeline: String,
     /// The sequence stage's settings, when it is on.
     pub sequence: Option<serde_json::Value>,
+    /// Seconds the stream ran (also when it stopped early).
+    pub wall_s: f64,
 }
 
 /// What evaluation needs of one query.
@@ -217,11 +219,8 @@ impl<'a> Outputs<'a> {
             }
             None => (None, None),
         };
-        let (wall_s, stopped) = match stream {
-            Ok(stats) => (stats.wall_s, None),
-            Err(e) => (0.0, Some(e)),
-        };
-        self.times.wall_s = wall_s;
+        let stopped = stream.err();
+        self.times.wall_s = facts.wall_s;
         let timing = self.times.summary(facts.match_per_reference, db.len());
         let mut summary = Summary::new(self.scored.len(), db.len(), metrics.as_ref(), timing);
         summary.single_image = image_metrics.as_ref().map(Quality::of);

@@ -87,6 +87,15 @@ impl McapLog {
 
     /// Opens a log without selecting channels (for `camal info`).
     pub fn open_all(path: &Path) -> Result<McapLog> {
+        // A folder or a FIFO is no log; a FIFO would also block the open forever.
+        match std::fs::metadata(path) {
+            Ok(m) if m.is_dir() => {
+                return Err(log_err(path, "it is a folder (camal reads image folders as traverses, not as logs)"))
+            }
+            Ok(m) if !m.is_file() => return Err(log_err(path, "it is not a regular file")),
+            Ok(_) => {}
+            Err(e) => return Err(Error::io(path, e)),
+        }
         let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
         // SAFETY: the map is read-only; camal never writes its inputs. Another process
         // truncating the file while it is read is outside what a reader can defend
