@@ -121,6 +121,17 @@ impl Database {
         }
     }
 
+    /// The position in the reference traverse of database row `row` (rows skip the
+    /// frames that could not be decoded; positions do not).
+    pub fn frame_index(&self, row: usize) -> usize {
+        self.frame_indices.get(row).map_or(row, |&i| i.max(0) as usize)
+    }
+
+    /// Frames in the reference traverse, skipped ones included (the last position + 1).
+    pub fn traverse_len(&self) -> usize {
+        self.frame_indices.iter().map(|&i| i.max(0) as usize + 1).max().unwrap_or(0).max(self.len())
+    }
+
     /// One reference's descriptor as f32.
     pub fn descriptor_f32(&self, i: usize) -> Vec<f32> {
         let mut v = vec![0f32; self.dim];

@@ -311,3 +311,45 @@ fn an_unwritable_output_is_reported_before_the_long_work() {
     assert!(!root.join("out/codebook.safetensors").exists());
     assert!(!err.contains("codebook:"), "failed before training: {err}");
 }
+
+/// Issue 16, defect 5: skipping bad reference frames must not renumber the others, or
+/// a ground truth by position scores right matches as wrong.
+#[test]
+fn skipped_reference_frames_keep_every_other_frame_its_index() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let samples = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs");
+    for (sub, from) in [("ref", "reference"), ("query", "query")] {
+        std::fs::create_dir_all(root.join(sub)).unwrap();
+        for e in std::fs::read_dir(samples.join(from)).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), root.join(sub).join(e.file_name())).unwrap();
+        }
+    }
+    for i in 20..28 {
+        std::fs::write(root.join(format!("ref/frame-{i:05}.jpg")), b"not a jpeg").unwrap();
+    }
+    let p = root.join("p.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "[input]\nreference = \"ref\"\nquery = \"query\"\n[[layers]]\nname = \"b9.dw\"\nscale = 30.0\n[[layers]]\nname = \"b10.dw\"\nscale = 30.0\n[ground_truth]\nfile = \"{}\"\n[output]\ndir = \"out\"\nmcap = false\n",
+            samples.join("ground_truth.csv").display()
+        ),
+    )
+    .unwrap();
+    let out = camal().arg("run").arg(&p).args(["--bad-frames", "skip", "--json"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    // Once while training the codebook, once while encoding the database.
+    assert_eq!(err.matches("skipped frame").count(), 16, "{err}");
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["references"], 192);
+    let r1 = s["recall_at"]["1"].as_f64().unwrap();
+    // Only the queries of the eight missing places (about ten) can be wrong.
+    assert!(r1 >= 0.9, "R@1 {r1} with eight reference frames skipped");
+    let csv = std::fs::read_to_string(root.join("out/matches.csv")).unwrap();
+    let refs: Vec<usize> = csv.lines().skip(1).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect();
+    assert!(refs.iter().all(|r| !(20..28).contains(r)), "a skipped frame is never an answer");
+    assert!(refs.iter().any(|&r| r >= 28), "references after the gap keep their indices");
+}

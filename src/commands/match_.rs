@@ -15,7 +15,7 @@ use super::Job;
 use crate::cli::MatchArgs;
 use crate::database::Database;
 use crate::error::{Error, Result};
-use crate::matcher::{self, BlockMatcher, Matched};
+use crate::matcher::{self, BlockMatcher, Candidate, Matched};
 use crate::pipeline::Product;
 use crate::sink::review::Review;
 use crate::sink::{Outcome, OutputPaths, Outputs, QueryResult, RunFacts, Summary};
@@ -72,7 +72,7 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
                 crate::config::GroundTruthSpec::File(p) => p.clone(),
                 _ => job.pipeline.source.clone(),
             };
-            gt.check(usize::MAX, db.len(), &path)?;
+            gt.check(usize::MAX, db.traverse_len(), &path)?;
             Some(gt)
         }
         None => None,
@@ -101,7 +101,7 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         attention: p.attention,
         copy_input: p.copy_input.then(|| (query_path.clone(), p.selection.topics.clone())),
     };
-    let mut down = Downstream { outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
+    let mut down = Downstream { db, outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
     let mut matcher = BlockMatcher::new(p.top_k, matcher::BLOCK);
     let started = Instant::now();
     let (res, skipped) = job.stream(&*query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
@@ -138,6 +138,7 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
 
 /// What follows the matcher: the outputs.
 struct Downstream<'a> {
+    db: &'a Database,
     outputs: Outputs<'a>,
 }
 
@@ -147,7 +148,10 @@ impl Downstream<'_> {
         let Matched { mut tag, scores, top, ms } = m;
         self.outputs.scores(tag.seq, scores);
         tag.times.matching = ms;
-        tag.image_top.extend_from_slice(top);
+        // Answers name references by their position in the reference traverse, which
+        // differs from the database row when reference frames were skipped.
+        let db = self.db;
+        tag.image_top.extend(top.iter().map(|c| Candidate { reference: db.frame_index(c.reference), score: c.score }));
         self.outputs.push(&tag)
     }
 }

@@ -72,6 +72,8 @@ struct Scored {
 /// [`Outputs::push`]; [`Outputs::finish`] evaluates and closes everything.
 pub struct Outputs<'a> {
     db: &'a Database,
+    /// Reference stamps by position in the reference traverse (-1: a skipped frame).
+    stamps: Vec<i64>,
     gt: Option<GroundTruth>,
     dir: PathBuf,
     csv: MatchesCsv,
@@ -101,8 +103,13 @@ impl<'a> Outputs<'a> {
         };
         let attention =
             (paths.attention && mcap.is_some()).then(|| (AttentionRenderer::new(), Vec::new(), shapes.to_vec()));
+        let mut stamps = vec![-1; db.traverse_len()];
+        for row in 0..db.len() {
+            stamps[db.frame_index(row)] = db.stamps_ns[row];
+        }
         Ok(Outputs {
             db,
+            stamps,
             gt,
             dir: paths.dir,
             csv,
@@ -135,11 +142,12 @@ impl<'a> Outputs<'a> {
     /// A query's final answer (in frame order).
     pub fn push(&mut self, r: &QueryResult) -> Result<()> {
         let db = self.db;
-        self.csv.write(r, &db.stamps_ns)?;
+        self.csv.write(r, &self.stamps)?;
         let best = r.best();
         let image = r.image_best();
         let correct = self.gt.as_ref().map(|g| g.is_correct(r.query_index, best.reference));
-        let stamp = |i: usize| db.stamps_ns.get(i).copied().unwrap_or(-1);
+        let stamps = &self.stamps;
+        let stamp = |i: usize| stamps.get(i).copied().unwrap_or(-1);
         if let Some(m) = &mut self.mcap {
             let log_time = r.query_stamp_ns.max(0) as u64;
             let msg = MatchMessage {
@@ -148,7 +156,12 @@ impl<'a> Outputs<'a> {
                 source_topic: &r.source,
                 reference_index: best.reference,
                 reference_stamp_ns: stamp(best.reference),
-                reference_name: db.names.get(best.reference).map_or("", String::as_str),
+                reference_name: db
+                    .frame_indices
+                    .iter()
+                    .position(|&f| f == best.reference as i64)
+                    .and_then(|row| db.names.get(row))
+                    .map_or("", String::as_str),
                 score: best.score,
                 top: r
                     .top()
