@@ -155,10 +155,11 @@ impl Database {
         half.set_storage(Storage::F16);
         let Rows::F16(h) = &half.descriptors else { unreachable!("converted to f16") };
         let bits: Vec<u16> = h.iter().map(|v| v.to_bits()).collect();
+        let names = self.names.join("\n").into_bytes();
+        f.metadata.insert("camal.checksum".into(), checksum(&bits, &self.frame_indices, &self.stamps_ns, &names));
         f.tensors.insert("descriptors".into(), Tensor::F16 { shape: vec![n, self.dim], data: bits });
         f.tensors.insert("frame_indices".into(), Tensor::I64 { shape: vec![n], data: self.frame_indices.clone() });
         f.tensors.insert("stamps_ns".into(), Tensor::I64 { shape: vec![n], data: self.stamps_ns.clone() });
-        let names = self.names.join("\n").into_bytes();
         f.tensors.insert("names".into(), Tensor::U8 { shape: vec![names.len()], data: names });
         f.metadata.insert("camal.kind".into(), "database".into());
         f.metadata.insert("camal.identity".into(), self.identity.clone());
@@ -166,6 +167,21 @@ impl Database {
         f.metadata.insert("camal.source".into(), self.source.clone());
         f.metadata.insert("camal.version".into(), env!("CARGO_PKG_VERSION").into());
         f.write(path)
+    }
+
+    /// Checks a descriptor before it joins the database: finite, and unit length (or
+    /// all zero), as the encoder makes them. One bad row would otherwise become every
+    /// query's best match.
+    pub fn check_descriptor(d: &[f32]) -> std::result::Result<(), String> {
+        if let Some(i) = d.iter().position(|v| !v.is_finite()) {
+            return Err(format!("element {i} is {}", d[i]));
+        }
+        let norm2: f64 = d.iter().map(|&v| v as f64 * v as f64).sum();
+        // Half precision keeps the norm within about 1e-3.
+        if norm2 != 0.0 && (norm2 - 1.0).abs() > 1e-2 {
+            return Err(format!("its squared norm is {norm2:.4}, not 1"));
+        }
+        Ok(())
     }
 
     /// Loads a database file, checking it is internally consistent.
@@ -202,8 +218,9 @@ impl Database {
             }
             _ => return Err(kind.error(path, "missing tensor \"names\"")),
         };
+        let names_joined = names;
         let names: Vec<String> =
-            if shape[0] == 0 { Vec::new() } else { names.split('\n').map(str::to_string).collect() };
+            if shape[0] == 0 { Vec::new() } else { names_joined.split('\n').map(str::to_string).collect() };
         let n = shape[0];
         if frame_indices.len() != n || stamps_ns.len() != n || names.len() != n {
             return Err(kind.error(
@@ -216,8 +233,26 @@ impl Database {
                 ),
             ));
         }
+        let bits: Vec<u16> = descriptors.iter().map(|v| v.to_bits()).collect();
+        match f.metadata.get("camal.checksum") {
+            Some(c) if *c == checksum(&bits, &frame_indices, &stamps_ns, names_joined.as_bytes()) => {}
+            Some(_) => {
+                return Err(kind.error(
+                    path,
+                    "its contents do not match its checksum (the file was modified or damaged): rebuild it with `camal index`",
+                ))
+            }
+            None => return Err(kind.error(path, "it has no checksum (an older or foreign file): rebuild it with `camal index`")),
+        }
+        drop(bits);
+        let dim = shape[1];
+        let mut row = vec![0f32; dim];
+        for (i, h) in descriptors.chunks_exact(dim.max(1)).enumerate() {
+            h.convert_to_f32_slice(&mut row);
+            Self::check_descriptor(&row).map_err(|why| kind.error(path, format!("reference {i}: {why}")))?;
+        }
         Ok(Database {
-            dim: shape[1],
+            dim,
             descriptors: Rows::F16(descriptors),
             frame_indices,
             stamps_ns,
@@ -227,6 +262,17 @@ impl Database {
             source: f.metadata.get("camal.source").cloned().unwrap_or_default(),
         })
     }
+}
+
+/// SHA-256 over everything a database file holds but its metadata.
+fn checksum(bits: &[u16], frame_indices: &[i64], stamps_ns: &[i64], names: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(bytemuck::cast_slice::<u16, u8>(bits));
+    h.update(bytemuck::cast_slice::<i64, u8>(frame_indices));
+    h.update(bytemuck::cast_slice::<i64, u8>(stamps_ns));
+    h.update(names);
+    format!("sha256:{:x}", h.finalize())
 }
 
 /// Appends one row to `rows` in their precision.
@@ -256,5 +302,59 @@ pub fn widen(rows: &Rows, dim: usize, i: usize, out: &mut [f32]) {
                 *o = s * q as f32;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unit(dim: usize, seed: usize) -> Vec<f32> {
+        let v: Vec<f32> = (0..dim).map(|i| ((i * 31 + seed * 17) % 13) as f32 - 6.0).collect();
+        let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        v.into_iter().map(|x| x / n).collect()
+    }
+
+    fn saved(rows: &[Vec<f32>]) -> (tempfile::TempDir, std::path::PathBuf) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("db.camaldb");
+        let mut db = Database::new(rows[0].len(), "id".into(), "{}".into());
+        for (i, r) in rows.iter().enumerate() {
+            // Rows are pushed unchecked here, as a damaged or foreign writer would.
+            append(&mut db.descriptors, r);
+            db.frame_indices.push(i as i64);
+            db.stamps_ns.push(i as i64 * 100);
+            db.names.push("t".into());
+        }
+        db.save(&path).unwrap();
+        (dir, path)
+    }
+
+    #[test]
+    fn a_database_round_trips_and_a_flipped_byte_is_refused() {
+        let (_d, path) = saved(&[unit(64, 1), unit(64, 2), unit(64, 3)]);
+        let db = Database::load(&path).unwrap();
+        assert_eq!(db.len(), 3);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let at = bytes.len() - 200;
+        bytes[at] ^= 0x10;
+        std::fs::write(&path, &bytes).unwrap();
+        let e = Database::load(&path).unwrap_err().to_string();
+        assert!(e.contains("db.camaldb") && e.contains("checksum"), "{e}");
+    }
+
+    #[test]
+    fn non_finite_or_non_unit_descriptors_are_refused() {
+        let mut nan = unit(64, 1);
+        nan[5] = f32::NAN;
+        let (_d, path) = saved(&[unit(64, 0), nan]);
+        let e = Database::load(&path).unwrap_err().to_string();
+        assert!(e.contains("reference 1") && e.contains("NaN"), "{e}");
+        let long: Vec<f32> = unit(64, 2).iter().map(|v| v * 2.0).collect();
+        let (_d, path) = saved(&[long]);
+        let e = Database::load(&path).unwrap_err().to_string();
+        assert!(e.contains("reference 0") && e.contains("norm"), "{e}");
+        assert!(Database::check_descriptor(&unit(64, 3)).is_ok());
+        assert!(Database::check_descriptor(&[0.0; 8]).is_ok(), "an all-zero VLAD is harmless");
     }
 }

@@ -298,6 +298,10 @@ impl Job {
         let (res, _) = self.stream(&*reference, &|_| true, Product::Descriptor(cb.clone()), "reference", |item| {
             times.push(&item.times);
             let f = &item.frame;
+            Database::check_descriptor(&item.descriptor).map_err(|why| Error::Input {
+                path: reference.describe().into(),
+                reason: format!("frame {} ({}) encodes to an unusable descriptor: {why}", f.index, f.name),
+            })?;
             db.push(&item.descriptor, f.index as i64, f.stamp_ns, &f.name);
             Ok(())
         });
