@@ -24,6 +24,7 @@ pub mod database;
 pub mod encoder;
 pub mod error;
 pub mod eval;
+pub mod files;
 pub mod gemm;
 pub mod matcher;
 pub mod pipeline;

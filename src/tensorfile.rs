@@ -4,7 +4,7 @@
 //! a header parse plus a memcpy per tensor, never per-element parsing.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
@@ -120,11 +120,7 @@ impl TensorFile {
     /// Writes atomically (temporary file then rename), so an interrupted write never
     /// leaves a half-written database that a later run would trust.
     pub fn write(&self, path: &Path) -> Result<()> {
-        let bytes = self.to_bytes()?;
-        let mut tmp = PathBuf::from(path);
-        tmp.as_mut_os_string().push(".tmp");
-        std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        crate::files::write_atomic(path, &self.to_bytes()?)
     }
 
     /// Takes an f32 tensor out, checking its rank.

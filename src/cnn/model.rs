@@ -179,6 +179,21 @@ impl Model {
         })
     }
 
+    /// The files the model was read from (none for the embedded one).
+    pub fn files(&self) -> Vec<PathBuf> {
+        match &self.weights {
+            Weights::Caffe(m) => std::iter::once(m.prototxt.clone()).chain(m.weights_path.clone()).collect(),
+            Weights::File(_) => {
+                let p = PathBuf::from(&self.source);
+                if p.is_file() {
+                    vec![p]
+                } else {
+                    Vec::new()
+                }
+            }
+        }
+    }
+
     /// Builds the network for this input size, computing only what `outputs` need.
     pub fn network(&self, height: usize, width: usize, outputs: &[String]) -> Result<Network> {
         let file = match &self.weights {

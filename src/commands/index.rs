@@ -11,7 +11,11 @@ pub fn run(args: &IndexArgs) -> Result<()> {
     let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
     job.preflight(false)?;
     let out = job.output_dir()?;
-    let path = args.database.clone().unwrap_or_else(|| out.join("reference.camaldb"));
+    let path = match &args.database {
+        Some(p) => p.clone(),
+        None => out.join("reference.camaldb"),
+    };
+    job.inputs.check(&path)?;
     let cb = Arc::new(job.codebook()?);
     let (db, times) = job.build_database(&cb)?;
     db.save(&path)?;

@@ -28,6 +28,8 @@ pub fn run(args: &MatchArgs) -> Result<()> {
     let out = job.output_dir()?;
     let db_path = args.database.clone().unwrap_or_else(|| out.join("reference.camaldb"));
     let mut db = Database::load(&db_path)?;
+    let mut job = job;
+    job.inputs.add(&db_path);
     db.set_storage(job.pipeline.storage);
     let cb = Arc::new(job.codebook()?);
     if db.identity != job.database_identity(&cb) {
@@ -78,9 +80,15 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         None => None,
     };
     let out = job.output_dir()?;
-    let mcap_path = out.join("results.mcap");
-    if query_path.canonicalize().ok() == mcap_path.canonicalize().ok() {
-        return Err(Error::Output { path: mcap_path, reason: "refusing to overwrite the input log".into() });
+    // Every output is checked against every input by identity before anything is
+    // written.
+    for name in ["results.mcap", "matches.csv", "summary.json"] {
+        job.output_file(name)?;
+    }
+    for t in &job.pipeline.rerun {
+        if let crate::sink::RerunTarget::Save(p) = t {
+            job.inputs.check(p)?;
+        }
     }
     let layer_names: Vec<String> = job.spec.layers.iter().map(|l| l.name.clone()).collect();
     let review = if job.pipeline.rerun.is_empty() {

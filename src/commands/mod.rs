@@ -10,7 +10,7 @@ pub mod run;
 pub mod vocab;
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -23,6 +23,7 @@ use crate::config::{Overrides, Pipeline};
 use crate::database::Database;
 use crate::encoder::EncoderSpec;
 use crate::error::{Error, Result};
+use crate::files::{DirLock, Inputs};
 use crate::pipeline::{self, Event, Item, Pass, Product};
 use crate::source::{self, FrameSource};
 use crate::timing::Times;
@@ -48,6 +49,9 @@ pub struct Job {
     pub pipeline: Pipeline,
     pub model: Model,
     pub spec: Arc<EncoderSpec>,
+    /// Every file the run reads: no output may be one of them.
+    pub inputs: Inputs,
+    lock: OnceLock<DirLock>,
 }
 
 impl Job {
@@ -56,7 +60,18 @@ impl Job {
         let pipeline = Pipeline::load(path, ov)?;
         let model = Model::open(&pipeline.model, &pipeline.base)?;
         let spec = EncoderSpec::new(&model, &pipeline.layers, pipeline.n, pipeline.input_size)?;
-        Ok(Job { pipeline, model, spec: Arc::new(spec) })
+        let mut inputs = Inputs::default();
+        inputs.add(path);
+        for p in [&pipeline.reference, &pipeline.query, &pipeline.codebook].into_iter().flatten() {
+            inputs.add(p);
+        }
+        if let Some(crate::config::GroundTruthSpec::File(p)) = &pipeline.ground_truth {
+            inputs.add(p);
+        }
+        for p in model.files() {
+            inputs.add(&p);
+        }
+        Ok(Job { pipeline, model, spec: Arc::new(spec), inputs, lock: OnceLock::new() })
     }
 
     /// The reference traverse, or an error saying how to name one.
@@ -133,11 +148,23 @@ impl Job {
         Ok(())
     }
 
-    /// Creates the output directory.
+    /// Creates the output directory and takes its lock (held while the job lives).
     pub fn output_dir(&self) -> Result<PathBuf> {
         let d = &self.pipeline.output;
-        std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+        if self.lock.get().is_none() {
+            std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+            let lock = DirLock::take(d)?;
+            let _ = self.lock.set(lock);
+        }
         Ok(d.clone())
+    }
+
+    /// The path of an output file in the output directory, refused when it is one of
+    /// the run's inputs.
+    pub fn output_file(&self, name: &str) -> Result<PathBuf> {
+        let p = self.output_dir()?.join(name);
+        self.inputs.check(&p)?;
+        Ok(p)
     }
 
     /// The key of a codebook trained on `images` with these settings.
@@ -233,7 +260,7 @@ impl Job {
             Some(path) => Codebook::load(path)?,
             None => {
                 let reference = self.reference()?;
-                let cache = self.output_dir()?.join("codebook.safetensors");
+                let cache = self.output_file("codebook.safetensors")?;
                 let key = self.training_key(&*reference);
                 match Codebook::load(&cache) {
                     Ok(cb) if cb.identity == key => cb,

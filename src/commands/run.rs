@@ -14,7 +14,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     job.preflight(true)?;
     let out = job.output_dir()?;
     let cb = Arc::new(job.codebook()?);
-    let mut db = job.database(&cb, &out.join("reference.camaldb"))?;
+    let mut db = job.database(&cb, &job.output_file("reference.camaldb")?)?;
     db.set_storage(job.pipeline.storage);
     let outcome = match_and_report(&job, &db, &cb)?;
     print_summary(&outcome.summary, args.json);

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use super::QueryResult;
 use crate::error::{Error, Result};
+use crate::files::AtomicFile;
 
 /// The header line.
 pub const HEADER: &str = "query_index,query_stamp_ns,reference_index,reference_stamp_ns,score,top_references,top_scores,image_reference_index,image_score";
@@ -14,14 +15,13 @@ pub const HEADER: &str = "query_index,query_stamp_ns,reference_index,reference_s
 /// The `matches.csv` writer.
 pub struct MatchesCsv {
     path: PathBuf,
-    w: std::io::BufWriter<std::fs::File>,
+    w: AtomicFile,
 }
 
 impl MatchesCsv {
     /// Creates the file and writes the header.
     pub fn create(path: &Path) -> Result<MatchesCsv> {
-        let f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-        let mut w = std::io::BufWriter::new(f);
+        let mut w = AtomicFile::create(path)?;
         writeln!(w, "{HEADER}").map_err(|e| Error::io(path, e))?;
         Ok(MatchesCsv { path: path.to_path_buf(), w })
     }
@@ -48,8 +48,8 @@ impl MatchesCsv {
         .map_err(|e| Error::io(&self.path, e))
     }
 
-    /// Flushes the file.
-    pub fn finish(mut self) -> Result<()> {
-        self.w.flush().map_err(|e| Error::io(&self.path, e))
+    /// Completes the file (renamed into place).
+    pub fn finish(self) -> Result<()> {
+        self.w.commit()
     }
 }

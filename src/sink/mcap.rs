@@ -62,6 +62,8 @@ pub struct TimingMessage<'a> {
 /// The MCAP results writer.
 pub struct McapSink {
     path: PathBuf,
+    /// Written here, renamed to `path` when finished.
+    tmp: PathBuf,
     w: mcap::Writer<BufWriter<File>>,
     match_ch: u16,
     timing_ch: u16,
@@ -79,7 +81,8 @@ impl McapSink {
     /// Creates the file (never an input: the caller checks) with camal's channels and
     /// the `camal` metadata record.
     pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<McapSink> {
-        let f = File::create(path).map_err(|e| Error::io(path, e))?;
+        let tmp = crate::files::temporary_name(path);
+        let f = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         let mut w = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("")
@@ -98,6 +101,7 @@ impl McapSink {
         w.write_metadata(&mcap::records::Metadata { name: "camal".into(), metadata }).map_err(|e| err(path, e))?;
         Ok(McapSink {
             path: path.to_path_buf(),
+            tmp,
             w,
             match_ch,
             timing_ch,
@@ -198,6 +202,9 @@ impl McapSink {
             .write_metadata(&mcap::records::Metadata { name: "camal.summary".into(), metadata: summary })
             .map_err(|e| err(&self.path, e))?;
         self.w.finish().map_err(|e| err(&self.path, e))?;
-        Ok(())
+        let f = self.w.into_inner().into_inner().map_err(|e| Error::io(&self.tmp, e.into_error()))?;
+        f.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
+        drop(f);
+        crate::files::commit_path(&self.tmp, &self.path)
     }
 }

@@ -30,6 +30,8 @@ const SIM_MAX: usize = 512;
 /// A recording being written.
 pub struct RerunSink {
     rec: rerun::RecordingStream,
+    /// For a saved recording: the temporary file it is written to and its destination.
+    file: Option<(std::path::PathBuf, std::path::PathBuf)>,
     layer_names: Vec<String>,
     shapes: Vec<Shape>,
     jpeg: Vec<u8>,
@@ -63,12 +65,15 @@ impl RerunSink {
     ) -> Result<RerunSink> {
         let references = reference_images.len();
         let builder = rerun::RecordingStreamBuilder::new("camal");
+        let mut file = None;
         let rec = match target {
             Target::Save(p) => {
                 if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
                     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
                 }
-                builder.save(p).map_err(|e| Error::Rerun {
+                let tmp = crate::files::temporary_name(p);
+                file = Some((tmp.clone(), p.clone()));
+                builder.save(&tmp).map_err(|e| Error::Rerun {
                     what: format!("{}: cannot write the recording", p.display()),
                     source: Box::new(e),
                 })?
@@ -90,6 +95,7 @@ impl RerunSink {
         let sim_cols = references.clamp(1, SIM_MAX);
         let sink = RerunSink {
             rec,
+            file,
             layer_names: layer_names.to_vec(),
             shapes: shapes.to_vec(),
             jpeg: Vec::new(),
@@ -334,6 +340,11 @@ impl RerunSink {
         // The whole drive, at the last frame's time.
         self.log_similarity()?;
         self.rec.flush_blocking().map_err(rr_err)?;
+        let RerunSink { rec, file, .. } = self;
+        drop(rec);
+        if let Some((tmp, path)) = file {
+            crate::files::commit_path(&tmp, &path)?;
+        }
         Ok(())
     }
 }

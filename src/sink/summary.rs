@@ -91,7 +91,7 @@ impl Summary {
     pub fn write(&self, path: &Path) -> Result<()> {
         let json =
             serde_json::to_string_pretty(self).map_err(|e| Error::Encode { what: "summary", reason: e.to_string() })?;
-        std::fs::write(path, json + "\n").map_err(|e| Error::io(path, e))
+        crate::files::write_atomic(path, (json + "\n").as_bytes())
     }
 
     /// The summary as a Markdown table, for the Rerun recording.
