@@ -38,9 +38,9 @@ pub enum Error {
         "{path}: log damaged after {frames} frames: {reason} (results for the frames before the damage were kept)"
     )]
     Damaged { path: PathBuf, frames: usize, reason: String },
-    #[error("interrupted (Ctrl-C) after {frames} frames; results so far were written")]
+    #[error("interrupted after {frames} frames; the results for them were written")]
     Interrupted { frames: usize },
-    #[error("interrupted (Ctrl-C) while {doing}; nothing was written")]
+    #[error("interrupted while {doing}; nothing was written")]
     InterruptedBefore { doing: &'static str },
     #[error("{path}: {reason}")]
     Input { path: PathBuf, reason: String },

@@ -6,7 +6,7 @@
 //! written; 130 interrupted by Ctrl-C (outputs finalised).
 
 use std::process::ExitCode;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicI32, Ordering};
 
 use clap::Parser;
 
@@ -22,13 +22,7 @@ fn main() -> ExitCode {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
     let cli = Cli::parse();
-    // Ctrl-C stops the sources; the pipeline drains and the outputs are finalised.
-    let _ = ctrlc::set_handler(|| {
-        if camal::pipeline::INTERRUPTED.swap(true, Ordering::SeqCst) {
-            std::process::exit(130);
-        }
-        eprintln!("\ninterrupted: finishing the frames in flight (Ctrl-C again to quit at once)");
-    });
+    let signal = watch_signals();
     let result = match &cli.command {
         Command::Run(a) => commands::run::run(a),
         Command::Index(a) => commands::index::run(a),
@@ -45,10 +39,48 @@ fn main() -> ExitCode {
             eprintln!("error: {e}");
             ExitCode::from(match e {
                 Error::Damaged { .. } => 3,
-                Error::Interrupted { .. } | Error::InterruptedBefore { .. } => 130,
+                // 128 + the signal, as shells report it (Ctrl-C: 130, SIGTERM: 143).
+                Error::Interrupted { .. } | Error::InterruptedBefore { .. } => {
+                    128 + signal.load(Ordering::SeqCst).clamp(1, 127) as u8
+                }
                 Error::Usage(_) => 2,
                 _ => 1,
             })
         }
     }
+}
+
+/// SIGINT, SIGTERM and SIGHUP stop the sources: the pipeline drains and every output is
+/// finalised. A second signal drops the frames still in flight (the outputs are still
+/// closed properly); a third ends the process at once. Returns the signal received.
+fn watch_signals() -> &'static AtomicI32 {
+    static SIGNAL: AtomicI32 = AtomicI32::new(libc::SIGINT);
+    #[cfg(unix)]
+    {
+        use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+        match signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) {
+            Ok(mut signals) => {
+                std::thread::spawn(move || {
+                    let mut count = 0;
+                    for sig in signals.forever() {
+                        count += 1;
+                        match count {
+                            1 => {
+                                SIGNAL.store(sig, Ordering::SeqCst);
+                                camal::pipeline::INTERRUPTED.store(true, Ordering::SeqCst);
+                                eprintln!("\ninterrupted: finishing the frames in flight (again: stop at once, outputs still closed)");
+                            }
+                            2 => {
+                                camal::pipeline::ABANDON.store(true, Ordering::SeqCst);
+                                eprintln!("\nstopping now: closing the outputs (again: quit without closing them)");
+                            }
+                            _ => std::process::exit(128 + sig),
+                        }
+                    }
+                });
+            }
+            Err(e) => eprintln!("warning: signals will not finalise the outputs: {e}"),
+        }
+    }
+    &SIGNAL
 }

@@ -32,6 +32,10 @@ use crate::vlad::{Codebook, VladEncoder};
 /// when it is.
 pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
+/// Set by a second signal: frames still in flight are dropped instead of delivered, so
+/// the outputs are closed at once (still completely).
+pub static ABANDON: AtomicBool = AtomicBool::new(false);
+
 /// The cores this process may use: the one place camal asks the machine.
 pub fn cores() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
@@ -289,7 +293,8 @@ pub fn run(
             pending.insert(item.seq, item);
             while let Some(mut item) = pending.remove(&next) {
                 next += 1;
-                if first_error.is_some() {
+                if first_error.is_some() || (interrupt.load(Ordering::Relaxed) && ABANDON.load(Ordering::Relaxed)) {
+                    let _ = pool_tx.try_send(item);
                     continue;
                 }
                 let res = match item.error.take() {

@@ -1,0 +1,122 @@
+//! Signals sent to a real camal process: SIGTERM, SIGHUP and SIGINT stop the run, the
+//! frames in flight are finished, every output is finalised and the exit code is
+//! 128 + the signal; a second signal cuts the draining short but still closes the
+//! MCAP file properly (issue 16, defect 2).
+#![cfg(unix)]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use common::camal;
+
+/// A reference folder (the sample's) and a long query folder (its frames five times
+/// over), with a pipeline and an index built, so a match runs for several seconds.
+fn long_run() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let samples = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs");
+    std::fs::create_dir_all(root.join("query")).unwrap();
+    let frames: Vec<PathBuf> = {
+        let mut v: Vec<PathBuf> =
+            std::fs::read_dir(samples.join("query")).unwrap().map(|e| e.unwrap().path()).collect();
+        v.sort();
+        v
+    };
+    for k in 0..1500 {
+        std::fs::copy(&frames[k % frames.len()], root.join(format!("query/q-{k:05}.jpg"))).unwrap();
+    }
+    let p = root.join("p.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "[input]\nreference = \"{}\"\nquery = \"query\"\n[[layers]]\nname = \"b9.dw\"\nscale = 30.0\n[regions]\nn = 50\n[vlad]\nwords = 8\niterations = 5\ntrain_frames = 20\n[ground_truth]\ntolerance = 1\n[output]\ndir = \"out\"\n",
+            samples.join("reference").display()
+        ),
+    )
+    .unwrap();
+    let idx = camal().arg("index").arg(&p).output().unwrap();
+    assert!(idx.status.success(), "{}", String::from_utf8_lossy(&idx.stderr));
+    (dir, p)
+}
+
+/// Starts `camal match`, waits until it has written some results, sends `signals`.
+fn interrupted(p: &Path, signals: &[i32]) -> (std::process::Output, usize) {
+    let child = camal()
+        .arg("match")
+        .arg(p)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out_dir = p.parent().unwrap().join("out");
+    let start = Instant::now();
+    // The CSV is written beside its destination while the run goes on.
+    let started = || {
+        std::fs::read_dir(&out_dir).ok().is_some_and(|d| {
+            d.flatten().any(|e| {
+                let n = e.file_name().to_string_lossy().into_owned();
+                n.starts_with(".matches.csv") && e.metadata().is_ok_and(|m| m.len() > 0)
+            })
+        })
+    };
+    while !started() {
+        assert!(start.elapsed() < Duration::from_secs(120), "no results after two minutes");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    for &s in signals {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(child.id() as i32, s) };
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let out = child.wait_with_output().unwrap();
+    let rows = std::fs::read_to_string(out_dir.join("matches.csv")).map(|s| s.lines().count() - 1).unwrap_or(0);
+    (out, rows)
+}
+
+fn assert_finalised(p: &Path, rows: usize) {
+    let out = p.parent().unwrap().join("out");
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["queries"].as_u64().unwrap() as usize, rows, "the summary counts the written results");
+    let log = camal::source::McapLog::open_all(&out.join("results.mcap")).unwrap();
+    assert!(log.summary_problem.is_none(), "{:?}", log.summary_problem);
+    let matches = log.channels.iter().find(|c| c.topic == "/camal/match").map_or(0, |c| c.messages);
+    assert_eq!(matches as usize, rows);
+    if let Ok(py) = std::env::var("CAMAL_PYTHON") {
+        let check = std::process::Command::new(py)
+            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/check_results_mcap.py"))
+            .arg(out.join("results.mcap"))
+            .args(["--queries", &rows.to_string()])
+            .output()
+            .unwrap();
+        assert!(
+            check.status.success(),
+            "{}{}",
+            String::from_utf8_lossy(&check.stdout),
+            String::from_utf8_lossy(&check.stderr)
+        );
+    }
+}
+
+#[test]
+fn sigterm_sighup_and_sigint_finalise_every_output() {
+    let (_d, p) = long_run();
+    for (sig, code) in [(libc::SIGTERM, 143), (libc::SIGHUP, 129), (libc::SIGINT, 130)] {
+        let (out, rows) = interrupted(&p, &[sig]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(code), "signal {sig}: {err}");
+        assert!(rows > 0 && rows < 1500, "stopped part-way with results: {rows}");
+        assert!(err.contains("interrupted"), "{err}");
+        assert_finalised(&p, rows);
+    }
+}
+
+#[test]
+fn a_second_signal_stops_at_once_and_still_closes_the_log() {
+    let (_d, p) = long_run();
+    let (out, rows) = interrupted(&p, &[libc::SIGTERM, libc::SIGTERM]);
+    assert_eq!(out.status.code(), Some(143), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_finalised(&p, rows);
+}
