@@ -11,6 +11,7 @@ mod input;
 mod machine;
 mod model;
 mod report;
+mod sequence;
 mod stream;
 
 use std::sync::Arc;
@@ -32,6 +33,7 @@ use stream::bench_stream;
 pub use machine::peak_rss_mib;
 pub use model::ModelBench;
 pub use report::table;
+pub use sequence::SequenceBench;
 pub use stream::StreamBench;
 
 /// Median, min and max of a sample, in milliseconds.
@@ -104,6 +106,8 @@ pub struct Bench {
     pub memory_read_gb_s: f64,
     pub models: Vec<ModelBench>,
     pub stream: Option<StreamBench>,
+    /// The sequence stage (M_s) at R = 1622 and R = 100,000.
+    pub sequence: Vec<SequenceBench>,
     pub peak_rss_mib: f64,
 }
 
@@ -150,6 +154,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let opts = Options::new([1, cores, 1, 1, 1], false);
         Some(bench_stream(&input.path, spec, opts, 128)?)
     };
+    eprintln!("sequence stage ...");
+    let (m_m, t_e) = (models[0].m_m_single.median, models[0].t_e.median);
+    let sequence = [1622, 100_000].iter().map(|&r| sequence::bench_sequence(r, m_m, t_e, quick)).collect();
     let bench = Bench {
         cpu: cpu_model(),
         cores,
@@ -158,6 +165,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         memory_read_gb_s: bandwidth,
         models,
         stream,
+        sequence,
         peak_rss_mib: peak_rss_mib(),
     };
     if args.json {

@@ -78,6 +78,18 @@ pub fn table(b: &Bench) -> String {
             st.stage_ms.iter().map(|(k, v)| format!("{k} {v:.2} ms x{}", st.workers[k])).collect();
         s += &format!("  stages: {}\n", stages.join(", "));
     }
-    s += &format!("\npeak resident memory {:.0} MiB\n", b.peak_rss_mib);
+    for q in &b.sequence {
+        s += &format!(
+            "\nsequence stage (lag {}) at R = {}: M_s {:.3} ms/query ({:.3}..{:.3}) = {:.1}% of M_m x R, {:.1}% of M_q",
+            q.lag,
+            q.references,
+            q.m_s.median,
+            q.m_s.min,
+            q.m_s.max,
+            100.0 * q.share_of_matching,
+            100.0 * q.share_of_retrieval
+        );
+    }
+    s += &format!("\n\npeak resident memory {:.0} MiB\n", b.peak_rss_mib);
     s
 }
