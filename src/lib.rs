@@ -29,6 +29,7 @@ pub mod gemm;
 pub mod matcher;
 pub mod pipeline;
 pub mod regions;
+pub mod sequence;
 pub mod simd;
 pub mod sink;
 pub mod source;
