@@ -126,6 +126,13 @@ pub struct PipelineOverrides {
     /// No Rerun recording, whatever the pipeline file says.
     #[arg(long, conflicts_with_all = ["rerun_save", "rerun_connect", "rerun_spawn"])]
     pub no_rerun: bool,
+    /// Turn the pipeline's sequence stage off: every answer from its own image.
+    #[arg(long)]
+    pub no_sequence: bool,
+    /// Frames the sequence stage may look ahead (0: causal, each answer from that frame
+    /// and earlier ones only), instead of the pipeline's.
+    #[arg(long, value_name = "FRAMES", conflicts_with = "no_sequence")]
+    pub lag: Option<usize>,
 }
 
 /// `--stamp` values.
@@ -248,6 +255,8 @@ impl PipelineOverrides {
             rerun_connect: self.rerun_connect.clone(),
             rerun_spawn: self.rerun_spawn,
             no_rerun: self.no_rerun,
+            no_sequence: self.no_sequence,
+            lag: self.lag,
         }
     }
 }

@@ -13,6 +13,7 @@ use crate::encoder::LayerSetting;
 use crate::error::{Error, Result};
 use crate::eval::GroundTruth;
 use crate::pipeline::Options;
+use crate::sequence::SequenceParams;
 use crate::sink::RerunTarget;
 use crate::source::{Selection, StampSource};
 
@@ -46,6 +47,8 @@ pub struct PipelineFile {
     pub runtime: RuntimeSection,
     #[serde(default)]
     pub rerun: RerunSection,
+    /// The sequence stage (absent: off, every answer from its own image).
+    pub sequence: Option<SequenceParams>,
 }
 
 /// Rerun recording of the run, for review in the viewer.
@@ -325,6 +328,10 @@ pub struct Overrides {
     pub rerun_connect: Option<String>,
     pub rerun_spawn: bool,
     pub no_rerun: bool,
+    /// Turn the sequence stage off (single-image answers only).
+    pub no_sequence: bool,
+    /// The sequence stage's lag instead of the pipeline's.
+    pub lag: Option<usize>,
 }
 
 /// A resolved, checked pipeline.
@@ -355,6 +362,8 @@ pub struct Pipeline {
     pub copy_input: bool,
     /// Rerun sinks (none: no recording).
     pub rerun: Vec<RerunTarget>,
+    /// The sequence stage's parameters, when it is on.
+    pub sequence: Option<SequenceParams>,
 }
 
 /// Where ground truth comes from.
@@ -487,6 +496,16 @@ impl Pipeline {
             attention: file.output.attention,
             copy_input: file.output.copy_input || ov.copy_input,
             rerun: rerun_targets(&file.rerun, ov, &rel),
+            sequence: match (ov.no_sequence, file.sequence) {
+                (true, _) | (false, None) => None,
+                (false, Some(mut s)) => {
+                    if let Some(lag) = ov.lag {
+                        s.lag = lag;
+                    }
+                    s.validate().map_err(bad)?;
+                    Some(s)
+                }
+            },
         })
     }
 }

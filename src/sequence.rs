@@ -26,7 +26,8 @@
 /// The defaults were chosen on Nordland (winter vs summer) variants with varying speed,
 /// frame rate, detours and jumps, and checked on held-out seeds and the synthetic sample
 /// drive; see `validate` for the accepted ranges.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SequenceParams {
     /// Frames of look-ahead: the result for frame `t` is final when frame `t + lag` arrives
     /// (fixed-lag smoothing). 0 = causal. Default 10.
@@ -127,7 +128,10 @@ impl SequenceParams {
             ));
         }
         if !(self.z_min >= -100.0 && self.z_max <= 100.0) {
-            return Err(format!("sequence.z_min and sequence.z_max must lie in [-100, 100], got {} and {}", self.z_min, self.z_max));
+            return Err(format!(
+                "sequence.z_min and sequence.z_max must lie in [-100, 100], got {} and {}",
+                self.z_min, self.z_max
+            ));
         }
         prob("column_rate", self.column_rate)?;
         if !(self.still.is_finite() && (0.0..1.0).contains(&self.still)) {
@@ -541,7 +545,8 @@ impl SequenceMatcher {
         let mean = self.z.iter().map(|&x| x as f64).sum::<f64>() / n;
         let var = self.z.iter().map(|&x| (x as f64 - mean) * (x as f64 - mean)).sum::<f64>() / n;
         let sd = var.sqrt();
-        if !(sd > 1e-12 * mean.abs().max(1.0)) {
+        // Also catches a NaN spread.
+        if sd.is_nan() || sd <= 1e-12 * mean.abs().max(1.0) {
             return false;
         }
         let (m, inv) = (mean, 1.0 / sd);
@@ -577,7 +582,7 @@ impl SequenceMatcher {
             }
             sd = sxy / sxx.max(1e-12);
             m = ym - sd * qm;
-            if !(sd > 1e-9) {
+            if sd.is_nan() || sd <= 1e-9 {
                 sd = ((o[0] - o[k - 1]) as f64).max(1e-6);
                 m = o[k - 1] as f64;
             }
@@ -644,7 +649,15 @@ impl SequenceMatcher {
         let entry = ((p.jump as f64 * mass_on + (1.0 - p.lost_stay as f64) * prev_off as f64) / r as f64) as f32;
         let e = entry / nv as f32;
         for v in 0..nv {
-            move_forward(&mut pred[v * r..(v + 1) * r], &tmp[v * r..(v + 1) * r], self.lo[v], self.fr[v], p.back, stay, e);
+            move_forward(
+                &mut pred[v * r..(v + 1) * r],
+                &tmp[v * r..(v + 1) * r],
+                self.lo[v],
+                self.fr[v],
+                p.back,
+                stay,
+                e,
+            );
         }
         (p.leave as f64 * mass_on + p.lost_stay as f64 * prev_off as f64) as f32
     }
@@ -896,7 +909,8 @@ fn stepped_back_at(src: &[f32], j: usize) -> f32 {
 fn move_forward(dst: &mut [f32], src: &[f32], lo: usize, f: f32, back: f32, stay: f32, e: f32) {
     let r = dst.len();
     let (c0, c1, cb) = (stay * (1.0 - back) * (1.0 - f), stay * (1.0 - back) * f, stay * back);
-    let at = |j: usize| c0 * shifted_at(src, lo, j) + c1 * shifted_at(src, lo + 1, j) + cb * stepped_back_at(src, j) + e;
+    let at =
+        |j: usize| c0 * shifted_at(src, lo, j) + c1 * shifted_at(src, lo + 1, j) + cb * stepped_back_at(src, j) + e;
     // Interior places [lo + 1, r - 2] read src[j - lo], src[j - lo - 1], src[j + 1].
     let a = lo + 1;
     if r >= 2 && a <= r - 2 {
@@ -909,8 +923,8 @@ fn move_forward(dst: &mut [f32], src: &[f32], lo: usize, f: f32, back: f32, stay
             dst[j] = at(j);
         }
     } else {
-        for j in 0..r {
-            dst[j] = at(j);
+        for (j, d) in dst.iter_mut().enumerate() {
+            *d = at(j);
         }
     }
 }
@@ -935,14 +949,16 @@ fn move_backward(dst: &mut [f32], y: &[f32], lo: usize, f: f32, back: f32) {
             dst[j] = at(j);
         }
     } else {
-        for j in 0..r {
-            dst[j] = at(j);
+        for (j, d) in dst.iter_mut().enumerate() {
+            *d = at(j);
         }
     }
 }
 
 /// Inverse of the standard normal CDF (Acklam's rational approximation, relative error
-/// below 1.2e-9), for the candidates' Q-Q fit.
+/// below 1.2e-9), for the candidates' Q-Q fit. The coefficients are Acklam's, digit for
+/// digit.
+#[allow(clippy::excessive_precision)]
 fn probit(p: f64) -> f64 {
     const A: [f64; 6] = [
         -3.969683028665376e+01,
@@ -952,8 +968,13 @@ fn probit(p: f64) -> f64 {
         -3.066479806614716e+01,
         2.506628277459239e+00,
     ];
-    const B: [f64; 5] =
-        [-5.447609879822406e+01, 1.615858368580409e+02, -1.556989798598866e+02, 6.680131188771972e+01, -1.328068155288572e+01];
+    const B: [f64; 5] = [
+        -5.447609879822406e+01,
+        1.615858368580409e+02,
+        -1.556989798598866e+02,
+        6.680131188771972e+01,
+        -1.328068155288572e+01,
+    ];
     const C: [f64; 6] = [
         -7.784894002430293e-03,
         -3.223964580411365e-01,
@@ -1189,7 +1210,8 @@ mod tests {
         let rows = rows(&path, r, 3, PEAK);
         let res = run(&causal(), r, &rows);
         const BOUND: usize = 12;
-        let ok_from = (80..160).find(|&k| (k..160).filter(|&i| correct(&res[i], path[i], 2)).count() >= (160 - k) * 95 / 100);
+        let ok_from =
+            (80..160).find(|&k| (k..160).filter(|&i| correct(&res[i], path[i], 2)).count() >= (160 - k) * 95 / 100);
         let k = ok_from.expect("never relocalised");
         assert!(k - 80 <= BOUND, "relocalised {} frames after the jump (bound {BOUND})", k - 80);
     }
@@ -1199,7 +1221,7 @@ mod tests {
     #[test]
     fn detour_is_not_confident_and_is_recovered() {
         let mut path = drive(20.0, &[(100, 1.0)]);
-        path.extend(std::iter::repeat(None).take(60));
+        path.extend(std::iter::repeat_n(None, 60));
         path.extend(drive(250.0, &[(100, 1.0)]));
         let r = 400;
         let rows = rows(&path, r, 4, PEAK);

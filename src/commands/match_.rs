@@ -8,6 +8,7 @@
 //! [`BlockMatcher`], whose scored queries go (through the sequence stage, when on) to
 //! [`Outputs`] in frame order.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -17,8 +18,9 @@ use crate::database::Database;
 use crate::error::{Error, Result};
 use crate::matcher::{self, BlockMatcher, Candidate, Matched};
 use crate::pipeline::Product;
+use crate::sequence::{Observation, SequenceMatcher, SequenceResult};
 use crate::sink::review::Review;
-use crate::sink::{Outcome, OutputPaths, Outputs, QueryResult, RunFacts, Summary};
+use crate::sink::{Outcome, OutputPaths, Outputs, QueryResult, RunFacts, SequenceAnswer, Summary};
 use crate::vlad::Codebook;
 
 /// Runs the command.
@@ -109,7 +111,12 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         attention: p.attention,
         copy_input: p.copy_input.then(|| (query_path.clone(), p.selection.topics.clone())),
     };
-    let mut down = Downstream { db, outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
+    let sequence = p.sequence.as_ref().map(|params| Sequencer {
+        stage: SequenceMatcher::new(params, db.len(), p.top_k),
+        waiting: VecDeque::with_capacity(params.lag + matcher::BLOCK + 1),
+        answers: Vec::new(),
+    });
+    let mut down = Downstream { db, sequence, outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
     let mut matcher = BlockMatcher::new(p.top_k, matcher::BLOCK);
     let started = Instant::now();
     let (res, skipped) = job.stream(&*query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
@@ -126,7 +133,7 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         matcher.push(db, &item.descriptor, tag, &mut |m| down.matched(m))
     });
     // Whatever happened, match what was encoded and finalise every output.
-    let flushed = matcher.flush(db, &mut |m| down.matched(m));
+    let flushed = matcher.flush(db, &mut |m| down.matched(m)).and_then(|_| down.finish());
     let res = match (res, flushed) {
         (Err(e), _) | (Ok(_), Err(e)) => Err(e),
         (Ok(s), Ok(())) => Ok(s),
@@ -139,15 +146,24 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         descriptor_floats: cb.descriptor_len(),
         model: format!("{} ({})", job.model.spec.name, job.model.identity),
         pipeline: job.pipeline.source.display().to_string(),
-        sequence: None,
+        sequence: p.sequence.as_ref().and_then(|s| serde_json::to_value(s).ok()),
     };
     down.outputs.finish(res, facts)
 }
 
-/// What follows the matcher: the outputs.
+/// What follows the matcher: the sequence stage (when on), then the outputs.
 struct Downstream<'a> {
     db: &'a Database,
+    sequence: Option<Sequencer>,
     outputs: Outputs<'a>,
+}
+
+/// The sequence stage with the queries whose answers it has not given yet (`lag` of
+/// them at most), so the outputs still receive every query in frame order.
+struct Sequencer {
+    stage: SequenceMatcher,
+    waiting: VecDeque<QueryResult>,
+    answers: Vec<SequenceResult>,
 }
 
 impl Downstream<'_> {
@@ -160,7 +176,38 @@ impl Downstream<'_> {
         // differs from the database row when reference frames were skipped.
         let db = self.db;
         tag.image_top.extend(top.iter().map(|c| Candidate { reference: db.frame_index(c.reference), score: c.score }));
-        self.outputs.push(&tag)
+        let Some(s) = &mut self.sequence else {
+            return self.outputs.push(&tag);
+        };
+        let t = Instant::now();
+        s.stage.push(Observation::Row(scores), &mut s.answers);
+        tag.times.sequence = crate::timing::ms_since(t);
+        s.waiting.push_back(tag);
+        self.emit()
+    }
+
+    /// The end of the stream: the last `lag` answers.
+    fn finish(&mut self) -> Result<()> {
+        if let Some(s) = &mut self.sequence {
+            s.stage.finish(&mut s.answers);
+        }
+        self.emit()
+    }
+
+    /// Hands the queries whose sequence answers are final to the outputs, in order.
+    fn emit(&mut self) -> Result<()> {
+        let db = self.db;
+        let Some(s) = &mut self.sequence else { return Ok(()) };
+        for a in s.answers.drain(..) {
+            let Some(mut q) = s.waiting.pop_front() else { break };
+            q.sequence = Some(SequenceAnswer {
+                reference: db.frame_index(a.reference),
+                confidence: a.confidence,
+                top: a.top.iter().map(|&(r, score)| Candidate { reference: db.frame_index(r), score }).collect(),
+            });
+            self.outputs.push(&q)?;
+        }
+        Ok(())
     }
 }
 

@@ -129,7 +129,7 @@ impl RerunSink {
             Spatial2DView::new("attention").with_origin("query").with_contents(attention).into(),
             Spatial2DView::new("matched reference").with_origin("match/reference").into(),
             TimeSeriesView::new("scores")
-                .with_contents(["+ match/score", "+ match/runner_up", "+ match/correct"])
+                .with_contents(["+ match/score", "+ match/runner_up", "+ match/correct", "+ match/confidence"])
                 .into(),
         ]);
         let bottom = Horizontal::new([

@@ -109,6 +109,11 @@ impl Summary {
                 self.extended_precision.unwrap_or(0.0)
             );
         }
+        if let Some(q) = &self.single_image {
+            let at = |k: &str| q.recall_at.get(k).copied().unwrap_or(0.0);
+            s +=
+                &format!("| single images: R@1 / R@5 / AUC-PR | {:.3} / {:.3} / {:.3} |\n", at("1"), at("5"), q.auc_pr);
+        }
         for (k, v) in [
             ("M_f (CNN)", t.cnn),
             ("M_e (regions)", t.regions),
@@ -152,6 +157,9 @@ impl Summary {
             "per frame (median ms): M_f {:.2}  M_e {:.2}  M_v {:.2}  t_e {:.2}  M_m {:.5}/reference  M_q {:.2} (R = {})\n",
             t.cnn, t.regions, t.vlad, t.encode, t.match_per_reference, t.retrieval, self.references
         );
+        if self.sequence.is_some() {
+            s += &format!("sequence stage M_s {:.3} ms/query\n", t.sequence);
+        }
         s += &format!(
             "throughput {:.1} frames/s (decode {:.2} ms/frame, queued {:.2} ms/frame)\n",
             self.frames_per_second, t.decode, t.queued

@@ -26,8 +26,7 @@ pub(super) fn bench_sequence(references: usize, m_m: f64, t_e: f64, quick: bool)
     let mut stage = SequenceMatcher::new(&params, references, 10);
     let mut g = SplitMix(7);
     // A few noise rows, reused with the true place moving along them.
-    let noise: Vec<Vec<f32>> =
-        (0..8).map(|_| (0..references).map(|_| 0.15 + 0.05 * g.next_f32()).collect()).collect();
+    let noise: Vec<Vec<f32>> = (0..8).map(|_| (0..references).map(|_| 0.15 + 0.05 * g.next_f32()).collect()).collect();
     let mut row = vec![0f32; references];
     let mut out = Vec::new();
     let mut frame = 0usize;

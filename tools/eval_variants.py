@@ -1,0 +1,65 @@
+"""Runs camal on the drive variants that `cargo run --release --example drive_variants`
+wrote, and prints single-image and sequence R@1, R@5 and AUC-PR per variant, and the
+share of detour frames (no true match) reported as confident matches.
+
+    cargo run --release --example drive_variants -- \\
+        ../shared/data/nordland-dev/summer ../shared/data/nordland-dev/winter /tmp/variants 1
+    python3 tools/eval_variants.py /tmp/variants [--lag 10] [-- extra camal options]
+
+Standard library only; run from the repository root after `cargo build --release`.
+"""
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("variants")
+    ap.add_argument("--lag", default=None)
+    ap.add_argument("--pipeline", default="pipelines/camal.toml")
+    ap.add_argument("--camal", default="target/release/camal")
+    ap.add_argument("extra", nargs="*")
+    a = ap.parse_args()
+    print("| variant | queries | single R@1 | single R@5 | single AUC-PR | sequence R@1 | sequence R@5 | sequence AUC-PR | detour frames confident |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name in sorted(os.listdir(a.variants)):
+        d = os.path.join(a.variants, name)
+        if not os.path.isfile(os.path.join(d, "ground_truth.csv")):
+            continue
+        ref = os.path.join(d, "reference")
+        if not os.path.isdir(ref):
+            ref = None
+        out = os.path.join(d, "out")
+        cmd = [a.camal, "run", a.pipeline, "--query", os.path.join(d, "query"),
+               "--ground-truth", os.path.join(d, "ground_truth.csv"), "--output", out,
+               "--no-rerun", "--no-mcap"]
+        if ref:
+            cmd += ["--reference", ref]
+        if a.lag is not None:
+            cmd += ["--lag", a.lag]
+        cmd += a.extra
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            print(f"| {name} | failed: {r.stderr.strip()[-200:]} |")
+            continue
+        s = json.load(open(os.path.join(out, "summary.json")))
+        gt = {int(row["query_index"]): row["reference_indices"] for row in csv.DictReader(open(os.path.join(d, "ground_truth.csv")))}
+        lost = confident = 0
+        for row in csv.DictReader(open(os.path.join(out, "matches.csv"))):
+            if gt.get(int(row["query_index"]), "").strip() == "":
+                lost += 1
+                confident += float(row["score"]) >= 0.5
+        im = s.get("single_image") or {"recall_at": s["recall_at"], "auc_pr": s["auc_pr"]}
+        det = f"{confident}/{lost} = {100 * confident / lost:.1f}%" if lost else "-"
+        print(f"| {name} | {s['queries']} | {im['recall_at']['1']:.3f} | {im['recall_at']['5']:.3f} | {im['auc_pr']:.3f} | "
+              f"{s['recall_at']['1']:.3f} | {s['recall_at']['5']:.3f} | {s['auc_pr']:.3f} | {det} |")
+        sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
