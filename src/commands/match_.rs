@@ -134,10 +134,18 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
     });
     // Whatever happened, match what was encoded and finalise every output.
     let flushed = matcher.flush(db, &mut |m| down.matched(m)).and_then(|_| down.finish());
-    let res = match (res, flushed) {
+    let mut res = match (res, flushed) {
         (Err(e), _) | (Ok(_), Err(e)) => Err(e),
         (Ok(s), Ok(())) => Ok(s),
     };
+    let damage = query.damage();
+    if let (Ok(stats), false) = (&res, damage.is_empty()) {
+        res = Err(Error::Damaged {
+            path: query_path.clone(),
+            frames: stats.frames,
+            reason: format!("{} damaged chunk(s) skipped, nothing from them used: {}", damage.len(), damage.join("; ")),
+        });
+    }
     let wall_s = started.elapsed().as_secs_f64();
     let facts = RunFacts {
         wall_s,

@@ -333,6 +333,14 @@ impl Job {
             Ok(())
         });
         times.wall_s = res?.wall_s;
+        let damage = reference.damage();
+        if !damage.is_empty() {
+            return Err(Error::Damaged {
+                path: reference.describe().into(),
+                frames: db.len(),
+                reason: format!("a map must not miss part of the route: {}", damage.join("; ")),
+            });
+        }
         if db.is_empty() {
             return Err(Error::Input { path: reference.describe().into(), reason: "no reference frames".into() });
         }

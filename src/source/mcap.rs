@@ -5,6 +5,7 @@
 //! only the chunks that hold selected channels inside the time range; when it has none
 //! (a recording that was cut short), records are streamed in order up to the damage.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -71,6 +72,9 @@ pub struct McapLog {
     pub start_time: u64,
     pub end_time: u64,
     pub messages: u64,
+    /// Chunks skipped because they failed their CRC or did not decompress: which one,
+    /// its time range and message count, and why.
+    damaged: std::sync::Mutex<Vec<String>>,
 }
 
 fn log_err(path: &Path, reason: impl std::fmt::Display) -> Error {
@@ -118,6 +122,7 @@ impl McapLog {
             map,
             summary,
             summary_problem,
+            damaged: Default::default(),
             channels: Vec::new(),
             selected: BTreeMap::new(),
             selection: Selection { every: 1, ..Default::default() },
@@ -278,10 +283,8 @@ impl McapLog {
                 .collect();
             chunks.sort_by_key(|c| c.chunk_start_offset);
             for c in chunks {
-                for m in s.stream_chunk(&self.map, c).map_err(damaged)? {
-                    if !visit(&m.map_err(damaged)?) {
-                        return Ok(());
-                    }
+                if !self.visit_chunk(s, c, &mut visit)? {
+                    return Ok(());
                 }
                 // Done with this chunk: drop its pages from our resident set, so memory
                 // stays flat over an hours-long log (the pages are clean file pages;
@@ -303,6 +306,54 @@ impl McapLog {
             }
             Ok(())
         }
+    }
+
+    /// Decompresses a chunk and checks its CRC before anything in it is used, then
+    /// calls `visit` with its messages; returns false when `visit` asked to stop. A chunk
+    /// that fails is skipped whole and reported ([`FrameSource::damage`]), so nothing
+    /// from it reaches any output.
+    fn visit_chunk(
+        &self,
+        s: &mcap::Summary,
+        c: &mcap::records::ChunkIndex,
+        visit: &mut dyn FnMut(&mcap::Message<'_>) -> bool,
+    ) -> Result<bool> {
+        let data = match verified_chunk(&self.map, c) {
+            Ok(d) => d,
+            Err(why) => {
+                let msgs: usize = c.message_index_offsets.len();
+                let report = format!(
+                    "chunk at byte {} (log time {:.3} to {:.3} s, {} channel{}) skipped: {why}",
+                    c.chunk_start_offset,
+                    c.message_start_time.saturating_sub(self.start_time) as f64 / 1e9,
+                    c.message_end_time.saturating_sub(self.start_time) as f64 / 1e9,
+                    msgs,
+                    if msgs == 1 { "" } else { "s" }
+                );
+                eprintln!("warning: {}: {report}", self.path.display());
+                self.damaged.lock().unwrap_or_else(|p| p.into_inner()).push(report);
+                return Ok(true);
+            }
+        };
+        let bad = |e: mcap::McapError| Error::Log { path: self.path.clone(), reason: e.to_string() };
+        for record in mcap::read::LinearReader::sans_magic(&data) {
+            if let mcap::records::Record::Message { header, data } = record.map_err(bad)? {
+                let Some(channel) = s.channels.get(&header.channel_id) else {
+                    return Err(bad(mcap::McapError::UnknownChannel(header.sequence, header.channel_id)));
+                };
+                let m = mcap::Message {
+                    channel: channel.clone(),
+                    sequence: header.sequence,
+                    log_time: header.log_time,
+                    publish_time: header.publish_time,
+                    data,
+                };
+                if !visit(&m) {
+                    return Ok(false);
+                }
+            }
+        }
+        Ok(true)
     }
 
     /// The first selected message of each image channel, decoded, for `camal info`:
@@ -327,7 +378,20 @@ impl McapLog {
     }
 
     fn walk_all(&self, f: &mut dyn FnMut(&mcap::Message<'_>) -> bool) -> Result<()> {
-        for m in mcap::MessageStream::new(&self.map).map_err(|e| log_err(&self.path, e))? {
+        // With chunk indexes, chunk by chunk, each verified before use (a copied log must
+        // not carry a damaged chunk's messages under a fresh CRC).
+        if let Some(s) = self.summary.as_ref().filter(|s| !s.chunk_indexes.is_empty()) {
+            let mut chunks: Vec<&mcap::records::ChunkIndex> = s.chunk_indexes.iter().collect();
+            chunks.sort_by_key(|c| c.chunk_start_offset);
+            for c in chunks {
+                if !self.visit_chunk(s, c, f)? {
+                    break;
+                }
+            }
+            return Ok(());
+        }
+        let opts = mcap::read::Options::ValidateChunkCrcs.into();
+        for m in mcap::MessageStream::new_with_options(&self.map, opts).map_err(|e| log_err(&self.path, e))? {
             let m = m.map_err(|e| log_err(&self.path, e))?;
             if !f(&m) {
                 break;
@@ -370,6 +434,10 @@ fn list_or_none(v: &[String]) -> String {
 impl FrameSource for McapLog {
     fn describe(&self) -> String {
         self.path.display().to_string()
+    }
+
+    fn damage(&self) -> Vec<String> {
+        self.damaged.lock().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
     fn len_hint(&self) -> Option<usize> {
@@ -427,3 +495,49 @@ impl FrameSource for McapLog {
         })
     }
 }
+
+/// The uncompressed records of the chunk that `c` indexes, after checking its CRC (when
+/// the writer recorded one), or why it cannot be used.
+fn verified_chunk<'a>(map: &'a [u8], c: &mcap::records::ChunkIndex) -> std::result::Result<Cow<'a, [u8]>, String> {
+    let start = c.chunk_start_offset as usize;
+    let end = start
+        .checked_add(c.chunk_length as usize)
+        .filter(|&e| e <= map.len())
+        .ok_or("it lies past the end of the file")?;
+    // Opcode and record length come first.
+    let body = map.get(start + 9..end).ok_or("it is too short")?;
+    let (header, data) = match mcap::read::parse_record(mcap::records::op::CHUNK, body) {
+        Ok(mcap::records::Record::Chunk { header, data }) => (header, data),
+        Ok(_) => return Err("the index points at something else".into()),
+        Err(e) => return Err(format!("its header does not parse: {e}")),
+    };
+    let size = header.uncompressed_size as usize;
+    if size > MAX_CHUNK {
+        return Err(format!("it claims {size} bytes uncompressed"));
+    }
+    let raw: Cow<'a, [u8]> = match (header.compression.as_str(), data) {
+        ("", d) => d,
+        ("zstd", d) => Cow::Owned(zstd::bulk::decompress(&d, size).map_err(|e| format!("zstd: {e}"))?),
+        ("lz4", d) => {
+            let mut out = Vec::with_capacity(size);
+            std::io::Read::read_to_end(&mut lz4::Decoder::new(&d[..]).map_err(|e| format!("lz4: {e}"))?, &mut out)
+                .map_err(|e| format!("lz4: {e}"))?;
+            Cow::Owned(out)
+        }
+        (other, _) => return Err(format!("unknown compression {other:?}")),
+    };
+    if raw.len() != size {
+        return Err(format!("it decompresses to {} bytes, its header says {size}", raw.len()));
+    }
+    if header.uncompressed_crc != 0 {
+        let crc = crc32fast::hash(&raw);
+        if crc != header.uncompressed_crc {
+            return Err(format!("CRC {crc:08x} where the chunk says {:08x}", header.uncompressed_crc));
+        }
+    }
+    Ok(raw)
+}
+
+/// The largest chunk camal decompresses (far above what writers produce, and a bound
+/// against a corrupt size field).
+const MAX_CHUNK: usize = 1 << 31;

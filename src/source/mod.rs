@@ -63,6 +63,11 @@ pub trait FrameSource: Sync {
     /// Emits the frames whose index passes `keep`, in order, until `emit` returns
     /// false. An error after some frames (a damaged log) comes back after them.
     fn stream(&self, keep: &dyn Fn(usize) -> bool, emit: &mut dyn FnMut(RawFrame) -> bool) -> Result<()>;
+    /// Parts of the input skipped as damaged so far (a log's chunks that failed their
+    /// CRC), one line each.
+    fn damage(&self) -> Vec<String> {
+        Vec::new()
+    }
 }
 
 /// Feeds a file's identity for cache checks into `h`: its canonical path (so the same

@@ -34,8 +34,11 @@ def main():
                 obj = json.loads(message.data)
                 if channel.topic == "/camal/match":
                     for k in ["query_index", "query_stamp_ns", "source_topic", "reference_index",
-                              "reference_stamp_ns", "score", "top"]:
+                              "reference_stamp_ns", "score", "top", "image_reference_index", "image_score"]:
                         assert k in obj, f"match lacks {k}"
+                    if "confidence" in obj:
+                        # The sequence stage's answer: its score is the confidence.
+                        assert 0.0 <= obj["confidence"] <= 1.0 and obj["score"] == obj["confidence"], obj
                     assert obj["top"][0]["reference_index"] == obj["reference_index"]
                     assert message.log_time == obj["query_stamp_ns"]
                     matches.append(obj)
