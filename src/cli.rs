@@ -27,12 +27,24 @@ pub enum Command {
     /// Describe an MCAP log: channels, schemas, encodings, counts, time range, and
     /// which channels camal can read as images, at what size.
     Info(InfoArgs),
+    /// Recover an MCAP log cut short (a run killed by SIGKILL or a power loss leaves its
+    /// results in `.results.mcap.camal-PID.tmp`): every message up to the damage, into
+    /// a complete log.
+    Recover(RecoverArgs),
     /// Measure every stage on this machine: the paper's Table II, the SGEMM peak and
     /// the CNN's share of it, matching, streaming throughput, memory.
     Bench(BenchArgs),
     /// Inspect models.
     #[command(subcommand)]
     Model(ModelCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct RecoverArgs {
+    /// The damaged or cut-short log (never written).
+    pub log: PathBuf,
+    /// Where to write the recovered log.
+    pub output: PathBuf,
 }
 
 #[derive(Debug, Args)]

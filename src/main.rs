@@ -29,6 +29,7 @@ fn main() -> ExitCode {
         Command::Match(a) => commands::match_::run(a),
         Command::Vocab(a) => commands::vocab::run(a),
         Command::Info(a) => commands::info::run(a),
+        Command::Recover(a) => commands::recover::run(a),
         Command::Bench(a) => commands::bench::run(a),
         Command::Model(ModelCommand::Inspect(a)) => commands::inspect::run(a),
         Command::Model(ModelCommand::ExportBench(a)) => commands::inspect::export_bench(a),

@@ -43,6 +43,11 @@ fn long_run() -> (tempfile::TempDir, PathBuf) {
 
 /// Starts `camal match`, waits until it has written some results, sends `signals`.
 fn interrupted(p: &Path, signals: &[i32]) -> (std::process::Output, usize) {
+    interrupted_after(p, signals, Duration::ZERO)
+}
+
+/// [`interrupted`], `delay` after the first results.
+fn interrupted_after(p: &Path, signals: &[i32], delay: Duration) -> (std::process::Output, usize) {
     let child = camal()
         .arg("match")
         .arg(p)
@@ -65,6 +70,7 @@ fn interrupted(p: &Path, signals: &[i32]) -> (std::process::Output, usize) {
         assert!(start.elapsed() < Duration::from_secs(120), "no results after two minutes");
         std::thread::sleep(Duration::from_millis(20));
     }
+    std::thread::sleep(delay);
     for &s in signals {
         // SAFETY: kill(2) on our own child's pid.
         unsafe { libc::kill(child.id() as i32, s) };
@@ -119,4 +125,38 @@ fn a_second_signal_stops_at_once_and_still_closes_the_log() {
     let (out, rows) = interrupted(&p, &[libc::SIGTERM, libc::SIGTERM]);
     assert_eq!(out.status.code(), Some(143), "{}", String::from_utf8_lossy(&out.stderr));
     assert_finalised(&p, rows);
+}
+
+#[test]
+fn after_sigkill_no_output_is_half_written_and_recover_gets_the_results_back() {
+    let (_d, p) = long_run();
+    let out_dir = p.parent().unwrap().join("out");
+    // Long enough after the first results for the MCAP writer to have closed a chunk.
+    let (out, _) = interrupted_after(&p, &[libc::SIGKILL], Duration::from_secs(2));
+    assert_eq!(out.status.code(), None, "killed");
+    assert!(!out_dir.join("results.mcap").exists(), "results.mcap is complete or absent");
+    assert!(!out_dir.join("matches.csv").exists(), "matches.csv is complete or absent");
+    let tmp = std::fs::read_dir(&out_dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.file_name().unwrap().to_string_lossy().starts_with(".results.mcap.camal-"))
+        .expect("the run's MCAP, cut short, beside where results.mcap would be");
+    let recovered = out_dir.join("recovered.mcap");
+    let rec = camal().arg("recover").arg(&tmp).arg(&recovered).output().unwrap();
+    assert!(rec.status.success(), "{}", String::from_utf8_lossy(&rec.stderr));
+    let log = camal::source::McapLog::open_all(&recovered).unwrap();
+    assert!(log.summary_problem.is_none(), "{:?}", log.summary_problem);
+    let matches = log.channels.iter().find(|c| c.topic == "/camal/match").map_or(0, |c| c.messages);
+    assert!(matches > 0, "the results written before the kill are back");
+    if let Ok(py) = std::env::var("CAMAL_PYTHON") {
+        let script = "import sys\nfrom mcap.reader import make_reader\nr = make_reader(open(sys.argv[1], 'rb'))\nn = sum(1 for _ in r.iter_messages(topics=['/camal/match']))\nassert n == int(sys.argv[2]), n\n";
+        let check = std::process::Command::new(py)
+            .args(["-c", script])
+            .arg(&recovered)
+            .arg(matches.to_string())
+            .output()
+            .unwrap();
+        assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stderr));
+    }
 }

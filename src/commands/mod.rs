@@ -6,6 +6,7 @@ pub mod index;
 pub mod info;
 pub mod inspect;
 pub mod match_;
+pub mod recover;
 pub mod run;
 pub mod vocab;
 
