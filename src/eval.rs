@@ -192,6 +192,7 @@ pub fn evaluate(top: &[Vec<usize>], best_scores: &[f64], references: usize, gt: 
     let matches: Vec<bool> =
         top.iter().enumerate().map(|(i, t)| t.first().is_some_and(|&r| gt.is_correct(i, r))).collect();
     let curve = precision_recall_curve(&matches, best_scores);
-    let auc_pr = auc(&curve.recall, &curve.precision);
+    // Trapezoids over a curve whose values are all in [0, 1] can overshoot 1 by an ulp.
+    let auc_pr = auc(&curve.recall, &curve.precision).clamp(0.0, 1.0);
     Metrics { queries: q, references, recall_at, auc_pr, extended_precision: extended_precision(&curve), curve }
 }

@@ -353,3 +353,51 @@ fn skipped_reference_frames_keep_every_other_frame_its_index() {
     assert!(refs.iter().all(|r| !(20..28).contains(r)), "a skipped frame is never an answer");
     assert!(refs.iter().any(|&r| r >= 28), "references after the gap keep their indices");
 }
+
+/// Issue 16, defect 8: a JPEG cut short is reported, not silently decoded into another
+/// image; unreadable symlinks in a folder are bad frames, not silently dropped.
+#[test]
+fn cut_jpegs_warn_and_dangling_symlinks_are_bad_frames() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let q = root.join("query/frame-00002.jpg");
+    let bytes = std::fs::read(&q).unwrap();
+    std::fs::write(&q, &bytes[..bytes.len() / 2]).unwrap();
+    let out = camal().arg("run").arg(&p).args(["--tolerance", "1", "--no-mcap"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("frame-00002.jpg") && err.contains("cut short"), "{err}");
+
+    std::os::unix::fs::symlink(root.join("nowhere.jpg"), root.join("query/frame-00009.jpg")).unwrap();
+    let (code, err) = fails(&[os("run"), p.as_os_str()]);
+    assert_eq!(code, 1);
+    assert!(err.contains("frame-00009.jpg") && err.contains("cannot read"), "{err}");
+    let out = camal().arg("run").arg(&p).args(["--bad-frames", "skip", "--tolerance", "1", "--json"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("skipped frame") && err.contains("frame-00009.jpg"), "{err}");
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["skipped_frames"], 1);
+}
+
+/// A JPEG whose EXIF orientation says "rotate 90" is decoded upright, as viewers show it.
+#[test]
+fn exif_orientation_is_applied() {
+    let img = image::RgbImage::from_fn(40, 20, |x, _| image::Rgb([(x * 6) as u8, 0, 0]));
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95).encode_image(&img).unwrap();
+    // APP1 Exif: little-endian TIFF, one IFD entry: Orientation (0x0112) = 6.
+    let mut exif = b"Exif\0\0II*\0\x08\0\0\0\x01\0\x12\x01\x03\0\x01\0\0\0\x06\0\0\0\0\0\0\0".to_vec();
+    let len = (exif.len() + 2) as u16;
+    let mut app1 = vec![0xFF, 0xE1];
+    app1.extend_from_slice(&len.to_be_bytes());
+    app1.append(&mut exif);
+    let mut rotated = jpeg[..2].to_vec();
+    rotated.extend_from_slice(&app1);
+    rotated.extend_from_slice(&jpeg[2..]);
+    let mut frame = camal::source::Frame::default();
+    camal::source::images::decode_into(&rotated, Path::new("r.jpg"), &mut frame).unwrap();
+    assert_eq!((frame.width, frame.height), (20, 40), "rotated upright");
+    camal::source::images::decode_into(&jpeg, Path::new("p.jpg"), &mut frame).unwrap();
+    assert_eq!((frame.width, frame.height), (40, 20));
+}

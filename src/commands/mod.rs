@@ -111,13 +111,23 @@ impl Job {
         let pb = progress(src.len_hint().unwrap_or(0), what);
         let mut skipped = 0;
         let pass = Pass { source: src, keep, spec: self.spec.clone(), product };
-        let res = pipeline::run(pass, &self.pipeline.runtime, |item| sink(item), &mut |event| match event {
-            Event::Delivered => pb.inc(1),
-            Event::Skipped(e) => {
-                skipped += 1;
-                pb.suspend(|| eprintln!("warning: skipped frame: {e}"));
-            }
-        });
+        let res = pipeline::run(
+            pass,
+            &self.pipeline.runtime,
+            |item| {
+                if let Some(w) = &item.frame.warning {
+                    pb.suspend(|| eprintln!("warning: {w}"));
+                }
+                sink(item)
+            },
+            &mut |event| match event {
+                Event::Delivered => pb.inc(1),
+                Event::Skipped(e) => {
+                    skipped += 1;
+                    pb.suspend(|| eprintln!("warning: skipped frame: {e}"));
+                }
+            },
+        );
         pb.finish_and_clear();
         (res, skipped)
     }

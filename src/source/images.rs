@@ -32,7 +32,10 @@ impl ImageFolder {
         let mut files = Vec::new();
         for entry in std::fs::read_dir(root).map_err(|e| Error::io(root, e))? {
             let p = entry.map_err(|e| Error::io(root, e))?.path();
-            if p.is_file() && is_image(&p) {
+            // Symlinks that lead nowhere (dangling, loops) are kept: reading them fails
+            // as a bad frame, instead of the frame silently vanishing from the traverse.
+            let link = p.symlink_metadata().is_ok_and(|m| m.file_type().is_symlink());
+            if is_image(&p) && (p.is_file() || link) {
                 files.push(p);
             }
         }
@@ -100,15 +103,12 @@ impl FrameSource for ImageFolder {
 
 /// Decodes PNG or JPEG bytes to RGB8 in `frame.rgb`.
 pub fn decode_into(bytes: &[u8], path: &Path, frame: &mut Frame) -> Result<()> {
-    let img =
-        image::load_from_memory(bytes).map_err(|e| Error::Image { path: path.to_path_buf(), reason: e.to_string() })?;
-    let rgb = img.into_rgb8();
-    frame.width = rgb.width() as usize;
-    frame.height = rgb.height() as usize;
+    // The same decoder as image messages: bounded allocation, EXIF orientation applied,
+    // truncated JPEGs reported.
+    super::messages::decode_compressed("", bytes, frame)
+        .map_err(|reason| Error::Image { path: path.to_path_buf(), reason })?;
     if frame.width == 0 || frame.height == 0 {
         return Err(Error::Image { path: path.to_path_buf(), reason: "image has no pixels".into() });
     }
-    frame.rgb.clear();
-    frame.rgb.extend_from_slice(rgb.as_raw());
     Ok(())
 }

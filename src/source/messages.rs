@@ -520,14 +520,16 @@ fn compressed_format(format: &str, data: &[u8]) -> Result<ImageFormat, String> {
 }
 
 /// Decodes JPEG or PNG bytes into `frame` as RGB8, decoding straight into its buffer.
-fn decode_compressed(format: &str, data: &[u8], frame: &mut Frame) -> Result<(), String> {
+pub(crate) fn decode_compressed(format: &str, data: &[u8], frame: &mut Frame) -> Result<(), String> {
     let image_format = compressed_format(format, data)?;
     let label = if image_format == ImageFormat::Png { "png" } else { "jpeg" };
     let fail = |e: image::ImageError| format!("cannot decode {label}: {e}");
     if image_format == ImageFormat::Png {
         check_png_palette(data)?;
     }
-    let decoder = ImageReader::with_format(Cursor::new(data), image_format).into_decoder().map_err(fail)?;
+    let mut decoder = ImageReader::with_format(Cursor::new(data), image_format).into_decoder().map_err(fail)?;
+    // As image viewers do: a phone or camera JPEG stored sideways is shown upright.
+    let orientation = decoder.orientation().unwrap_or(image::metadata::Orientation::NoTransforms);
     let (w, h) = decoder.dimensions();
     let (width, height) = (w as usize, h as usize);
     let pixels = pixel_count(width, height, || format!("{label} image"))?;
@@ -551,6 +553,22 @@ fn decode_compressed(format: &str, data: &[u8], frame: &mut Frame) -> Result<(),
     frame.rgb.truncate(pixels * 3);
     frame.width = width;
     frame.height = height;
+    if orientation != image::metadata::Orientation::NoTransforms {
+        let pixels = std::mem::take(&mut frame.rgb);
+        let img = image::RgbImage::from_raw(w, h, pixels).ok_or("decoded size does not match the image")?;
+        let mut img = image::DynamicImage::ImageRgb8(img);
+        img.apply_orientation(orientation);
+        let img = img.into_rgb8();
+        (frame.width, frame.height) = (img.width() as usize, img.height() as usize);
+        frame.rgb = img.into_raw();
+    }
+    // The JPEG decoder fills what is missing with grey rather than failing: a file cut
+    // short would silently become a different image.
+    if image_format == ImageFormat::Jpeg && !data[data.len().saturating_sub(32)..].windows(2).any(|w| w == [0xFF, 0xD9])
+    {
+        frame.warning =
+            Some("JPEG data is cut short (no end-of-image marker): the missing part decodes as grey".into());
+    }
     Ok(())
 }
 

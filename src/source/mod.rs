@@ -31,6 +31,9 @@ pub struct Frame {
     pub rgb: Vec<u8>,
     /// Milliseconds spent reading and decoding it.
     pub decode_ms: f64,
+    /// Something the user should hear about that did not stop the decoding (a JPEG
+    /// cut short), naming the file or message.
+    pub warning: Option<String>,
 }
 
 /// What a frame's pixels are, before decoding.
@@ -90,10 +93,18 @@ pub fn decode(raw: &RawFrame, frame: &mut Frame) -> Result<()> {
     frame.stamp_ns = raw.stamp_ns;
     frame.name.clear();
     frame.name.push_str(&raw.name);
+    frame.warning = None;
     match &raw.payload {
         Payload::File(path) => {
-            let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-            images::decode_into(&bytes, path, frame)
+            // An unreadable file (a dangling symlink, a symlink loop) is a bad frame like
+            // an undecodable one: it stops the run, or is skipped and counted.
+            let bytes = std::fs::read(path)
+                .map_err(|e| Error::Image { path: path.clone(), reason: format!("cannot read it: {e}") })?;
+            images::decode_into(&bytes, path, frame)?;
+            if let Some(w) = &mut frame.warning {
+                *w = format!("{}: {w}", path.display());
+            }
+            Ok(())
         }
         Payload::Message { kind, data, log, log_time, use_header_stamp } => {
             let stamp = messages::decode(*kind, data, frame).map_err(|reason| Error::Message {
@@ -106,6 +117,9 @@ pub fn decode(raw: &RawFrame, frame: &mut Frame) -> Result<()> {
                 if let Some(s) = stamp {
                     frame.stamp_ns = s;
                 }
+            }
+            if let Some(w) = &mut frame.warning {
+                *w = format!("{}: {} message at log time {log_time}: {w}", log.display(), raw.name);
             }
             Ok(())
         }
