@@ -91,6 +91,13 @@ impl Default for SequenceParams {
     }
 }
 
+/// Log-likelihood penalty of the speed-0 states on a frame with novelty weight `w`: their
+/// likelihood is multiplied by `exp(-STOP_PENALTY * w)`. A stop shows up as repeated rows
+/// (w near 0, no penalty); a changing image while "stopped" means the belief is parked on
+/// a place that merely looks like several consecutive frames (a detour past a look-alike,
+/// a near-duplicate stretch), which this makes the model doubt.
+const STOP_PENALTY: f32 = 1.0;
+
 /// Weight of a place's own mass in the ranking key (see `SequenceMatcher::win`).
 const CENTRE_SHARE: f64 = 1e-3;
 
@@ -394,6 +401,7 @@ impl SequenceMatcher {
                 }
             }
             self.alpha_off[s] = off * lik_off;
+            self.penalise_stops(s, w);
             self.buf_a = pred;
             self.buf_b = tmp;
             self.total = total;
@@ -612,6 +620,17 @@ impl SequenceMatcher {
         true
     }
 
+    /// Multiplies the speed-0 part of slot `s` by the stop penalty for novelty weight `w`
+    /// (see `STOP_PENALTY`).
+    fn penalise_stops(&mut self, s: usize, w: f32) {
+        let (r, n) = (self.r, self.nv * self.r);
+        let f = (-STOP_PENALTY * w).exp();
+        let a = &mut self.alpha[s * n..(s + 1) * n];
+        for v in (0..self.nv).filter(|&v| self.p.speeds[v] == 0.0) {
+            a[v * r..(v + 1) * r].iter_mut().for_each(|x| *x *= f);
+        }
+    }
+
     /// Normalises slot `s` of the filtered belief to total mass 1 (restarting from the
     /// prior if it ever degenerates).
     fn normalise_slot(&mut self, s: usize) {
@@ -695,6 +714,10 @@ impl SequenceMatcher {
             for ((d, &x), &l) in y[v * r..(v + 1) * r].iter_mut().zip(&b[v * r..(v + 1) * r]).zip(lik) {
                 *d = x * l;
             }
+        }
+        let f = (-STOP_PENALTY * self.weight[sk]).exp();
+        for v in (0..self.nv).filter(|&v| self.p.speeds[v] == 0.0) {
+            y[v * r..(v + 1) * r].iter_mut().for_each(|a| *a *= f);
         }
         let yo = bo * self.lik_off[sk];
         let mut nbo = self.back_step(&y, yo, b, &mut tmp, &mut total);

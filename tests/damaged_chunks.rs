@@ -81,19 +81,6 @@ fn a_chunk_failing_its_crc_is_skipped_whole_and_reported() {
     assert!(log.summary_problem.is_none(), "{:?}", log.summary_problem);
     let camera = log.channels.iter().find(|ch| ch.topic == "/camera/image/compressed").map_or(0, |ch| ch.messages);
     assert_eq!(camera as usize, d.len(), "the copy leaves the damaged chunk out");
-    if let Ok(py) = std::env::var("CAMAL_PYTHON") {
-        let check = std::process::Command::new(py)
-            .arg(repo.join("tests/python/check_results_mcap.py"))
-            .arg(&out)
-            .args(["--queries", &d.len().to_string()])
-            .output()
-            .unwrap();
-        assert!(
-            check.status.success(),
-            "{}{}",
-            String::from_utf8_lossy(&check.stdout),
-            String::from_utf8_lossy(&check.stderr)
-        );
-    }
+    common::check_results_mcap(&out, d.len());
     assert_eq!(std::fs::read(repo.join("sample_logs/query.mcap")).unwrap(), original, "the input is untouched");
 }

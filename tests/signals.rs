@@ -90,20 +90,7 @@ fn assert_finalised(p: &Path, rows: usize) {
     assert!(log.summary_problem.is_none(), "{:?}", log.summary_problem);
     let matches = log.channels.iter().find(|c| c.topic == "/camal/match").map_or(0, |c| c.messages);
     assert_eq!(matches as usize, rows);
-    if let Ok(py) = std::env::var("CAMAL_PYTHON") {
-        let check = std::process::Command::new(py)
-            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/check_results_mcap.py"))
-            .arg(out.join("results.mcap"))
-            .args(["--queries", &rows.to_string()])
-            .output()
-            .unwrap();
-        assert!(
-            check.status.success(),
-            "{}{}",
-            String::from_utf8_lossy(&check.stdout),
-            String::from_utf8_lossy(&check.stderr)
-        );
-    }
+    common::check_results_mcap(&out.join("results.mcap"), rows);
 }
 
 #[test]

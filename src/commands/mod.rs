@@ -222,6 +222,10 @@ impl Job {
         });
         match res {
             Ok(_) | Err(Error::Damaged { .. }) if used > 0 => {}
+            // Nothing is written before the codebook exists: say so.
+            Err(Error::Interrupted { .. }) => {
+                return Err(Error::InterruptedBefore { doing: "extracting the codebook's training features" })
+            }
             Ok(_) => {
                 return Err(Error::Input {
                     path: images.describe().into(),
@@ -343,7 +347,12 @@ impl Job {
             db.push(&item.descriptor, f.index as i64, f.stamp_ns, &f.name);
             Ok(())
         });
-        times.wall_s = res?.wall_s;
+        times.wall_s = match res {
+            Err(Error::Interrupted { .. }) => {
+                return Err(Error::InterruptedBefore { doing: "encoding the reference database" })
+            }
+            r => r?.wall_s,
+        };
         let damage = reference.damage();
         if !damage.is_empty() {
             return Err(Error::Damaged {

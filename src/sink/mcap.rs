@@ -155,44 +155,7 @@ impl McapSink {
     /// Copies the messages of `log` (all topics, or those named) with their channels and
     /// schemas, so the output becomes the augmented drive log.
     pub fn copy_log(&mut self, log: &McapLog, topics: Option<&[String]>) -> Result<usize> {
-        let mut channels: HashMap<u16, u16> = HashMap::new();
-        let mut schemas: HashMap<u16, u16> = HashMap::new();
-        let mut n = 0;
-        let path = self.path.clone();
-        let w = &mut self.w;
-        log.for_each_message(topics, &mut |m| {
-            let id = match channels.get(&m.channel.id) {
-                Some(&id) => id,
-                None => {
-                    let schema_id = match &m.channel.schema {
-                        Some(s) => match schemas.get(&s.id) {
-                            Some(&id) => id,
-                            None => {
-                                let id = w.add_schema(&s.name, &s.encoding, &s.data).map_err(|e| err(&path, e))?;
-                                schemas.insert(s.id, id);
-                                id
-                            }
-                        },
-                        None => 0,
-                    };
-                    let id = w
-                        .add_channel(schema_id, &m.channel.topic, &m.channel.message_encoding, &m.channel.metadata)
-                        .map_err(|e| err(&path, e))?;
-                    channels.insert(m.channel.id, id);
-                    id
-                }
-            };
-            let header = mcap::records::MessageHeader {
-                channel_id: id,
-                sequence: m.sequence,
-                log_time: m.log_time,
-                publish_time: m.publish_time,
-            };
-            w.write_to_known_channel(&header, &m.data).map_err(|e| err(&path, e))?;
-            n += 1;
-            Ok(())
-        })?;
-        Ok(n)
+        copy_messages(&mut self.w, &self.path, log, topics)
     }
 
     /// Writes the `camal.summary` metadata and finalises the file (summary section,
@@ -207,4 +170,51 @@ impl McapSink {
         drop(f);
         crate::files::commit_path(&self.tmp, &self.path)
     }
+}
+
+/// Copies the messages of `log` (all topics, or those named) into `w` (the file at
+/// `path`), adding their channels and schemas as they first appear; returns how many.
+/// What `log` cannot read (a damaged chunk, a cut) is left out, as its reader decides.
+pub fn copy_messages<W: std::io::Write + std::io::Seek>(
+    w: &mut mcap::Writer<W>,
+    path: &Path,
+    log: &McapLog,
+    topics: Option<&[String]>,
+) -> Result<usize> {
+    let mut channels: HashMap<u16, u16> = HashMap::new();
+    let mut schemas: HashMap<u16, u16> = HashMap::new();
+    let mut n = 0;
+    log.for_each_message(topics, &mut |m| {
+        let id = match channels.get(&m.channel.id) {
+            Some(&id) => id,
+            None => {
+                let schema_id = match &m.channel.schema {
+                    Some(s) => match schemas.get(&s.id) {
+                        Some(&id) => id,
+                        None => {
+                            let id = w.add_schema(&s.name, &s.encoding, &s.data).map_err(|e| err(path, e))?;
+                            schemas.insert(s.id, id);
+                            id
+                        }
+                    },
+                    None => 0,
+                };
+                let id = w
+                    .add_channel(schema_id, &m.channel.topic, &m.channel.message_encoding, &m.channel.metadata)
+                    .map_err(|e| err(path, e))?;
+                channels.insert(m.channel.id, id);
+                id
+            }
+        };
+        let header = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: m.sequence,
+            log_time: m.log_time,
+            publish_time: m.publish_time,
+        };
+        w.write_to_known_channel(&header, &m.data).map_err(|e| err(path, e))?;
+        n += 1;
+        Ok(())
+    })?;
+    Ok(n)
 }

@@ -43,3 +43,25 @@ pub fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
 pub fn camal() -> std::process::Command {
     std::process::Command::new(env!("CARGO_BIN_EXE_camal"))
 }
+
+/// Checks an output log with the official Python `mcap` reader
+/// (`tests/python/check_results_mcap.py`) when CAMAL_PYTHON names a venv with it.
+pub fn check_results_mcap(path: &std::path::Path, queries: usize) {
+    let Ok(py) = std::env::var("CAMAL_PYTHON") else {
+        eprintln!("skipped the Python mcap check: CAMAL_PYTHON is not set (.ci/run sets it)");
+        return;
+    };
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python/check_results_mcap.py");
+    let check = std::process::Command::new(py)
+        .arg(script)
+        .arg(path)
+        .args(["--queries", &queries.to_string()])
+        .output()
+        .unwrap();
+    assert!(
+        check.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&check.stdout),
+        String::from_utf8_lossy(&check.stderr)
+    );
+}
