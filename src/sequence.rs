@@ -67,6 +67,11 @@ pub struct SequenceParams {
     pub leave: f32,
     /// Probability per frame of staying off the map once off it. Default 0.98.
     pub lost_stay: f32,
+    /// Frames a re-entry from off the map must hold before it is trusted: when one of the
+    /// last `settle` answers was lost (off-map mass 0.5 or more), the confidence is
+    /// discounted by that mass (a place the belief has just jumped to from "lost" is often
+    /// a look-alike). 0 disables it. Default 20.
+    pub settle: usize,
 }
 
 impl Default for SequenceParams {
@@ -87,6 +92,7 @@ impl Default for SequenceParams {
             jump: 0.001,
             leave: 0.01,
             lost_stay: 0.98,
+            settle: 20,
         }
     }
 }
@@ -168,6 +174,9 @@ impl SequenceParams {
             return Err(format!("sequence.jump + sequence.leave must be below 1, got {}", self.jump + self.leave));
         }
         prob("lost_stay", self.lost_stay)?;
+        if self.settle > MAX_LAG {
+            return Err(format!("sequence.settle must be at most {MAX_LAG}, got {}", self.settle));
+        }
         Ok(())
     }
 
@@ -193,6 +202,7 @@ impl SequenceParams {
             jump: p(self.jump, d.jump),
             leave: p(self.leave, d.leave),
             lost_stay: p(self.lost_stay, d.lost_stay),
+            settle: self.settle.min(MAX_LAG),
         };
         if s.speeds.is_empty() {
             s.speeds = d.speeds;
@@ -288,6 +298,8 @@ pub struct SequenceMatcher {
     col: Vec<f32>,
     sorted: Vec<f32>,
     top_buf: Vec<(usize, f64)>,
+    /// Off-map mass of the last `settle` answers (a ring).
+    recent_off: Vec<f32>,
 }
 
 impl SequenceMatcher {
@@ -341,6 +353,7 @@ impl SequenceMatcher {
             col: vec![0.0; r],
             sorted: Vec::new(),
             top_buf: Vec::with_capacity(top_k.min(4096)),
+            recent_off: Vec::with_capacity(p.settle),
             p,
         }
     }
@@ -775,6 +788,7 @@ impl SequenceMatcher {
         }
         let off = self.alpha_off[s] as f64 * bo as f64;
         let total = sum_f64(&self.place) + off;
+        let off_share = if total.is_finite() && total > 0.0 { (off / total) as f32 } else { 1.0 };
         if total.is_finite() && total > 0.0 {
             let inv = (1.0 / total) as f32;
             self.place.iter_mut().for_each(|x| *x *= inv);
@@ -830,9 +844,21 @@ impl SequenceMatcher {
                 }
             }
         }
+        // Answers are emitted in frame order, so the ring holds the frames just before.
+        let settle = self.p.settle;
+        if settle > 0 {
+            if self.recent_off.len() == settle {
+                self.recent_off.remove(0);
+            }
+            self.recent_off.push(off_share.clamp(0.0, 1.0));
+        }
+        // Only a belief that was lost (mostly off the map) in that span is discounted: a
+        // drive that stays on the route keeps its confidence.
+        let lost = self.recent_off.iter().fold(0f32, |m, &x| m.max(x));
+        let trust = if lost >= 0.5 { 1.0 - lost } else { 1.0 };
         let mut list = Vec::with_capacity(top.len());
-        list.extend(top.iter().map(|&(j, _)| (j, mass(j))));
-        let confidence = mass(best);
+        list.extend(top.iter().map(|&(j, _)| (j, mass(j) * trust)));
+        let confidence = mass(best) * trust;
         self.top_buf = top;
         SequenceResult { frame, reference: best, confidence, top: list }
     }
@@ -1257,6 +1283,23 @@ mod tests {
             assert!(det[5..].iter().all(|x| x.confidence < 0.5), "lag {}: confident deep in the detour", params.lag);
             let after = accuracy(&res[175..], &path[175..], 0);
             assert!(after >= 0.95, "lag {}: accuracy after rejoining {after}", params.lag);
+            // A re-entry is trusted only once it has held `settle` frames past the last
+            // lost one, and then it is.
+            let back: Vec<f32> = res[160..].iter().map(|x| x.confidence).collect();
+            assert!(back[..5].iter().all(|&c| c < 0.5), "lag {}: trusted at once on rejoining: {back:?}", params.lag);
+            let settled = 160 + 5 + params.settle + 10;
+            let plain = run(&SequenceParams { settle: 0, ..params.clone() }, r, &rows);
+            let sure = |res: &[SequenceResult]| res[settled..].iter().filter(|x| x.confidence >= 0.5).count();
+            let (with, without) = (sure(&res), sure(&plain));
+            // The belief can hover near "lost" for a while after a long detour (more so
+            // causally), and each lost frame restarts the discount: fewer right answers
+            // are confident for a while, the price of no confident detour frames.
+            let keep = if params.lag == 0 { 1 } else { 4 };
+            assert!(
+                with * 10 >= without * keep && with > 0,
+                "lag {}: {with} confident after settling, {without} without",
+                params.lag
+            );
         }
     }
 
@@ -1317,7 +1360,9 @@ mod tests {
         let path = drive(5.0, &[(120, 1.0)]);
         let r = 200;
         let rows = rows(&path, r, 8, PEAK);
-        let p = SequenceParams { lag: 3, ..Default::default() };
+        // Without the re-entry discount: this checks the ranking and calibration from the
+        // first frames on.
+        let p = SequenceParams { lag: 3, settle: 0, ..Default::default() };
         let mut m = SequenceMatcher::new(&p, r, 10);
         let mut out = Vec::new();
         for row in &rows {
