@@ -325,10 +325,10 @@ fn bad_frame_fails_or_is_skipped_as_asked() {
 fn python_mcap_reader_reads_results() {
     // CI installs the official `mcap` and `mcap-ros2-support` packages into a virtual
     // environment and names its python in CAMAL_PYTHON.
-    let Ok(py) = std::env::var("CAMAL_PYTHON") else {
+    if std::env::var("CAMAL_PYTHON").is_err() {
         eprintln!("skipped: CAMAL_PYTHON is not set (.ci/run sets it to a venv with the mcap packages)");
         return;
-    };
+    }
     let dir = tempfile::tempdir().unwrap();
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
     let out = camal()
@@ -338,16 +338,5 @@ fn python_mcap_reader_reads_results() {
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let check = std::process::Command::new(py)
-        .arg(repo.join("tests/python/check_results_mcap.py"))
-        .arg(dir.path().join("results.mcap"))
-        .args(["--queries", "200"])
-        .output()
-        .unwrap();
-    assert!(
-        check.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&check.stdout),
-        String::from_utf8_lossy(&check.stderr)
-    );
+    common::check_results_mcap(&dir.path().join("results.mcap"), 200);
 }
