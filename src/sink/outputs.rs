@@ -74,6 +74,8 @@ pub struct Outputs<'a> {
     db: &'a Database,
     /// Reference stamps by position in the reference traverse (-1: a skipped frame).
     stamps: Vec<i64>,
+    /// Database row by position in the reference traverse (None: a skipped frame).
+    rows: Vec<Option<usize>>,
     gt: Option<GroundTruth>,
     dir: PathBuf,
     csv: MatchesCsv,
@@ -104,12 +106,15 @@ impl<'a> Outputs<'a> {
         let attention =
             (paths.attention && mcap.is_some()).then(|| (AttentionRenderer::new(), Vec::new(), shapes.to_vec()));
         let mut stamps = vec![-1; db.traverse_len()];
+        let mut rows = vec![None; db.traverse_len()];
         for row in 0..db.len() {
             stamps[db.frame_index(row)] = db.stamps_ns[row];
+            rows[db.frame_index(row)] = Some(row);
         }
         Ok(Outputs {
             db,
             stamps,
+            rows,
             gt,
             dir: paths.dir,
             csv,
@@ -156,10 +161,11 @@ impl<'a> Outputs<'a> {
                 source_topic: &r.source,
                 reference_index: best.reference,
                 reference_stamp_ns: stamp(best.reference),
-                reference_name: db
-                    .frame_indices
-                    .iter()
-                    .position(|&f| f == best.reference as i64)
+                reference_name: self
+                    .rows
+                    .get(best.reference)
+                    .copied()
+                    .flatten()
                     .and_then(|row| db.names.get(row))
                     .map_or("", String::as_str),
                 score: best.score,
