@@ -38,6 +38,10 @@ pub struct PipelineFile {
     #[serde(default)]
     pub vlad: VladSection,
     #[serde(default)]
+    pub descriptor: DescriptorSection,
+    /// An approximate nearest-neighbour index for large maps (absent: exact search).
+    pub index: Option<IndexSection>,
+    #[serde(default)]
     pub ground_truth: GroundTruthSection,
     #[serde(default, rename = "match")]
     pub matching: MatchSection,
@@ -220,6 +224,83 @@ fn default_train_rows() -> usize {
     120_000
 }
 
+/// The descriptor a map stores: the full VLAD, or a whitened projection of it.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DescriptorSection {
+    /// Dimensions after projection (PCA with whitening), or "full" for the VLAD itself.
+    #[serde(default)]
+    pub dims: Dims,
+    /// "train" (on the reference traverse, cached in the output directory like the
+    /// codebook) or a projection file.
+    #[serde(default = "default_codebook")]
+    pub projection: String,
+    /// At most this many reference frames (evenly spaced) teach the projection.
+    #[serde(default = "default_projection_frames")]
+    pub train_frames: usize,
+}
+
+impl Default for DescriptorSection {
+    fn default() -> Self {
+        DescriptorSection {
+            dims: Dims::Full,
+            projection: default_codebook(),
+            train_frames: default_projection_frames(),
+        }
+    }
+}
+
+fn default_projection_frames() -> usize {
+    2048
+}
+
+/// `dims = 512` or `dims = "full"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(untagged)]
+pub enum Dims {
+    #[default]
+    #[serde(deserialize_with = "full")]
+    Full,
+    Projected(usize),
+}
+
+fn full<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<(), D::Error> {
+    let s = String::deserialize(d)?;
+    if s == "full" {
+        Ok(())
+    } else {
+        Err(serde::de::Error::custom(format!("dims is a number or \"full\", not {s:?}")))
+    }
+}
+
+/// `[index]`: an IVF-PQ index built by `camal index` beside the database.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IndexSection {
+    /// Coarse lists (0: about 4 sqrt(references)).
+    #[serde(default)]
+    pub lists: usize,
+    /// Bytes of product-quantised code per reference (the dims must divide by it).
+    #[serde(default = "default_pq_bytes")]
+    pub pq_bytes: usize,
+    /// Lists searched per query: more is more recall and more time.
+    #[serde(default = "default_nprobe")]
+    pub nprobe: usize,
+    /// Candidates re-ranked exactly from the stored descriptors.
+    #[serde(default = "default_candidates")]
+    pub candidates: usize,
+}
+
+fn default_pq_bytes() -> usize {
+    64
+}
+fn default_nprobe() -> usize {
+    32
+}
+fn default_candidates() -> usize {
+    256
+}
+
 #[derive(Debug, Clone, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct GroundTruthSection {
@@ -350,6 +431,12 @@ pub struct Pipeline {
     pub vlad: VladSection,
     /// Resolved codebook path when not "train".
     pub codebook: Option<PathBuf>,
+    /// Projected dimensions (None: the full VLAD).
+    pub dims: Option<usize>,
+    /// Resolved projection path when not "train".
+    pub projection: Option<PathBuf>,
+    pub projection_frames: usize,
+    pub index: Option<IndexSection>,
     pub ground_truth: Option<GroundTruthSpec>,
     pub top_k: usize,
     /// In-memory precision of the database while matching.
@@ -456,6 +543,21 @@ impl Pipeline {
             "train" => None,
             p => Some(rel(&PathBuf::from(p))),
         };
+        let dims = match file.descriptor.dims {
+            Dims::Full => None,
+            Dims::Projected(0) => return Err(bad("[descriptor] dims must be at least 1 (or \"full\")".into())),
+            Dims::Projected(d) => Some(d),
+        };
+        let projection = match (dims, file.descriptor.projection.as_str()) {
+            (_, "train") => None,
+            (None, _) => return Err(bad("[descriptor] projection needs dims (a number)".into())),
+            (Some(_), p) => Some(rel(&PathBuf::from(p))),
+        };
+        if let Some(ix) = &file.index {
+            if ix.nprobe == 0 || ix.candidates == 0 || ix.pq_bytes == 0 {
+                return Err(bad("[index] nprobe, candidates and pq_bytes must be at least 1".into()));
+            }
+        }
         let (model, model_base) = file.model.resolve(base, ov).map_err(bad)?;
         let bad_frames = ov.bad_frames.unwrap_or(rt.bad_frames);
         let runtime =
@@ -482,6 +584,10 @@ impl Pipeline {
             n: file.regions.n,
             vlad: file.vlad,
             codebook,
+            dims,
+            projection,
+            projection_frames: file.descriptor.train_frames.max(3),
+            index: file.index,
             ground_truth,
             top_k: file.matching.top_k,
             storage: file.matching.storage,

@@ -22,6 +22,8 @@ pub enum Error {
     UnknownLayer { name: String, known: String },
     #[error("{path}: not a valid codebook: {reason}")]
     Codebook { path: PathBuf, reason: String },
+    #[error("{path}: not a valid projection: {reason}")]
+    Projection { path: PathBuf, reason: String },
     #[error("{path}: not a valid reference database: {reason}")]
     Database { path: PathBuf, reason: String },
     #[error("{path}: {reason}")]

@@ -126,3 +126,53 @@ pub fn sgemm_nt(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], dst: &mut [f
 pub fn sgemm_acc(m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], dst: &mut [f32], threads: usize) {
     product(m, n, k, a, b, Layout { lda, b_transposed: false, accumulate: true }, dst, threads)
 }
+
+/// Rows, and dimensions of each, widened to f32 at a time by [`widened_products`]:
+/// 128 x 2048 floats = 1 MiB, about L2.
+pub const TILE: usize = 128;
+pub const SPAN: usize = 2048;
+
+/// Products of `queries` (`m x dim`, f32) with `n` rows stored in a narrower type:
+/// `out[n x m]` (row-major, row-major by row: `out[r * m + q]`) `= rows[r] . queries[q]`.
+/// `widen(r, d0, dst)` writes elements `d0 .. d0 + dst.len()` of row `r` as f32.
+///
+/// Each thread takes blocks of `TILE` rows and, `SPAN` dimensions at a time (small
+/// enough to stay in cache), widens them, transposes them (the GEMM kernel runs about
+/// half again faster on a row-major right operand) and multiplies on its own,
+/// accumulating the block: the rows are read once per call whatever `m`, the widened
+/// copy never goes to memory, and threads meet only at the end. A row's products do
+/// not depend on which other rows are in the call, so a split of the rows (shards)
+/// gives the same bits.
+pub fn widened_products(
+    m: usize,
+    n: usize,
+    dim: usize,
+    queries: &[f32],
+    widen: &(dyn Fn(usize, usize, &mut [f32]) + Sync),
+    out: &mut [f32],
+) {
+    use rayon::prelude::*;
+    assert!(queries.len() >= m * dim && out.len() >= n * m, "matrix sizes do not match");
+    if m == 0 || n == 0 {
+        return;
+    }
+    out[..n * m].par_chunks_mut(TILE * m).enumerate().for_each_init(
+        || (vec![0f32; TILE * SPAN], vec![0f32; TILE * SPAN], vec![0f32; m * TILE]),
+        |(wide, tile, part), (b, out)| {
+            let (r0, rows) = (b * TILE, out.len() / m);
+            let part = &mut part[..m * rows];
+            part.fill(0.0);
+            for d0 in (0..dim).step_by(SPAN) {
+                let span = SPAN.min(dim - d0);
+                let wide = &mut wide[..rows * span];
+                for (i, row) in wide.chunks_exact_mut(span).enumerate() {
+                    widen(r0 + i, d0, row);
+                }
+                let tile = &mut tile[..rows * span];
+                crate::simd::transpose(wide, rows, span, tile);
+                sgemm_acc(m, rows, span, &queries[d0..], dim, tile, part, 1);
+            }
+            crate::simd::transpose(part, m, rows, out);
+        },
+    );
+}

@@ -28,6 +28,7 @@ pub mod files;
 pub mod gemm;
 pub mod matcher;
 pub mod pipeline;
+pub mod projection;
 pub mod regions;
 pub mod sequence;
 pub mod simd;

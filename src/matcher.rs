@@ -9,13 +9,13 @@
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
-use crate::database::{Database, Rows};
-use crate::gemm::sgemm_acc;
+use std::sync::Arc;
 
-/// References, and dimensions of each, widened to f32 at a time for the batched
-/// GEMM: 128 x 2048 floats = 1 MiB, about L2.
-const TILE: usize = 128;
-const SPAN: usize = 2048;
+use crate::database::{Database, Rows};
+use crate::projection::Projection;
+
+#[cfg(test)]
+use crate::gemm::{SPAN, TILE};
 
 /// One candidate: reference index and score.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -24,53 +24,18 @@ pub struct Candidate {
     pub score: f32,
 }
 
-/// Dot product of an f16 row and an f32 query. With F16C and FMA (x86-64-v3, the
-/// build's baseline) the halves are widened in registers as they stream in, so a pass
-/// over the database runs at memory speed; otherwise through a small buffer.
+/// Dot product of an f16 row and an f32 query through a small buffer: the portable
+/// path (with F16C, [`dot2_f16`] widens in registers).
+#[cfg(not(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma")))]
 fn dot_f16(row: &[half::f16], query: &[f32]) -> f32 {
-    #[cfg(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma"))]
-    {
-        dot_f16_f16c(row, query)
+    let mut buf = [0f32; 512];
+    let mut acc = 0f32;
+    for (r, q) in row.chunks(512).zip(query.chunks(512)) {
+        let b = &mut buf[..r.len()];
+        r.convert_to_f32_slice(b);
+        acc += crate::simd::dot(b, q);
     }
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma")))]
-    {
-        let mut buf = [0f32; 512];
-        let mut acc = 0f32;
-        for (r, q) in row.chunks(512).zip(query.chunks(512)) {
-            let b = &mut buf[..r.len()];
-            r.convert_to_f32_slice(b);
-            acc += crate::simd::dot(b, q);
-        }
-        acc
-    }
-}
-
-#[cfg(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma"))]
-fn dot_f16_f16c(row: &[half::f16], query: &[f32]) -> f32 {
-    use std::arch::x86_64::*;
-    let n = row.len().min(query.len());
-    let whole = n / 32 * 32;
-    // SAFETY: every load reads 8 elements at an offset below `whole <= n`, inside both
-    // slices; F16C and FMA are enabled at compile time (the cfg above).
-    let mut sum = unsafe {
-        let (r, q) = (row.as_ptr() as *const __m128i, query.as_ptr());
-        let mut acc = [_mm256_setzero_ps(); 4];
-        for i in (0..whole).step_by(32) {
-            for (l, a) in acc.iter_mut().enumerate() {
-                let j = i + 8 * l;
-                let h = _mm256_cvtph_ps(_mm_loadu_si128(r.add(j / 8)));
-                *a = _mm256_fmadd_ps(h, _mm256_loadu_ps(q.add(j)), *a);
-            }
-        }
-        let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
-        let mut lanes = [0f32; 8];
-        _mm256_storeu_ps(lanes.as_mut_ptr(), s);
-        lanes.iter().sum::<f32>()
-    };
-    for i in whole..n {
-        sum += row[i].to_f32() * query[i];
-    }
-    sum
+    acc
 }
 
 /// Scores one query against the database into `scores` (len = references): one pass
@@ -83,10 +48,14 @@ pub fn score_one(db: &Database, query: &[f32], scores: &mut Vec<f32>) {
     match &db.descriptors {
         Rows::F16(h) => pairs.for_each(|(p, s)| {
             let i = 2 * p;
+            let r0 = &h[i * dim..(i + 1) * dim];
+            // A lone last row goes through the same kernel as a pair, so a row's score
+            // does not depend on its neighbours (shards of a map give the same bits).
+            let r1 = if s.len() == 2 { &h[(i + 1) * dim..(i + 2) * dim] } else { r0 };
+            let (a, b) = dot2_f16(r0, r1, query);
+            s[0] = a;
             if s.len() == 2 {
-                (s[0], s[1]) = dot2_f16(&h[i * dim..(i + 1) * dim], &h[(i + 1) * dim..(i + 2) * dim], query);
-            } else {
-                s[0] = dot_f16(&h[i * dim..(i + 1) * dim], query);
+                s[1] = b;
             }
         }),
         Rows::I8 { values, scales } => {
@@ -206,14 +175,8 @@ fn dot2_f16(r0: &[half::f16], r1: &[half::f16], query: &[f32]) -> (f32, f32) {
     }
 }
 
-/// Scores `queries` (`m x dim`) against the database: `m x references`, row-major.
-///
-/// Each thread takes blocks of `TILE` references and, `SPAN` dimensions at a time
-/// (small enough to stay in cache), widens them to f32, transposes them (the GEMM
-/// kernel runs about half again faster on a row-major right operand) and multiplies
-/// on its own, accumulating the block's scores: the database is read once per call
-/// whatever `m`, the widened copy never goes to memory, and threads meet only at
-/// the end.
+/// Scores `queries` (`m x dim`) against the database: `m x references`, row-major,
+/// as GEMMs on tiles of rows widened in cache ([`crate::gemm::widened_products`]).
 pub fn score_many(db: &Database, queries: &[f32], scores: &mut Vec<f32>) {
     let (dim, refs) = (db.dim, db.len());
     let m = queries.len() / dim.max(1);
@@ -223,33 +186,18 @@ pub fn score_many(db: &Database, queries: &[f32], scores: &mut Vec<f32>) {
     }
     // Reference-major while blocks are scored, so each block owns a contiguous run.
     let mut by_ref = vec![0f32; refs * m];
-    by_ref.par_chunks_mut(TILE * m).enumerate().for_each_init(
-        || (vec![0f32; TILE * SPAN], vec![0f32; TILE * SPAN], vec![0f32; m * TILE]),
-        |(wide, tile, part), (b, out)| {
-            let (r0, n) = (b * TILE, out.len() / m);
-            let part = &mut part[..m * n];
-            part.fill(0.0);
-            for d0 in (0..dim).step_by(SPAN) {
-                let span = SPAN.min(dim - d0);
-                let wide = &mut wide[..n * span];
-                for (i, row) in wide.chunks_exact_mut(span).enumerate() {
-                    let (r, at) = (r0 + i, (r0 + i) * dim + d0);
-                    match &db.descriptors {
-                        Rows::F16(h) => h[at..at + span].convert_to_f32_slice(row),
-                        Rows::I8 { values, scales } => {
-                            for (o, &q) in row.iter_mut().zip(&values[at..at + span]) {
-                                *o = scales[r] * q as f32;
-                            }
-                        }
-                    }
+    let widen = |r: usize, d0: usize, row: &mut [f32]| {
+        let (at, w) = (r * dim + d0, row.len());
+        match &db.descriptors {
+            Rows::F16(h) => h[at..at + w].convert_to_f32_slice(row),
+            Rows::I8 { values, scales } => {
+                for (o, &q) in row.iter_mut().zip(&values[at..at + w]) {
+                    *o = scales[r] * q as f32;
                 }
-                let tile = &mut tile[..n * span];
-                crate::simd::transpose(wide, n, span, tile);
-                sgemm_acc(m, n, span, &queries[d0..], dim, tile, part, 1);
             }
-            crate::simd::transpose(part, m, n, out);
-        },
-    );
+        }
+    };
+    crate::gemm::widened_products(m, refs, dim, queries, &widen, &mut by_ref);
     crate::simd::transpose(&by_ref, refs, m, scores);
 }
 
@@ -291,6 +239,10 @@ pub struct Matched<'a, T> {
 #[derive(Debug)]
 pub struct BlockMatcher<T> {
     block_size: usize,
+    /// Full descriptors are projected, a block at a time, before they are scored.
+    projection: Option<Arc<Projection>>,
+    projected: Vec<f32>,
+    scratch: Vec<f32>,
     top_k: usize,
     block: Vec<f32>,
     tags: Vec<T>,
@@ -305,6 +257,9 @@ impl<T> BlockMatcher<T> {
         let block_size = block_size.max(1);
         BlockMatcher {
             block_size,
+            projection: None,
+            projected: Vec::new(),
+            scratch: Vec::new(),
             top_k: top_k.max(1),
             block: Vec::new(),
             tags: Vec::with_capacity(block_size),
@@ -312,6 +267,13 @@ impl<T> BlockMatcher<T> {
             order: Vec::new(),
             top: Vec::new(),
         }
+    }
+
+    /// Queries arrive as full descriptors and are projected before scoring (the
+    /// database holds projected ones).
+    pub fn with_projection(mut self, projection: Option<Arc<Projection>>) -> Self {
+        self.projection = projection;
+        self
     }
 
     /// Queries waiting for their block.
@@ -342,7 +304,13 @@ impl<T> BlockMatcher<T> {
             return Ok(());
         }
         let t = std::time::Instant::now();
-        score_many(db, &self.block, &mut self.scores);
+        match &self.projection {
+            Some(p) => {
+                p.apply(&self.block, &mut self.projected, &mut self.scratch);
+                score_many(db, &self.projected, &mut self.scores);
+            }
+            None => score_many(db, &self.block, &mut self.scores),
+        }
         let ms = t.elapsed().as_secs_f64() * 1e3 / self.tags.len() as f64;
         self.block.clear();
         let refs = db.len();

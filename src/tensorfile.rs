@@ -62,6 +62,7 @@ pub struct TensorFile {
 pub enum Kind {
     Model,
     Codebook,
+    Projection,
     Database,
 }
 
@@ -73,6 +74,7 @@ impl Kind {
         match self {
             Kind::Model => Error::Model { path, reason },
             Kind::Codebook => Error::Codebook { path, reason },
+            Kind::Projection => Error::Projection { path, reason },
             Kind::Database => Error::Database { path, reason },
         }
     }

@@ -18,6 +18,7 @@ use crate::database::Database;
 use crate::error::{Error, Result};
 use crate::matcher::{self, BlockMatcher, Candidate, Matched};
 use crate::pipeline::Product;
+use crate::projection::Projection;
 use crate::sequence::{Observation, SequenceMatcher, SequenceResult};
 use crate::sink::review::Review;
 use crate::sink::{Outcome, OutputPaths, Outputs, QueryResult, RunFacts, SequenceAnswer, Summary};
@@ -34,7 +35,8 @@ pub fn run(args: &MatchArgs) -> Result<()> {
     job.inputs.add(&db_path);
     db.set_storage(job.pipeline.storage);
     let cb = Arc::new(job.codebook()?);
-    if db.identity != job.database_identity(&cb) {
+    let projection = job.projection(&cb)?;
+    if db.identity != job.database_identity(&cb, projection.as_deref()) {
         return Err(Error::Database {
             path: db_path,
             reason: format!(
@@ -42,11 +44,11 @@ pub fn run(args: &MatchArgs) -> Result<()> {
                  rebuild it with `camal index {}`.\n  database: {}\n  pipeline: {}",
                 args.pipeline.display(),
                 db.settings,
-                job.spec.settings(cb.words, &cb.identity).json()
+                job.database_settings(&cb, projection.as_deref())
             ),
         });
     }
-    let outcome = match_and_report(&job, &db, &cb)?;
+    let outcome = match_and_report(&job, &db, &cb, projection)?;
     print_summary(&outcome.summary, args.json);
     outcome.result()
 }
@@ -63,7 +65,12 @@ pub fn print_summary(s: &Summary, json: bool) {
 /// Streams the query traverse, matches, evaluates and writes the outputs. The outputs
 /// are finalised even when the stream stops part-way (damaged log, bad frame, Ctrl-C):
 /// the [`Outcome`] then says what stopped it.
-pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<Outcome> {
+pub fn match_and_report(
+    job: &Job,
+    db: &Database,
+    cb: &Arc<Codebook>,
+    projection: Option<Arc<Projection>>,
+) -> Result<Outcome> {
     if db.is_empty() {
         return Err(Error::Database { path: "the reference database".into(), reason: "it is empty".into() });
     }
@@ -117,7 +124,7 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         answers: Vec::new(),
     });
     let mut down = Downstream { db, sequence, outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
-    let mut matcher = BlockMatcher::new(p.top_k, matcher::BLOCK);
+    let mut matcher = BlockMatcher::new(p.top_k, matcher::BLOCK).with_projection(projection);
     let started = Instant::now();
     let (res, skipped) = job.stream(&*query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
         down.outputs.query(item)?;
@@ -151,7 +158,7 @@ pub fn match_and_report(job: &Job, db: &Database, cb: &Arc<Codebook>) -> Result<
         wall_s,
         match_per_reference: match_per_reference(db),
         skipped_frames: skipped,
-        descriptor_floats: cb.descriptor_len(),
+        descriptor_floats: db.dim,
         model: format!("{} ({})", job.model.spec.name, job.model.identity),
         pipeline: job.pipeline.source.display().to_string(),
         sequence: p.sequence.as_ref().and_then(|s| serde_json::to_value(s).ok()),

@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
+use half::slice::HalfFloatSliceExt;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::index::sample;
 use rand::SeedableRng;
@@ -26,6 +27,7 @@ use crate::encoder::EncoderSpec;
 use crate::error::{Error, Result};
 use crate::files::{DirLock, Inputs};
 use crate::pipeline::{self, Event, Item, Pass, Product};
+use crate::projection::{Projected, Projection};
 use crate::source::{self, FrameSource};
 use crate::timing::Times;
 use crate::vlad::{Codebook, KMeans};
@@ -324,19 +326,131 @@ impl Job {
         m
     }
 
-    /// The identity a database built with `cb` carries.
-    pub fn database_identity(&self, cb: &Codebook) -> String {
-        self.spec.settings(cb.words, &cb.identity).identity()
+    /// The identity a database built with `cb` (and `projection`) carries.
+    pub fn database_identity(&self, cb: &Codebook, projection: Option<&Projection>) -> String {
+        let base = self.spec.settings(cb.words, &cb.identity).identity();
+        match projection {
+            None => base,
+            Some(p) => format!("{base}+projection:{}:{}", p.dims(), p.identity),
+        }
+    }
+
+    /// The settings a database records for people reading it.
+    pub fn database_settings(&self, cb: &Codebook, projection: Option<&Projection>) -> String {
+        let json = self.spec.settings(cb.words, &cb.identity).json();
+        match projection {
+            None => json,
+            Some(p) => format!("{json} + projection pca-whiten to {} dims ({})", p.dims(), p.identity),
+        }
+    }
+
+    /// The key of a projection trained on `images` with `cb` and these settings.
+    fn projection_key(&self, cb: &Codebook, images: &dyn FrameSource, dims: usize) -> String {
+        let key = format!(
+            "{}|{}|dims {dims}|frames {}",
+            self.spec.settings(cb.words, &cb.identity).json(),
+            images.fingerprint(),
+            self.pipeline.projection_frames
+        );
+        format!("sha256:{:x}", Sha256::digest(key.as_bytes()))
+    }
+
+    /// Learns the projection on the full descriptors of (up to `[descriptor]
+    /// train_frames` evenly spaced) frames of `images`.
+    pub fn train_projection(&self, cb: &Arc<Codebook>, images: &dyn FrameSource, dims: usize) -> Result<Projection> {
+        let frames = self.pipeline.projection_frames;
+        let n = images.len_hint().unwrap_or(frames).max(1);
+        let step = n.div_ceil(frames).max(1);
+        let input = cb.descriptor_len();
+        let mut kept: Vec<half::f16> = Vec::new();
+        let (res, _) = self.stream(images, &|i| i % step == 0, Product::Descriptor(cb.clone()), "projection", |item| {
+            if kept.len() / input < frames {
+                let at = kept.len();
+                kept.resize(at + input, half::f16::ZERO);
+                kept[at..].convert_from_f32_slice(&item.descriptor);
+            }
+            Ok(())
+        });
+        match res {
+            Ok(_) | Err(Error::Damaged { .. }) => {}
+            Err(Error::Interrupted { .. }) => {
+                return Err(Error::InterruptedBefore { doing: "encoding the projection's training frames" })
+            }
+            Err(e) => return Err(e),
+        }
+        let t = Instant::now();
+        let mut p = Projection::learn(&kept, input, dims)?;
+        p.trained_on = self.projection_key(cb, images, dims);
+        eprintln!(
+            "projection: {input} -> {} dimensions (PCA, whitened) from {} frames in {:.1} s",
+            p.dims(),
+            kept.len() / input,
+            t.elapsed().as_secs_f64()
+        );
+        if p.dims() < dims {
+            eprintln!(
+                "warning: {} reference frames give at most {} dimensions, not the {dims} asked for",
+                kept.len() / input,
+                p.dims()
+            );
+        }
+        Ok(p)
+    }
+
+    /// The pipeline's projection (None: full descriptors): the named file, or one
+    /// trained on the reference traverse and cached in the output directory.
+    pub fn projection(&self, cb: &Arc<Codebook>) -> Result<Option<Arc<Projection>>> {
+        let Some(dims) = self.pipeline.dims else { return Ok(None) };
+        let p = match &self.pipeline.projection {
+            Some(path) => {
+                let p = Projection::load(path)?;
+                if p.input() != cb.descriptor_len() {
+                    return Err(Error::Projection {
+                        path: path.clone(),
+                        reason: format!(
+                            "it takes descriptors of {} floats but the pipeline makes {}",
+                            p.input(),
+                            cb.descriptor_len()
+                        ),
+                    });
+                }
+                p
+            }
+            None => {
+                let reference = self.reference()?;
+                let cache = self.output_file("projection.safetensors")?;
+                let key = self.projection_key(cb, &*reference, dims);
+                match Projection::load(&cache) {
+                    Ok(p) if p.trained_on == key => p,
+                    _ => {
+                        let p = self.train_projection(cb, &*reference, dims)?;
+                        p.save(&cache)?;
+                        p
+                    }
+                }
+            }
+        };
+        Ok(Some(Arc::new(p)))
     }
 
     /// Encodes the reference traverse into a database. A damaged reference log is an
     /// error: a database must not silently miss part of the route.
-    pub fn build_database(&self, cb: &Arc<Codebook>) -> Result<(Database, Times)> {
+    pub fn build_database(
+        &self,
+        cb: &Arc<Codebook>,
+        projection: Option<&Arc<Projection>>,
+    ) -> Result<(Database, Times)> {
         let reference = self.reference()?;
-        let settings = self.spec.settings(cb.words, &cb.identity);
-        let mut db = Database::new(cb.descriptor_len(), settings.identity(), settings.json());
+        let proj = projection.map(|p| &**p);
+        let dim = proj.map_or(cb.descriptor_len(), Projection::dims);
+        let mut db = Database::new(dim, self.database_identity(cb, proj), self.database_settings(cb, proj));
         db.source = reference.fingerprint();
         let mut times = Times::default();
+        let mut block = Projected::new(projection.cloned());
+        let mut add = |d: &[f32], (i, t, name): (i64, i64, String)| -> Result<()> {
+            db.push(d, i, t, &name);
+            Ok(())
+        };
         let (res, _) = self.stream(&*reference, &|_| true, Product::Descriptor(cb.clone()), "reference", |item| {
             times.push(&item.times);
             let f = &item.frame;
@@ -344,9 +458,9 @@ impl Job {
                 path: reference.describe().into(),
                 reason: format!("frame {} ({}) encodes to an unusable descriptor: {why}", f.index, f.name),
             })?;
-            db.push(&item.descriptor, f.index as i64, f.stamp_ns, &f.name);
-            Ok(())
+            block.push(&item.descriptor, (f.index as i64, f.stamp_ns, f.name.clone()), &mut add)
         });
+        block.flush(&mut add)?;
         times.wall_s = match res {
             Err(Error::Interrupted { .. }) => {
                 return Err(Error::InterruptedBefore { doing: "encoding the reference database" })
@@ -369,15 +483,17 @@ impl Job {
 
     /// The cached database in `path` if it was built from the same reference with the
     /// same settings, else a freshly built (and saved) one.
-    pub fn database(&self, cb: &Arc<Codebook>, path: &Path) -> Result<Database> {
+    pub fn database(&self, cb: &Arc<Codebook>, projection: Option<&Arc<Projection>>, path: &Path) -> Result<Database> {
         let reference = self.reference()?;
         if let Ok(db) = Database::load(path) {
-            if db.identity == self.database_identity(cb) && db.source == reference.fingerprint() {
+            if db.identity == self.database_identity(cb, projection.map(|p| &**p))
+                && db.source == reference.fingerprint()
+            {
                 eprintln!("database: reusing {} ({} references)", path.display(), db.len());
                 return Ok(db);
             }
         }
-        let (db, times) = self.build_database(cb)?;
+        let (db, times) = self.build_database(cb, projection)?;
         db.save(path)?;
         eprintln!("database: {} references encoded in {:.1} s, saved to {}", db.len(), times.wall_s, path.display());
         Ok(db)

@@ -14,9 +14,10 @@ pub fn run(args: &RunArgs) -> Result<()> {
     job.preflight(true)?;
     let out = job.output_dir()?;
     let cb = Arc::new(job.codebook()?);
-    let mut db = job.database(&cb, &job.output_file("reference.camaldb")?)?;
+    let projection = job.projection(&cb)?;
+    let mut db = job.database(&cb, projection.as_ref(), &job.output_file("reference.camaldb")?)?;
     db.set_storage(job.pipeline.storage);
-    let outcome = match_and_report(&job, &db, &cb)?;
+    let outcome = match_and_report(&job, &db, &cb, projection)?;
     print_summary(&outcome.summary, args.json);
     if !args.json {
         let mcap =
