@@ -1,22 +1,39 @@
 //! The reference database: every reference frame's descriptor plus where it came from,
-//! and the identity of the pipeline that produced them, in one tensor file.
+//! and the identity of the pipeline that produced them, in one safetensors file.
 //!
-//! Descriptors are stored as half-precision floats: matching one query reads the whole
-//! database, so it is bound by memory bandwidth, and halving the bytes halves the
-//! time (and the file and memory size). Unit-length descriptors lose about 1e-3 of
-//! relative precision per element, well below the score gaps that decide a match.
-//! For matching, a database can also be held as 8-bit integers with a scale per
-//! reference ([`Storage::I8`]): half the bytes again; the score error stays around
-//! 1e-4 (the quantisation error is spread over tens of thousands of elements). Files
-//! are always written in half precision.
+//! Descriptors are stored as half-precision floats or as 8-bit integers with a scale
+//! per reference ([`Storage`]): matching one query reads the whole database, so it is
+//! bound by memory bandwidth, and fewer bytes are less time (and file and memory).
+//! Unit-length descriptors lose about 1e-3 of relative precision per element in half
+//! precision, 1e-4 of score in 8 bits, well below the score gaps that decide a match.
+//!
+//! A database is opened by mapping the file ([`Database::open`]): opening takes
+//! milliseconds whatever its size, and resident memory grows only with the rows that
+//! are touched. Integrity is checked in two layers: a SHA-256 over the small tables
+//! (names, stamps, the CRC table) at open, and a CRC-32 per block of rows, checked
+//! with the rows' finiteness and length when a block is first used
+//! ([`Database::verify_rows`]) or all at once ([`Database::verify`], which
+//! [`Database::load`] does). Files are written atomically and never modified in
+//! place, so a mapping never sees a file change under it.
 
-use std::path::Path;
+use std::marker::PhantomData;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
 use half::f16;
 use half::slice::HalfFloatSliceExt;
+use safetensors::tensor::{Dtype, SafeTensors};
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::tensorfile::{Kind, Tensor, TensorFile};
+
+/// The file format this version writes.
+const FORMAT: &str = "2";
+
+/// Rows per CRC block: small enough that checking a block on first use costs
+/// microseconds (a re-ranked candidate's block), large enough for a small table.
+pub const CRC_ROWS: usize = 64;
 
 /// How a database holds its descriptors in memory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
@@ -29,16 +46,79 @@ pub enum Storage {
     I8,
 }
 
+/// Elements held in memory, or mapped from a database file.
+#[derive(Clone)]
+pub enum Slab<T> {
+    Owned(Vec<T>),
+    Mapped { map: Arc<memmap2::Mmap>, offset: usize, len: usize, of: PhantomData<T> },
+}
+
+impl<T> std::fmt::Debug for Slab<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Slab::Owned(v) => write!(f, "Owned({} elements)", v.len()),
+            Slab::Mapped { len, .. } => write!(f, "Mapped({len} elements)"),
+        }
+    }
+}
+
+impl<T: bytemuck::Pod> std::ops::Deref for Slab<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        match self {
+            Slab::Owned(v) => v,
+            // Offset, length and alignment were checked when the slab was made.
+            Slab::Mapped { map, offset, len, .. } => {
+                bytemuck::cast_slice(&map[*offset..*offset + len * std::mem::size_of::<T>()])
+            }
+        }
+    }
+}
+
+impl<T: bytemuck::Pod> Slab<T> {
+    /// The elements as a vector to change (a mapped slab is copied first).
+    pub fn to_mut(&mut self) -> &mut Vec<T> {
+        if let Slab::Mapped { .. } = self {
+            *self = Slab::Owned(self.to_vec());
+        }
+        match self {
+            Slab::Owned(v) => v,
+            Slab::Mapped { .. } => unreachable!("converted above"),
+        }
+    }
+
+    /// Whether the elements live in a mapped file.
+    pub fn is_mapped(&self) -> bool {
+        matches!(self, Slab::Mapped { .. })
+    }
+}
+
 /// The descriptor rows (`len x dim`, row-major, unit length).
 #[derive(Debug, Clone)]
 pub enum Rows {
-    F16(Vec<f16>),
-    I8 { values: Vec<i8>, scales: Vec<f32> },
+    F16(Slab<f16>),
+    I8 { values: Slab<i8>, scales: Slab<f32> },
 }
 
 impl Default for Rows {
     fn default() -> Self {
-        Rows::F16(Vec::new())
+        Rows::F16(Slab::Owned(Vec::new()))
+    }
+}
+
+/// Which blocks of rows have been checked against their CRC.
+#[derive(Debug, Default)]
+struct Checks {
+    crcs: Vec<u32>,
+    done: Vec<AtomicU64>,
+}
+
+impl Clone for Checks {
+    fn clone(&self) -> Self {
+        Checks {
+            crcs: self.crcs.clone(),
+            done: self.done.iter().map(|a| AtomicU64::new(a.load(Ordering::Relaxed))).collect(),
+        }
     }
 }
 
@@ -59,6 +139,10 @@ pub struct Database {
     pub settings: String,
     /// Fingerprint of the reference input it was built from (cache check).
     pub source: String,
+    /// The file it was opened from (errors name it).
+    pub path: Option<PathBuf>,
+    /// Per-block CRCs of a mapped file's rows, and which blocks are checked.
+    checks: Checks,
 }
 
 impl Database {
@@ -90,12 +174,17 @@ impl Database {
         if storage == self.storage() {
             return;
         }
+        // The rows are rebuilt in memory: the file's CRCs no longer describe them.
+        self.checks = Checks::default();
         let n = self.len();
         let rows = std::mem::take(&mut self.descriptors);
         let mut row = vec![0f32; self.dim];
         self.descriptors = match storage {
-            Storage::F16 => Rows::F16(Vec::with_capacity(n * self.dim)),
-            Storage::I8 => Rows::I8 { values: Vec::with_capacity(n * self.dim), scales: Vec::with_capacity(n) },
+            Storage::F16 => Rows::F16(Slab::Owned(Vec::with_capacity(n * self.dim))),
+            Storage::I8 => Rows::I8 {
+                values: Slab::Owned(Vec::with_capacity(n * self.dim)),
+                scales: Slab::Owned(Vec::with_capacity(n)),
+            },
         };
         for i in 0..n {
             widen(&rows, self.dim, i, &mut row);
@@ -106,6 +195,7 @@ impl Database {
     /// Appends one reference.
     pub fn push(&mut self, descriptor: &[f32], frame_index: i64, stamp_ns: i64, name: &str) {
         assert_eq!(descriptor.len(), self.dim);
+        self.checks = Checks::default();
         append(&mut self.descriptors, descriptor);
         self.frame_indices.push(frame_index);
         self.stamps_ns.push(stamp_ns);
@@ -147,21 +237,50 @@ impl Database {
         }
     }
 
-    /// Writes the database file (atomically).
+    /// A database of rows `range` of this one (for shards), owned.
+    pub fn slice(&self, range: std::ops::Range<usize>) -> Database {
+        let mut d = Database::new(self.dim, self.identity.clone(), self.settings.clone());
+        d.source = self.source.clone();
+        d.descriptors = match &self.descriptors {
+            Rows::F16(h) => Rows::F16(Slab::Owned(h[range.start * self.dim..range.end * self.dim].to_vec())),
+            Rows::I8 { values, scales } => Rows::I8 {
+                values: Slab::Owned(values[range.start * self.dim..range.end * self.dim].to_vec()),
+                scales: Slab::Owned(scales[range.clone()].to_vec()),
+            },
+        };
+        d.frame_indices = self.frame_indices[range.clone()].to_vec();
+        d.stamps_ns = self.stamps_ns[range.clone()].to_vec();
+        d.names = self.names[range].to_vec();
+        d
+    }
+
+    /// Writes the database file (atomically), in its storage.
     pub fn save(&self, path: &Path) -> Result<()> {
         let n = self.len();
         let mut f = TensorFile::default();
-        let mut half = self.clone();
-        half.set_storage(Storage::F16);
-        let Rows::F16(h) = &half.descriptors else { unreachable!("converted to f16") };
-        let bits: Vec<u16> = h.iter().map(|v| v.to_bits()).collect();
         let names = self.names.join("\n").into_bytes();
-        f.metadata.insert("camal.checksum".into(), checksum(&bits, &self.frame_indices, &self.stamps_ns, &names));
-        f.tensors.insert("descriptors".into(), Tensor::F16 { shape: vec![n, self.dim], data: bits });
+        let crcs: Vec<i64> = block_crcs(&self.descriptors, self.dim, n).into_iter().map(i64::from).collect();
+        match &self.descriptors {
+            Rows::F16(h) => {
+                let bits: Vec<u16> = h.iter().map(|v| v.to_bits()).collect();
+                f.tensors.insert("descriptors".into(), Tensor::F16 { shape: vec![n, self.dim], data: bits });
+            }
+            Rows::I8 { values, scales } => {
+                let bytes: Vec<u8> = bytemuck::cast_slice::<i8, u8>(values).to_vec();
+                f.tensors.insert("descriptors_i8".into(), Tensor::I8 { shape: vec![n, self.dim], data: bytes });
+                f.tensors.insert("scales".into(), Tensor::F32 { shape: vec![n], data: scales.to_vec() });
+            }
+        }
+        f.metadata.insert(
+            "camal.checksum".into(),
+            checksum(&crcs, &self.frame_indices, &self.stamps_ns, &names, n, self.dim),
+        );
+        f.tensors.insert("crc32".into(), Tensor::I64 { shape: vec![crcs.len()], data: crcs });
         f.tensors.insert("frame_indices".into(), Tensor::I64 { shape: vec![n], data: self.frame_indices.clone() });
         f.tensors.insert("stamps_ns".into(), Tensor::I64 { shape: vec![n], data: self.stamps_ns.clone() });
         f.tensors.insert("names".into(), Tensor::U8 { shape: vec![names.len()], data: names });
         f.metadata.insert("camal.kind".into(), "database".into());
+        f.metadata.insert("camal.format".into(), FORMAT.into());
         f.metadata.insert("camal.identity".into(), self.identity.clone());
         f.metadata.insert("camal.settings".into(), self.settings.clone());
         f.metadata.insert("camal.source".into(), self.source.clone());
@@ -184,45 +303,79 @@ impl Database {
         Ok(())
     }
 
-    /// Loads a database file, checking it is internally consistent.
+    /// Opens a database file and checks every row ([`Database::open`] then
+    /// [`Database::verify`]): for matching that reads every row anyway.
     pub fn load(path: &Path) -> Result<Database> {
+        let db = Self::open(path)?;
+        db.verify()?;
+        Ok(db)
+    }
+
+    /// Opens a database file by mapping it: the structure, sizes and the checksum of
+    /// the small tables are checked now; the rows' CRCs when they are first used
+    /// ([`Database::verify_rows`]).
+    pub fn open(path: &Path) -> Result<Database> {
         let kind = Kind::Database;
-        let mut f = TensorFile::read(path, kind)?;
-        if f.metadata.get("camal.kind").map(String::as_str) != Some("database") {
+        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        // SAFETY: camal writes databases atomically (a new file renamed over the old)
+        // and never changes one in place; the mapping is read-only. A file truncated
+        // by another program while mapped is outside what any reader can defend.
+        let map = Arc::new(unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?);
+        let bytes: &[u8] = &map;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| kind.error(path, format!("{e} (the file is truncated or is not a safetensors file)")))?;
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| kind.error(path, e.to_string()))?;
+        let meta = meta.metadata().clone().unwrap_or_default();
+        if meta.get("camal.kind").map(String::as_str) != Some("database") {
             return Err(kind.error(path, "not a camal reference database (metadata camal.kind is not \"database\")"));
         }
-        let (shape, descriptors) = match f.tensors.remove("descriptors") {
-            Some(Tensor::F16 { shape, data }) if shape.len() == 2 => {
-                (shape, data.into_iter().map(f16::from_bits).collect::<Vec<_>>())
-            }
-            Some(Tensor::F32 { shape, data }) if shape.len() == 2 => {
-                let mut h = vec![f16::ZERO; data.len()];
-                h.convert_from_f32_slice(&data);
-                (shape, h)
-            }
-            Some(t) => {
-                return Err(
-                    kind.error(path, format!("descriptors should be a 2-d f16 tensor, found shape {:?}", t.shape()))
-                )
-            }
-            None => return Err(kind.error(path, "missing tensor \"descriptors\"")),
-        };
-        if shape[0] * shape[1] != descriptors.len() {
-            return Err(kind.error(path, "descriptor tensor size does not match its shape"));
+        if meta.get("camal.format").map(String::as_str) != Some(FORMAT) {
+            return Err(kind.error(
+                path,
+                format!(
+                    "it is in database format {} but this camal reads format {FORMAT}: rebuild it with `camal index`",
+                    meta.get("camal.format").map_or("1", String::as_str)
+                ),
+            ));
         }
-        let frame_indices = f.take_i64("frame_indices", path, kind)?;
-        let stamps_ns = f.take_i64("stamps_ns", path, kind)?;
-        let names = match f.tensors.remove("names") {
-            Some(Tensor::U8 { data, .. }) => {
-                String::from_utf8(data).map_err(|_| kind.error(path, "names are not UTF-8"))?
+        let base = bytes.as_ptr() as usize;
+        let mapped = |name: &str, dtype: Dtype, size: usize| -> Result<(Vec<usize>, usize, usize)> {
+            let t = st.tensor(name).map_err(|_| kind.error(path, format!("missing tensor {name:?}")))?;
+            if t.dtype() != dtype {
+                return Err(kind.error(path, format!("tensor {name:?} is {:?}, not {dtype:?}", t.dtype())));
             }
-            _ => return Err(kind.error(path, "missing tensor \"names\"")),
+            let offset = t.data().as_ptr() as usize - base;
+            Ok((t.shape().to_vec(), offset, t.data().len() / size))
         };
-        let names_joined = names;
+        let owned_i64 = |name: &str| -> Result<Vec<i64>> {
+            let (_, off, len) = mapped(name, Dtype::I64, 8)?;
+            Ok(bytemuck::pod_collect_to_vec(&bytes[off..off + len * 8]))
+        };
+        let frame_indices = owned_i64("frame_indices")?;
+        let stamps_ns = owned_i64("stamps_ns")?;
+        let crcs64 = owned_i64("crc32")?;
+        let (_, off, len) = mapped("names", Dtype::U8, 1)?;
+        let names_joined =
+            String::from_utf8(bytes[off..off + len].to_vec()).map_err(|_| kind.error(path, "names are not UTF-8"))?;
+        let (descriptors, shape) = if st.names().iter().any(|n| *n == "descriptors_i8") {
+            let (shape, off, len) = mapped("descriptors_i8", Dtype::I8, 1)?;
+            let (_, soff, slen) = mapped("scales", Dtype::F32, 4)?;
+            (Rows::I8 { values: slab(&map, off, len), scales: slab(&map, soff, slen) }, shape)
+        } else {
+            let (shape, off, len) = mapped("descriptors", Dtype::F16, 2)?;
+            (Rows::F16(slab(&map, off, len)), shape)
+        };
+        if shape.len() != 2 {
+            return Err(kind.error(path, format!("descriptors should be a 2-d tensor, found shape {shape:?}")));
+        }
+        let (n, dim) = (shape[0], shape[1]);
         let names: Vec<String> =
-            if shape[0] == 0 { Vec::new() } else { names_joined.split('\n').map(str::to_string).collect() };
-        let n = shape[0];
-        if frame_indices.len() != n || stamps_ns.len() != n || names.len() != n {
+            if n == 0 { Vec::new() } else { names_joined.split('\n').map(str::to_string).collect() };
+        let scales_ok = match &descriptors {
+            Rows::I8 { scales, .. } => scales.len() == n,
+            Rows::F16(_) => true,
+        };
+        if frame_indices.len() != n || stamps_ns.len() != n || names.len() != n || !scales_ok {
             return Err(kind.error(
                 path,
                 format!(
@@ -233,42 +386,114 @@ impl Database {
                 ),
             ));
         }
-        let bits: Vec<u16> = descriptors.iter().map(|v| v.to_bits()).collect();
-        match f.metadata.get("camal.checksum") {
-            Some(c) if *c == checksum(&bits, &frame_indices, &stamps_ns, names_joined.as_bytes()) => {}
-            Some(_) => {
+        if crcs64.len() != n.div_ceil(CRC_ROWS) || crcs64.iter().any(|&c| !(0..=u32::MAX as i64).contains(&c)) {
+            return Err(kind.error(path, "its CRC table does not match its rows: rebuild it with `camal index`"));
+        }
+        match meta.get("camal.checksum") {
+            Some(c) if *c == checksum(&crcs64, &frame_indices, &stamps_ns, names_joined.as_bytes(), n, dim) => {}
+            _ => {
                 return Err(kind.error(
                     path,
                     "its contents do not match its checksum (the file was modified or damaged): rebuild it with `camal index`",
                 ))
             }
-            None => return Err(kind.error(path, "it has no checksum (an older or foreign file): rebuild it with `camal index`")),
         }
-        drop(bits);
-        let dim = shape[1];
-        let mut row = vec![0f32; dim];
-        for (i, h) in descriptors.chunks_exact(dim.max(1)).enumerate() {
-            h.convert_to_f32_slice(&mut row);
-            Self::check_descriptor(&row).map_err(|why| kind.error(path, format!("reference {i}: {why}")))?;
-        }
+        let crcs: Vec<u32> = crcs64.iter().map(|&c| c as u32).collect();
+        let done = (0..crcs.len().div_ceil(64)).map(|_| AtomicU64::new(0)).collect();
+        let get = |key: &str| meta.get(key).cloned().unwrap_or_default();
+        let identity = meta
+            .get("camal.identity")
+            .cloned()
+            .ok_or_else(|| kind.error(path, "missing metadata key \"camal.identity\""))?;
         Ok(Database {
             dim,
-            descriptors: Rows::F16(descriptors),
+            descriptors,
             frame_indices,
             stamps_ns,
             names,
-            identity: f.meta("camal.identity", path, kind)?.to_string(),
-            settings: f.metadata.get("camal.settings").cloned().unwrap_or_default(),
-            source: f.metadata.get("camal.source").cloned().unwrap_or_default(),
+            identity,
+            settings: get("camal.settings"),
+            source: get("camal.source"),
+            path: Some(path.to_path_buf()),
+            checks: Checks { crcs, done },
         })
+    }
+
+    /// Checks every row (CRC, finite, unit length).
+    pub fn verify(&self) -> Result<()> {
+        self.verify_rows(0..self.len())
+    }
+
+    /// Checks the blocks holding rows `range` that have not been checked yet: their
+    /// CRC against the file's table, and every row finite and of unit length. Rows
+    /// built in memory (not opened from a file) need no check.
+    pub fn verify_rows(&self, range: std::ops::Range<usize>) -> Result<()> {
+        if self.checks.crcs.is_empty() || range.is_empty() {
+            return Ok(());
+        }
+        let (first, last) = (range.start / CRC_ROWS, (range.end - 1) / CRC_ROWS);
+        let mut row = vec![0f32; self.dim];
+        for b in first..=last.min(self.checks.crcs.len() - 1) {
+            let (word, bit) = (&self.checks.done[b / 64], 1u64 << (b % 64));
+            if word.load(Ordering::Acquire) & bit != 0 {
+                continue;
+            }
+            let rows = b * CRC_ROWS..((b + 1) * CRC_ROWS).min(self.len());
+            let path = self.path.clone().unwrap_or_default();
+            if block_crc(&self.descriptors, self.dim, rows.clone()) != self.checks.crcs[b] {
+                return Err(Error::Database {
+                    path,
+                    reason: format!(
+                        "rows {}..{} do not match their CRC (the file was modified or damaged): rebuild it with `camal index`",
+                        rows.start, rows.end
+                    ),
+                });
+            }
+            for i in rows {
+                widen(&self.descriptors, self.dim, i, &mut row);
+                Self::check_descriptor(&row)
+                    .map_err(|why| Error::Database { path: path.clone(), reason: format!("reference {i}: {why}") })?;
+            }
+            word.fetch_or(bit, Ordering::AcqRel);
+        }
+        Ok(())
     }
 }
 
-/// SHA-256 over everything a database file holds but its metadata.
-fn checksum(bits: &[u16], frame_indices: &[i64], stamps_ns: &[i64], names: &[u8]) -> String {
+/// A slab over `len` elements at `offset` of `map`, or an owned copy where the file
+/// does not align them for `T`.
+fn slab<T: bytemuck::Pod>(map: &Arc<memmap2::Mmap>, offset: usize, len: usize) -> Slab<T> {
+    let size = std::mem::size_of::<T>();
+    match bytemuck::try_cast_slice::<u8, T>(&map[offset..offset + len * size]) {
+        Ok(_) => Slab::Mapped { map: map.clone(), offset, len, of: PhantomData },
+        Err(_) => Slab::Owned(bytemuck::pod_collect_to_vec(&map[offset..offset + len * size])),
+    }
+}
+
+/// CRC-32 of the bytes of rows `rows` (and their scales).
+fn block_crc(rows: &Rows, dim: usize, range: std::ops::Range<usize>) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    match rows {
+        Rows::F16(v) => h.update(bytemuck::cast_slice(&v[range.start * dim..range.end * dim])),
+        Rows::I8 { values, scales } => {
+            h.update(bytemuck::cast_slice(&values[range.start * dim..range.end * dim]));
+            h.update(bytemuck::cast_slice(&scales[range]));
+        }
+    }
+    h.finalize()
+}
+
+fn block_crcs(rows: &Rows, dim: usize, n: usize) -> Vec<u32> {
+    (0..n.div_ceil(CRC_ROWS)).map(|b| block_crc(rows, dim, b * CRC_ROWS..((b + 1) * CRC_ROWS).min(n))).collect()
+}
+
+/// SHA-256 over the small tables a database file holds (the CRC table covers the
+/// rows) and its shape.
+fn checksum(crcs: &[i64], frame_indices: &[i64], stamps_ns: &[i64], names: &[u8], n: usize, dim: usize) -> String {
     use sha2::{Digest, Sha256};
     let mut h = Sha256::new();
-    h.update(bytemuck::cast_slice::<u16, u8>(bits));
+    h.update(format!("{n}x{dim}").as_bytes());
+    h.update(bytemuck::cast_slice::<i64, u8>(crcs));
     h.update(bytemuck::cast_slice::<i64, u8>(frame_indices));
     h.update(bytemuck::cast_slice::<i64, u8>(stamps_ns));
     h.update(names);
@@ -279,6 +504,7 @@ fn checksum(bits: &[u16], frame_indices: &[i64], stamps_ns: &[i64], names: &[u8]
 fn append(rows: &mut Rows, row: &[f32]) {
     match rows {
         Rows::F16(h) => {
+            let h = h.to_mut();
             let at = h.len();
             h.resize(at + row.len(), f16::ZERO);
             h[at..].convert_from_f32_slice(row);
@@ -286,8 +512,8 @@ fn append(rows: &mut Rows, row: &[f32]) {
         Rows::I8 { values, scales } => {
             let max = row.iter().fold(0f32, |m, v| m.max(v.abs()));
             let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
-            values.extend(row.iter().map(|&v| (v / scale).round().clamp(-127.0, 127.0) as i8));
-            scales.push(scale);
+            values.to_mut().extend(row.iter().map(|&v| (v / scale).round().clamp(-127.0, 127.0) as i8));
+            scales.to_mut().push(scale);
         }
     }
 }
@@ -335,12 +561,73 @@ mod tests {
         let (_d, path) = saved(&[unit(64, 1), unit(64, 2), unit(64, 3)]);
         let db = Database::load(&path).unwrap();
         assert_eq!(db.len(), 3);
+        assert!(matches!(&db.descriptors, Rows::F16(h) if h.is_mapped()), "opened by mapping");
+        let good = std::fs::read(&path).unwrap();
+        // A flip anywhere past the header, in any tensor, is caught at open or by
+        // the rows' check; never a panic.
+        let header = 8 + u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+        for at in (header..good.len()).step_by(37) {
+            let mut bytes = good.clone();
+            bytes[at] ^= 0x10;
+            std::fs::write(&path, &bytes).unwrap();
+            let e = Database::load(&path).unwrap_err().to_string();
+            assert!(e.contains("db.camaldb") && (e.contains("checksum") || e.contains("CRC")), "byte {at}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_truncated_or_foreign_file_is_a_clear_error() {
+        let (_d, path) = saved(&[unit(64, 1), unit(64, 2)]);
+        let good = std::fs::read(&path).unwrap();
+        for len in [0, 7, 20, good.len() / 2, good.len() - 1] {
+            std::fs::write(&path, &good[..len]).unwrap();
+            let e = Database::open(&path).unwrap_err().to_string();
+            assert!(e.contains("db.camaldb") && e.contains("reference database"), "{len} bytes: {e}");
+        }
+        let mut f = TensorFile::default();
+        f.metadata.insert("camal.kind".into(), "codebook".into());
+        f.write(&path).unwrap();
+        let e = Database::open(&path).unwrap_err().to_string();
+        assert!(e.contains("not a camal reference database"), "{e}");
+    }
+
+    /// Rows are checked block by block when first used: a damaged block is refused,
+    /// the others still serve.
+    #[test]
+    fn damaged_rows_are_found_when_their_block_is_used() {
+        let rows: Vec<Vec<f32>> = (0..3 * CRC_ROWS).map(|i| unit(64, i)).collect();
+        let (_d, path) = saved(&rows);
         let mut bytes = std::fs::read(&path).unwrap();
-        let at = bytes.len() - 200;
-        bytes[at] ^= 0x10;
+        let db = Database::open(&path).unwrap();
+        let Rows::F16(h) = &db.descriptors else { panic!("f16") };
+        // Row 2 * CRC_ROWS + 1, element 5, in the file.
+        let Slab::Mapped { offset, .. } = h else { panic!("mapped") };
+        let at = offset + 2 * ((2 * CRC_ROWS + 1) * 64 + 5);
+        drop(db);
+        bytes[at] ^= 0x01;
         std::fs::write(&path, &bytes).unwrap();
-        let e = Database::load(&path).unwrap_err().to_string();
-        assert!(e.contains("db.camaldb") && e.contains("checksum"), "{e}");
+        let db = Database::open(&path).unwrap();
+        db.verify_rows(0..2 * CRC_ROWS).unwrap();
+        let e = db.verify_rows(2 * CRC_ROWS + 1..2 * CRC_ROWS + 2).unwrap_err().to_string();
+        assert!(e.contains("CRC") && e.contains("db.camaldb"), "{e}");
+        assert!(db.verify().is_err());
+    }
+
+    #[test]
+    fn eight_bit_storage_is_written_and_mapped() {
+        let rows: Vec<Vec<f32>> = (0..10).map(|i| unit(64, i)).collect();
+        let mut db = Database::new(64, "id".into(), "{}".into());
+        for (i, r) in rows.iter().enumerate() {
+            db.push(r, i as i64, 0, "x");
+        }
+        db.set_storage(Storage::I8);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("i8.camaldb");
+        db.save(&path).unwrap();
+        let back = Database::load(&path).unwrap();
+        assert_eq!(back.storage(), Storage::I8);
+        assert_eq!(back.descriptor_f32(7), db.descriptor_f32(7));
+        assert_eq!(back.bytes_per_reference(), 68);
     }
 
     #[test]

@@ -13,10 +13,27 @@ use crate::error::{Error, Result};
 /// An owned tensor read from, or to be written to, a tensor file.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Tensor {
-    F32 { shape: Vec<usize>, data: Vec<f32> },
-    F16 { shape: Vec<usize>, data: Vec<u16> },
-    I64 { shape: Vec<usize>, data: Vec<i64> },
-    U8 { shape: Vec<usize>, data: Vec<u8> },
+    F32 {
+        shape: Vec<usize>,
+        data: Vec<f32>,
+    },
+    F16 {
+        shape: Vec<usize>,
+        data: Vec<u16>,
+    },
+    I64 {
+        shape: Vec<usize>,
+        data: Vec<i64>,
+    },
+    U8 {
+        shape: Vec<usize>,
+        data: Vec<u8>,
+    },
+    /// Signed bytes, carried as their bits.
+    I8 {
+        shape: Vec<usize>,
+        data: Vec<u8>,
+    },
 }
 
 impl Tensor {
@@ -26,7 +43,8 @@ impl Tensor {
             Tensor::F32 { shape, .. }
             | Tensor::F16 { shape, .. }
             | Tensor::I64 { shape, .. }
-            | Tensor::U8 { shape, .. } => shape,
+            | Tensor::U8 { shape, .. }
+            | Tensor::I8 { shape, .. } => shape,
         }
     }
 
@@ -36,6 +54,7 @@ impl Tensor {
             Tensor::F16 { .. } => Dtype::F16,
             Tensor::I64 { .. } => Dtype::I64,
             Tensor::U8 { .. } => Dtype::U8,
+            Tensor::I8 { .. } => Dtype::I8,
         }
     }
 
@@ -44,7 +63,7 @@ impl Tensor {
             Tensor::F32 { data, .. } => bytemuck::cast_slice(data),
             Tensor::F16 { data, .. } => bytemuck::cast_slice(data),
             Tensor::I64 { data, .. } => bytemuck::cast_slice(data),
-            Tensor::U8 { data, .. } => data,
+            Tensor::U8 { data, .. } | Tensor::I8 { data, .. } => data,
         }
     }
 }
@@ -100,6 +119,7 @@ impl TensorFile {
                 Dtype::F16 => Tensor::F16 { shape, data: bytemuck::pod_collect_to_vec(raw) },
                 Dtype::I64 => Tensor::I64 { shape, data: bytemuck::pod_collect_to_vec(raw) },
                 Dtype::U8 => Tensor::U8 { shape, data: raw.to_vec() },
+                Dtype::I8 => Tensor::I8 { shape, data: raw.to_vec() },
                 other => return Err(kind.error(path, format!("tensor {name:?} has unsupported dtype {other:?}"))),
             };
             tensors.insert(name.to_string(), tensor);

@@ -18,7 +18,8 @@ pub fn run(args: &IndexArgs) -> Result<()> {
     job.inputs.check(&path)?;
     let cb = Arc::new(job.codebook()?);
     let projection = job.projection(&cb)?;
-    let (db, times) = job.build_database(&cb, projection.as_ref())?;
+    let (mut db, times) = job.build_database(&cb, projection.as_ref())?;
+    db.set_storage(job.pipeline.storage);
     db.save(&path)?;
     println!(
         "indexed {} references ({} floats each) in {:.1} s into {}",
