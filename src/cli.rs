@@ -65,6 +65,17 @@ pub struct BenchArgs {
     /// Print all figures as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Large-map figures (bytes per reference, index build and query time, recall of
+    /// the exact top-10, peak memory) at 10,000 and 100,000 references, on maps made
+    /// from the descriptors of the databases given with --map-from.
+    #[arg(long)]
+    pub large_map: bool,
+    /// Also the 1,000,000-reference map (minutes).
+    #[arg(long, requires = "large_map")]
+    pub large: bool,
+    /// Databases (from `camal index`, projected) whose descriptors seed the large maps.
+    #[arg(long, value_name = "DB", requires = "large_map")]
+    pub map_from: Vec<std::path::PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -174,6 +185,15 @@ pub struct IndexArgs {
     /// Database file to write (default: OUTPUT/reference.camaldb).
     #[arg(long, value_name = "FILE")]
     pub database: Option<PathBuf>,
+    /// Add the reference traverse to the existing database (a new drive of the same
+    /// route) without re-encoding what it holds; its frames follow the existing ones.
+    #[arg(long)]
+    pub append: bool,
+    /// Write the map as N shards (NAME-00-of-N.camaldb, ...), each a valid database
+    /// with its own index; per-query results of the shards merge to exactly the
+    /// single database's.
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub shards: usize,
 }
 
 #[derive(Debug, Args)]

@@ -141,6 +141,8 @@ pub struct Database {
     pub source: String,
     /// The file it was opened from (errors name it).
     pub path: Option<PathBuf>,
+    /// Where its rows start in the whole map, when it is one shard of it (0 otherwise).
+    pub first_row: usize,
     /// Per-block CRCs of a mapped file's rows, and which blocks are checked.
     checks: Checks,
 }
@@ -284,6 +286,7 @@ impl Database {
         f.metadata.insert("camal.identity".into(), self.identity.clone());
         f.metadata.insert("camal.settings".into(), self.settings.clone());
         f.metadata.insert("camal.source".into(), self.source.clone());
+        f.metadata.insert("camal.first_row".into(), self.first_row.to_string());
         f.metadata.insert("camal.version".into(), env!("CARGO_PKG_VERSION").into());
         f.write(path)
     }
@@ -415,8 +418,33 @@ impl Database {
             settings: get("camal.settings"),
             source: get("camal.source"),
             path: Some(path.to_path_buf()),
+            first_row: get("camal.first_row").parse().unwrap_or(0),
             checks: Checks { crcs, done },
         })
+    }
+
+    /// An identity of the contents (the checksum its file carries): an index records
+    /// it, so a stale index is refused.
+    pub fn content_id(&self) -> String {
+        let n = self.len();
+        let crcs: Vec<i64> = if self.checks.crcs.len() == n.div_ceil(CRC_ROWS) && n > 0 {
+            self.checks.crcs.iter().map(|&c| i64::from(c)).collect()
+        } else {
+            block_crcs(&self.descriptors, self.dim, n).into_iter().map(i64::from).collect()
+        };
+        let names = self.names.join("\n");
+        checksum(&crcs, &self.frame_indices, &self.stamps_ns, names.as_bytes(), n, self.dim)
+    }
+
+    /// Appends every row of `other` (same dimensions), its frames placed after this
+    /// traverse's (positions offset by [`Database::traverse_len`]).
+    pub fn extend(&mut self, other: &Database) {
+        let offset = self.traverse_len() as i64;
+        let mut row = vec![0f32; self.dim];
+        for i in 0..other.len() {
+            widen(&other.descriptors, other.dim, i, &mut row);
+            self.push(&row, other.frame_indices[i] + offset, other.stamps_ns[i], &other.names[i]);
+        }
     }
 
     /// Checks every row (CRC, finite, unit length).

@@ -26,6 +26,7 @@ pub mod error;
 pub mod eval;
 pub mod files;
 pub mod gemm;
+pub mod index;
 pub mod matcher;
 pub mod pipeline;
 pub mod projection;

@@ -12,6 +12,7 @@ use rayon::prelude::*;
 use std::sync::Arc;
 
 use crate::database::{Database, Rows};
+use crate::index::{Index, SearchParams, SearchScratch};
 use crate::projection::Projection;
 
 #[cfg(test)]
@@ -226,7 +227,10 @@ pub const BLOCK: usize = 32;
 #[derive(Debug)]
 pub struct Matched<'a, T> {
     pub tag: T,
+    /// Scores against every reference (empty when an index chose the candidates).
     pub scores: &'a [f32],
+    /// With an index: the candidates it found, re-ranked by exact score, best first.
+    pub candidates: &'a [Candidate],
     /// The best `top_k` references, best first.
     pub top: &'a [Candidate],
     /// This query's share of the block's matching time.
@@ -243,6 +247,9 @@ pub struct BlockMatcher<T> {
     projection: Option<Arc<Projection>>,
     projected: Vec<f32>,
     scratch: Vec<f32>,
+    /// An approximate index: queries are scored against its candidates only.
+    index: Option<(Arc<Index>, SearchParams)>,
+    found: Vec<Vec<Candidate>>,
     top_k: usize,
     block: Vec<f32>,
     tags: Vec<T>,
@@ -260,6 +267,8 @@ impl<T> BlockMatcher<T> {
             projection: None,
             projected: Vec::new(),
             scratch: Vec::new(),
+            index: None,
+            found: Vec::new(),
             top_k: top_k.max(1),
             block: Vec::new(),
             tags: Vec::with_capacity(block_size),
@@ -276,6 +285,13 @@ impl<T> BlockMatcher<T> {
         self
     }
 
+    /// Queries are answered from the candidates `index` finds, re-ranked exactly,
+    /// instead of scored against every reference.
+    pub fn with_index(mut self, index: Option<(Arc<Index>, SearchParams)>) -> Self {
+        self.index = index;
+        self
+    }
+
     /// Queries waiting for their block.
     pub fn pending(&self) -> usize {
         self.tags.len()
@@ -283,7 +299,7 @@ impl<T> BlockMatcher<T> {
 
     /// Adds a query; when the block is full, scores it and calls `done` for each of
     /// its queries in order.
-    pub fn push<E>(
+    pub fn push<E: From<crate::Error>>(
         &mut self,
         db: &Database,
         descriptor: &[f32],
@@ -299,19 +315,48 @@ impl<T> BlockMatcher<T> {
     }
 
     /// Scores the queries waiting (a partial block at the end of a stream).
-    pub fn flush<E>(&mut self, db: &Database, done: &mut impl FnMut(Matched<'_, T>) -> Result<(), E>) -> Result<(), E> {
+    pub fn flush<E: From<crate::Error>>(
+        &mut self,
+        db: &Database,
+        done: &mut impl FnMut(Matched<'_, T>) -> Result<(), E>,
+    ) -> Result<(), E> {
         if self.tags.is_empty() {
             return Ok(());
         }
         let t = std::time::Instant::now();
-        match &self.projection {
+        let queries = match &self.projection {
             Some(p) => {
                 p.apply(&self.block, &mut self.projected, &mut self.scratch);
-                score_many(db, &self.projected, &mut self.scores);
+                &self.projected
             }
-            None => score_many(db, &self.block, &mut self.scores),
+            None => &self.block,
+        };
+        let m = self.tags.len();
+        if let Some((index, params)) = &self.index {
+            self.found.resize_with(m, Vec::new);
+            let dim = db.dim;
+            let found: Vec<Result<(), crate::Error>> = self.found[..m]
+                .par_iter_mut()
+                .enumerate()
+                .map_init(
+                    || (SearchScratch::default(), Vec::new()),
+                    |(scratch, cands), (i, out)| {
+                        let q = &queries[i * dim..(i + 1) * dim];
+                        index.search(q, params, scratch, cands);
+                        rerank(db, q, cands, out)
+                    },
+                )
+                .collect();
+            self.scores.clear();
+            if let Some(Err(e)) = found.into_iter().find(Result::is_err) {
+                self.block.clear();
+                self.tags.clear();
+                return Err(e.into());
+            }
+        } else {
+            score_many(db, queries, &mut self.scores);
         }
-        let ms = t.elapsed().as_secs_f64() * 1e3 / self.tags.len() as f64;
+        let ms = t.elapsed().as_secs_f64() * 1e3 / m as f64;
         self.block.clear();
         let refs = db.len();
         let mut first_error = None;
@@ -319,14 +364,62 @@ impl<T> BlockMatcher<T> {
             if first_error.is_some() {
                 continue;
             }
-            let row = &self.scores[i * refs..(i + 1) * refs];
-            top_k(row, self.top_k, &mut self.order, &mut self.top);
-            if let Err(e) = done(Matched { tag, scores: row, top: &self.top, ms }) {
+            let result = if self.index.is_some() {
+                let c = &self.found[i];
+                done(Matched { tag, scores: &[], candidates: c, top: &c[..self.top_k.min(c.len())], ms })
+            } else {
+                let row = &self.scores[i * refs..(i + 1) * refs];
+                top_k(row, self.top_k, &mut self.order, &mut self.top);
+                done(Matched { tag, scores: row, candidates: &[], top: &self.top, ms })
+            };
+            if let Err(e) = result {
                 first_error = Some(e);
             }
         }
         first_error.map_or(Ok(()), Err)
     }
+}
+
+/// Exact scores of an index's candidates (database rows) against `query`, best first,
+/// ties to the lower row: the same kernel as a full scan, so a candidate scores the
+/// same bits either way and shards merge exactly. Each candidate's block of rows is
+/// checked against the file's CRC the first time it is used.
+pub fn rerank(db: &Database, query: &[f32], candidates: &[(u32, f32)], out: &mut Vec<Candidate>) -> crate::Result<()> {
+    out.clear();
+    let dim = db.dim;
+    for &(r, _) in candidates {
+        let r = r as usize;
+        if r >= db.len() {
+            continue;
+        }
+        db.verify_rows(r..r + 1)?;
+        let score = match &db.descriptors {
+            Rows::F16(h) => {
+                let row = &h[r * dim..(r + 1) * dim];
+                dot2_f16(row, row, query).0
+            }
+            Rows::I8 { values, scales } => {
+                let row = &values[r * dim..(r + 1) * dim];
+                QUERY16.with_borrow_mut(|q16| {
+                    let qs = quantise_i16(query, q16);
+                    dot2_i8(row, row, q16).0 * scales[r] * qs
+                })
+            }
+        };
+        out.push(Candidate { reference: r, score });
+    }
+    out.sort_unstable_by(|a, b| b.score.total_cmp(&a.score).then(a.reference.cmp(&b.reference)));
+    Ok(())
+}
+
+/// Merges per-shard answers (each best first, references already global) into the
+/// best `k` of them all, ties to the lower reference: what one database holding
+/// every shard's rows would answer.
+pub fn merge(shards: &[&[Candidate]], k: usize) -> Vec<Candidate> {
+    let mut all: Vec<Candidate> = shards.iter().flat_map(|s| s.iter().copied()).collect();
+    all.sort_unstable_by(|a, b| b.score.total_cmp(&a.score).then(a.reference.cmp(&b.reference)));
+    all.truncate(k);
+    all
 }
 
 /// Matches every query (`m x dim`) against the database, in blocks of queries so the

@@ -83,6 +83,9 @@ pub enum Kind {
     Codebook,
     Projection,
     Database,
+    /// An approximate nearest-neighbour index of a database; reported as a database
+    /// error (it is part of one) whose reason starts with "index".
+    Index,
 }
 
 impl Kind {
@@ -95,6 +98,7 @@ impl Kind {
             Kind::Codebook => Error::Codebook { path, reason },
             Kind::Projection => Error::Projection { path, reason },
             Kind::Database => Error::Database { path, reason },
+            Kind::Index => Error::Database { path, reason: format!("index: {reason}") },
         }
     }
 }

@@ -122,6 +122,7 @@ pub fn match_and_report(
         stage: SequenceMatcher::new(params, db.len(), p.top_k),
         waiting: VecDeque::with_capacity(params.lag + matcher::BLOCK + 1),
         answers: Vec::new(),
+        sparse: Vec::new(),
     });
     let mut down = Downstream { db, sequence, outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
     let mut matcher = BlockMatcher::new(p.top_k, matcher::BLOCK).with_projection(projection);
@@ -179,13 +180,17 @@ struct Sequencer {
     stage: SequenceMatcher,
     waiting: VecDeque<QueryResult>,
     answers: Vec<SequenceResult>,
+    /// An index's candidates as the sequence stage takes them.
+    sparse: Vec<(usize, f32)>,
 }
 
 impl Downstream<'_> {
     /// A scored query from the matcher.
     fn matched(&mut self, m: Matched<'_, QueryResult>) -> Result<()> {
-        let Matched { mut tag, scores, top, ms } = m;
-        self.outputs.scores(tag.seq, scores);
+        let Matched { mut tag, scores, candidates, top, ms } = m;
+        if !scores.is_empty() {
+            self.outputs.scores(tag.seq, scores);
+        }
         tag.times.matching = ms;
         // Answers name references by their position in the reference traverse, which
         // differs from the database row when reference frames were skipped.
@@ -195,7 +200,13 @@ impl Downstream<'_> {
             return self.outputs.push(&tag);
         };
         let t = Instant::now();
-        s.stage.push(Observation::Row(scores), &mut s.answers);
+        if scores.is_empty() {
+            s.sparse.clear();
+            s.sparse.extend(candidates.iter().map(|c| (c.reference, c.score)));
+            s.stage.push(Observation::Candidates(&s.sparse), &mut s.answers);
+        } else {
+            s.stage.push(Observation::Row(scores), &mut s.answers);
+        }
         tag.times.sequence = crate::timing::ms_since(t);
         s.waiting.push_back(tag);
         self.emit()
