@@ -16,6 +16,7 @@ use super::Job;
 use crate::cli::MatchArgs;
 use crate::database::Database;
 use crate::error::{Error, Result};
+use crate::index::{Index, SearchParams};
 use crate::matcher::{self, BlockMatcher, Candidate, Matched};
 use crate::pipeline::Product;
 use crate::projection::Projection;
@@ -30,7 +31,9 @@ pub fn run(args: &MatchArgs) -> Result<()> {
     job.preflight(true)?;
     let out = job.output_dir()?;
     let db_path = args.database.clone().unwrap_or_else(|| out.join("reference.camaldb"));
-    let mut db = Database::load(&db_path)?;
+    // With an index only the candidates' rows are read: map the file and check each
+    // block of rows when it is first used, instead of reading it all now.
+    let mut db = if job.pipeline.index.is_some() { Database::open(&db_path)? } else { Database::load(&db_path)? };
     let mut job = job;
     job.inputs.add(&db_path);
     db.set_storage(job.pipeline.storage);
@@ -48,9 +51,18 @@ pub fn run(args: &MatchArgs) -> Result<()> {
             ),
         });
     }
-    let outcome = match_and_report(&job, &db, &cb, projection)?;
+    let index = match job.pipeline.index {
+        Some(s) => Some((Arc::new(super::index::load_index(&db_path, &db)?), search_params(&s))),
+        None => None,
+    };
+    let outcome = match_and_report(&job, &db, &cb, projection, index)?;
     print_summary(&outcome.summary, args.json);
     outcome.result()
+}
+
+/// The search settings of a pipeline's `[index]`.
+pub fn search_params(s: &crate::config::IndexSection) -> SearchParams {
+    SearchParams { nprobe: s.nprobe, candidates: s.candidates.max(s.nprobe.min(1)) }
 }
 
 /// Prints the report, or the summary as JSON.
@@ -70,6 +82,7 @@ pub fn match_and_report(
     db: &Database,
     cb: &Arc<Codebook>,
     projection: Option<Arc<Projection>>,
+    index: Option<(Arc<Index>, SearchParams)>,
 ) -> Result<Outcome> {
     if db.is_empty() {
         return Err(Error::Database { path: "the reference database".into(), reason: "it is empty".into() });
@@ -125,7 +138,7 @@ pub fn match_and_report(
         sparse: Vec::new(),
     });
     let mut down = Downstream { db, sequence, outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
-    let mut matcher = BlockMatcher::new(p.top_k, matcher::BLOCK).with_projection(projection);
+    let mut matcher = BlockMatcher::new(p.top_k, matcher::BLOCK).with_projection(projection).with_index(index);
     let started = Instant::now();
     let (res, skipped) = job.stream(&*query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
         down.outputs.query(item)?;

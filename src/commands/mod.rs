@@ -54,6 +54,9 @@ pub struct Job {
     pub spec: Arc<EncoderSpec>,
     /// Every file the run reads: no output may be one of them.
     pub inputs: Inputs,
+    /// Use the codebook and projection cached in the output directory as they are,
+    /// without retraining them on this reference (appending a drive to a map).
+    pub reuse_trained: bool,
     lock: OnceLock<DirLock>,
 }
 
@@ -74,7 +77,7 @@ impl Job {
         for p in model.files() {
             inputs.add(&p);
         }
-        Ok(Job { pipeline, model, spec: Arc::new(spec), inputs, lock: OnceLock::new() })
+        Ok(Job { pipeline, model, spec: Arc::new(spec), inputs, reuse_trained: false, lock: OnceLock::new() })
     }
 
     /// The reference traverse, or an error saying how to name one.
@@ -280,7 +283,7 @@ impl Job {
                 let cache = self.output_file("codebook.safetensors")?;
                 let key = self.training_key(&*reference);
                 match Codebook::load(&cache) {
-                    Ok(cb) if cb.identity == key => cb,
+                    Ok(cb) if cb.identity == key || self.reuse_trained => cb,
                     _ => {
                         let cb = self.train_codebook(&*reference)?;
                         cb.save(&cache)?;
@@ -421,7 +424,7 @@ impl Job {
                 let cache = self.output_file("projection.safetensors")?;
                 let key = self.projection_key(cb, &*reference, dims);
                 match Projection::load(&cache) {
-                    Ok(p) if p.trained_on == key => p,
+                    Ok(p) if p.trained_on == key || self.reuse_trained => p,
                     _ => {
                         let p = self.train_projection(cb, &*reference, dims)?;
                         p.save(&cache)?;

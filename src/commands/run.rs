@@ -3,7 +3,8 @@
 
 use std::sync::Arc;
 
-use super::match_::{match_and_report, print_summary};
+use super::index;
+use super::match_::{match_and_report, print_summary, search_params};
 use super::Job;
 use crate::cli::RunArgs;
 use crate::error::Result;
@@ -15,9 +16,27 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let out = job.output_dir()?;
     let cb = Arc::new(job.codebook()?);
     let projection = job.projection(&cb)?;
-    let mut db = job.database(&cb, projection.as_ref(), &job.output_file("reference.camaldb")?)?;
+    let db_path = job.output_file("reference.camaldb")?;
+    let mut db = job.database(&cb, projection.as_ref(), &db_path)?;
     db.set_storage(job.pipeline.storage);
-    let outcome = match_and_report(&job, &db, &cb, projection)?;
+    let index = match &job.pipeline.index {
+        Some(s) => {
+            let ix = match index::load_index(&db_path, &db) {
+                Ok(ix) => ix,
+                Err(_) => {
+                    let mut ix = index::train_index(&db, s)?;
+                    index::fill(&mut ix, &db)?;
+                    ix.database = db.content_id();
+                    let p = job.output_file("reference.camalidx")?;
+                    ix.save(&p)?;
+                    ix
+                }
+            };
+            Some((Arc::new(ix), search_params(s)))
+        }
+        None => None,
+    };
+    let outcome = match_and_report(&job, &db, &cb, projection, index)?;
     print_summary(&outcome.summary, args.json);
     if !args.json {
         let mcap =

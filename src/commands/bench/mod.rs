@@ -8,6 +8,7 @@
 //! statistics, the timer, the random databases) is here.
 
 mod input;
+mod large;
 mod machine;
 mod model;
 mod report;
@@ -30,6 +31,7 @@ use machine::{cpu_model, read_bandwidth, sgemm_gflops};
 use model::{bench_model, sample_frames, Setup};
 use stream::bench_stream;
 
+pub use large::{IvfBench, LargeMapBench};
 pub use machine::peak_rss_mib;
 pub use model::ModelBench;
 pub use report::table;
@@ -108,6 +110,8 @@ pub struct Bench {
     pub stream: Option<StreamBench>,
     /// The sequence stage (M_s) at R = 1622 and R = 100,000.
     pub sequence: Vec<SequenceBench>,
+    /// Synthetic large maps (`--large-map`), one entry per size.
+    pub large_map: Vec<LargeMapBench>,
     pub peak_rss_mib: f64,
 }
 
@@ -116,6 +120,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let cores = crate::pipeline::cores();
     let quick = args.quick;
     let input = input::BenchInput::find(args.log.as_deref())?;
+    // Loaded first so that a bad --map-from fails before minutes of other sections.
+    let seeds = if args.large_map { Some(large::Seeds::load(&args.map_from)?) } else { None };
     eprintln!("measuring SGEMM peak ...");
     let peak = sgemm_gflops(2048, cores);
     let peak1 = sgemm_gflops(1024, 1);
@@ -157,6 +163,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     eprintln!("sequence stage ...");
     let (m_m, t_e) = (models[0].m_m_single.median, models[0].t_e.median);
     let sequence = [1622, 100_000].iter().map(|&r| sequence::bench_sequence(r, m_m, t_e, quick)).collect();
+    let large_map = match &seeds {
+        Some(s) => large::bench_large_maps(s, args.large)?,
+        None => Vec::new(),
+    };
     let bench = Bench {
         cpu: cpu_model(),
         cores,
@@ -166,12 +176,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         models,
         stream,
         sequence,
+        large_map,
         peak_rss_mib: peak_rss_mib(),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&bench).unwrap_or_default());
     } else {
-        print!("{}", table(&bench));
+        print!("{}{}", table(&bench), large::table(&bench.large_map));
     }
     Ok(())
 }
