@@ -126,6 +126,13 @@ pub fn split(db: &Database, n: usize) -> Vec<Database> {
 /// Trains the index's quantisers on (an even sample of) the whole map: every shard
 /// shares them, so per-shard searches merge into exactly the whole map's.
 pub fn train_index(db: &Database, section: &IndexSection) -> Result<Index> {
+    if db.len() < 256 {
+        return Err(Error::Usage(format!(
+            "an index needs at least 256 references (one per codeword of its quantiser); this map has {}: \
+             match it exhaustively (leave out [index]), which is also faster at this size",
+            db.len()
+        )));
+    }
     let params = IndexParams { lists: section.lists, pq_bytes: section.pq_bytes, ..IndexParams::default() };
     let n = db.len();
     let step = n.div_ceil(params.train_rows.max(1)).max(1);

@@ -307,7 +307,7 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
         1,
         SINGLE_QUERIES,
     );
-    scores = Vec::new();
+    drop(scores);
 
     // Build the index from the mapped rows, evenly spaced for training.
     let params = IndexParams::default();
@@ -441,8 +441,9 @@ pub(super) fn table(b: &[LargeMapBench]) -> String {
     s += "a time on one thread, search plus exact re-rank. bytes/ref(pq): code + row id.\n";
     for m in b {
         s += &format!(
-            "  R = {}: files {:.1} MB map + {:.1} MB index ({:.1} MB in memory, {} lists x {} B codes, trained on {} rows \
-             in {:.1} s, added in {:.1} s); generated in {:.1} s, saved in {:.1} s; RSS after open {:.0} MiB\n",
+            "  R = {}: files {:.1} MB map + {:.1} MB index ({:.1} MB in memory, {} lists x {} B codes, \
+             trained on {} rows in {:.1} s, added in {:.1} s); generated in {:.1} s, saved in {:.1} s; \
+             RSS after open {:.0} MiB\n",
             m.references,
             m.database_file_bytes as f64 / 1e6,
             m.index_file_bytes as f64 / 1e6,

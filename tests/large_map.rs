@@ -1,0 +1,183 @@
+//! Large maps: the projection against an independent computation, the index and its
+//! shards through `camal index`, appending a drive, and damaged databases.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use camal::database::Database;
+use camal::index::{Index, SearchParams, SearchScratch};
+use camal::matcher::{merge, rerank, Candidate};
+use common::camal;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A pipeline on the sample drive writing into `dir`: `extra` is appended.
+fn pipeline(dir: &Path, name: &str, extra: &str) -> PathBuf {
+    let logs = root().join("sample_logs");
+    let text = format!(
+        "[input]\nreference = {:?}\nquery = {:?}\n[model]\npath = \"default\"\n\
+         [[layers]]\nname = \"b9.dw\"\nscale = 30.0\n[[layers]]\nname = \"b10.dw\"\nscale = 30.0\n\
+         [regions]\nn = 300\n[vlad]\nwords = 32\n[ground_truth]\nfile = {:?}\n[output]\ndir = {:?}\nmcap = false\n{extra}",
+        logs.join("reference.mcap"),
+        logs.join("query.mcap"),
+        logs.join("ground_truth.csv"),
+        dir.join("out"),
+    );
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn run(args: &[&str]) -> std::process::Output {
+    let out = camal().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "camal {args:?}:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+const PROJECTED: &str = "[descriptor]\ndims = 48\n";
+const INDEXED: &str = "[descriptor]\ndims = 48\n[index]\npq_bytes = 8\nnprobe = 4\ncandidates = 64\n";
+
+#[test]
+fn projection_index_shards_and_append() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let full = pipeline(d, "full.toml", "");
+    let plain = pipeline(d, "plain.toml", PROJECTED);
+    let proj = pipeline(d, "proj.toml", INDEXED);
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let (full_db, proj_db, shard_db) = (d.join("full.camaldb"), d.join("proj.camaldb"), d.join("shard.camaldb"));
+    run(&["index", &s(&full), "--database", &s(&full_db)]);
+    run(&["index", &s(&plain), "--database", &s(&proj_db)]);
+
+    // The projection, against numpy's SVD of the same descriptors.
+    let before = Database::open(&proj_db).unwrap();
+    assert_eq!(before.dim, 48);
+    assert_eq!(before.bytes_per_reference(), 96);
+    match std::env::var("CAMAL_PYTHON") {
+        Ok(py) => {
+            let out = std::process::Command::new(py)
+                .arg(root().join("tests/python/check_projection.py"))
+                .args([&full_db, &proj_db])
+                .output()
+                .unwrap();
+            assert!(
+                out.status.success(),
+                "{}{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        Err(_) => eprintln!("skipped the numpy projection check: CAMAL_PYTHON is not set (.ci/run sets it)"),
+    }
+
+    // Too small a map for an index is refused with a reason.
+    let out = camal().args(["index", &s(&proj), "--database", &s(&d.join("small.camaldb"))]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("256"));
+
+    // Appending the query drive: the old rows stay bit for bit, the new ones follow
+    // the old traverse, and the index covers them all. The same map again as shards.
+    std::fs::copy(&proj_db, &shard_db).unwrap();
+    let q = root().join("sample_logs/query.mcap");
+    run(&["index", &s(&proj), "--database", &s(&proj_db), "--append", "--reference", &s(&q)]);
+    run(&["index", &s(&proj), "--database", &s(&shard_db), "--append", "--reference", &s(&q), "--shards", "2"]);
+    let single = Database::load(&proj_db).unwrap();
+    assert_eq!(single.identity, before.identity);
+    assert_eq!(single.len(), 2 * before.len());
+    for i in [0, before.len() / 2, before.len() - 1] {
+        assert_eq!(single.descriptor_f32(i), before.descriptor_f32(i));
+    }
+    assert_eq!(single.frame_index(before.len()), before.traverse_len());
+    let index = Index::load(&proj_db.with_extension("camalidx")).unwrap();
+    assert_eq!(index.len(), single.len());
+    assert_eq!(index.database, single.content_id());
+
+    // Shards: each a valid database with its own index; per-query answers merge to
+    // exactly the single database's (same rows, same score bits).
+    let shards: Vec<(Database, Index)> = (0..2)
+        .map(|i| {
+            let p = d.join(format!("shard-{i:02}-of-02.camaldb"));
+            let db = Database::load(&p).unwrap();
+            let ix = Index::load(&p.with_extension("camalidx")).unwrap();
+            (db, ix)
+        })
+        .collect();
+    assert_eq!(shards[0].0.len() + shards[1].0.len(), single.len());
+    assert_eq!(shards[1].0.first_row, shards[0].0.len());
+    let params = SearchParams { nprobe: 4, candidates: 64 };
+    let (mut scratch, mut cands, mut out) = (SearchScratch::default(), Vec::new(), Vec::new());
+    for q in 0..single.len() {
+        let query = single.descriptor_f32(q);
+        index.search(&query, &params, &mut scratch, &mut cands);
+        rerank(&single, &query, &cands, &mut out).unwrap();
+        let want: Vec<Candidate> = out.iter().take(10).copied().collect();
+        assert_eq!(want[0].score, want.iter().map(|c| c.score).fold(f32::MIN, f32::max));
+        let mut per_shard = Vec::new();
+        for (db, ix) in &shards {
+            ix.search(&query, &params, &mut scratch, &mut cands);
+            rerank(db, &query, &cands, &mut out).unwrap();
+            per_shard.push(
+                out.iter()
+                    .map(|c| Candidate { reference: c.reference + db.first_row, score: c.score })
+                    .collect::<Vec<_>>(),
+            );
+        }
+        let merged = merge(&[&per_shard[0], &per_shard[1]], 10);
+        assert_eq!(merged.len(), want.len());
+        for (a, b) in merged.iter().zip(&want) {
+            assert_eq!((a.reference, a.score.to_bits()), (b.reference, b.score.to_bits()), "query {q}");
+        }
+    }
+
+    // Matching through the index: every query finds its own frame among the
+    // appended ones (the query drive is in the map now), so each best answer is a
+    // reference position past the first drive's.
+    let out = run(&["match", &s(&proj), "--database", &s(&proj_db), "--json", "--no-sequence"]);
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(summary["references"], 400, "{summary}");
+    let csv = std::fs::read_to_string(d.join("out/matches.csv")).unwrap();
+    let answers: Vec<usize> = csv.lines().skip(1).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect();
+    assert_eq!(answers.len(), 200);
+    let own = answers.iter().enumerate().filter(|&(i, &r)| r == before.traverse_len() + i).count();
+    assert!(own >= 195, "{own} of 200 queries found their own frame");
+    run(&["match", &s(&proj), "--database", &s(&proj_db)]);
+
+    // Another map's index beside the database is refused as stale.
+    std::fs::copy(d.join("shard-00-of-02.camalidx"), proj_db.with_extension("camalidx")).unwrap();
+    let out = camal().args(["match", &s(&proj), "--database", &s(&proj_db)]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("stale"), "{err}");
+}
+
+/// A truncated or damaged database is a clear error naming the file, never a panic.
+#[test]
+fn damaged_maps_are_refused_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let proj = pipeline(d, "proj.toml", PROJECTED);
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let db = d.join("m.camaldb");
+    run(&["index", &s(&proj), "--database", &s(&db)]);
+    let good = std::fs::read(&db).unwrap();
+    for (what, bytes) in [
+        ("truncated", good[..good.len() * 2 / 3].to_vec()),
+        ("flipped", {
+            let mut b = good.clone();
+            let at = b.len() - 300;
+            b[at] ^= 0x20;
+            b
+        }),
+    ] {
+        std::fs::write(&db, &bytes).unwrap();
+        let out = camal().args(["match", &s(&proj), "--database", &s(&db)]).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("m.camaldb") && !err.contains("panicked"), "{what}: {err}");
+    }
+}
