@@ -360,7 +360,7 @@ impl Database {
         let (_, off, len) = mapped("names", Dtype::U8, 1)?;
         let names_joined =
             String::from_utf8(bytes[off..off + len].to_vec()).map_err(|_| kind.error(path, "names are not UTF-8"))?;
-        let (descriptors, shape) = if st.names().iter().any(|n| *n == "descriptors_i8") {
+        let (descriptors, shape) = if st.names().contains(&"descriptors_i8") {
             let (shape, off, len) = mapped("descriptors_i8", Dtype::I8, 1)?;
             let (_, soff, slen) = mapped("scales", Dtype::F32, 4)?;
             (Rows::I8 { values: slab(&map, off, len), scales: slab(&map, soff, slen) }, shape)

@@ -1039,7 +1039,8 @@ mod tests {
         let good = dir.path().join("good.index");
         small().save(&good).unwrap();
         let path = dir.path().join("inconsistent.index");
-        let edits: Vec<(&str, Box<dyn Fn(&mut TensorFile)>)> = vec![
+        type Edit = Box<dyn Fn(&mut TensorFile)>;
+        let edits: Vec<(&str, Edit)> = vec![
             (
                 "offsets",
                 Box::new(|f| {
