@@ -238,6 +238,14 @@ pub struct DescriptorSection {
     /// At most this many reference frames (evenly spaced) teach the projection.
     #[serde(default = "default_projection_frames")]
     pub train_frames: usize,
+    /// Whitening exponent: components are divided by their variance to this power
+    /// (0.5: full whitening; 0: plain PCA).
+    #[serde(default = "default_whitening")]
+    pub whitening: f64,
+}
+
+fn default_whitening() -> f64 {
+    crate::projection::WHITENING
 }
 
 impl Default for DescriptorSection {
@@ -246,6 +254,7 @@ impl Default for DescriptorSection {
             dims: Dims::Full,
             projection: default_codebook(),
             train_frames: default_projection_frames(),
+            whitening: default_whitening(),
         }
     }
 }
@@ -436,6 +445,7 @@ pub struct Pipeline {
     /// Resolved projection path when not "train".
     pub projection: Option<PathBuf>,
     pub projection_frames: usize,
+    pub whitening: f64,
     pub index: Option<IndexSection>,
     pub ground_truth: Option<GroundTruthSpec>,
     pub top_k: usize,
@@ -553,6 +563,9 @@ impl Pipeline {
             (None, _) => return Err(bad("[descriptor] projection needs dims (a number)".into())),
             (Some(_), p) => Some(rel(&PathBuf::from(p))),
         };
+        if !(0.0..=1.0).contains(&file.descriptor.whitening) {
+            return Err(bad(format!("[descriptor] whitening must be 0 to 1, got {}", file.descriptor.whitening)));
+        }
         if let Some(ix) = &file.index {
             if ix.nprobe == 0 || ix.candidates == 0 || ix.pq_bytes == 0 {
                 return Err(bad("[index] nprobe, candidates and pq_bytes must be at least 1".into()));
@@ -587,6 +600,7 @@ impl Pipeline {
             dims,
             projection,
             projection_frames: file.descriptor.train_frames.max(3),
+            whitening: file.descriptor.whitening,
             index: file.index,
             ground_truth,
             top_k: file.matching.top_k,

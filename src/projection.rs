@@ -6,7 +6,8 @@
 //! less: VLAD's leading components are the appearance every frame of a route shares
 //! (sky, rails, road); dividing each component by its spread lets the rarer,
 //! place-specific ones decide. On nordland-dev (learned on summer, matched winter):
-//! single-image R@1 0.534 with the full descriptor, 0.569 at 512 dimensions.
+//! single-image R@1 0.534 with the full descriptor, 0.543 at 512 dimensions with the
+//! default partial whitening ([`WHITENING`]), 0.568 with full whitening.
 //!
 //! Learning needs the top principal directions of `n` descriptors of `D` dimensions
 //! with `n` far below `D`: those come from the `n x n` Gram matrix of the centred
@@ -33,6 +34,14 @@ use crate::tensorfile::{Kind, Tensor, TensorFile};
 /// to each before dividing by its square root.
 const SHRINK: f64 = 0.01;
 
+/// Whitening exponent by default: each component divided by the square root of its
+/// standard deviation, halfway to full whitening (0.5). Full whitening gives the best
+/// single-image recall (nordland-dev R@1 0.568 at 512 dimensions) but makes
+/// neighbouring reference frames nearly orthogonal, which costs the sequence stage
+/// (0.869 against 0.966 with the full descriptor); at 0.25 single-image R@1 is 0.543
+/// and the sequence's 0.950.
+pub const WHITENING: f64 = 0.25;
+
 /// Rows of the reference processed per Gram block (a widened `BLOCK x D` copy).
 const GRAM_BLOCK: usize = 128;
 
@@ -49,6 +58,8 @@ pub struct Projection {
     bias: Vec<f32>,
     /// The eigenvalues of the kept components, largest first (for reports).
     pub eigenvalues: Vec<f64>,
+    /// The whitening exponent it was learned with.
+    pub whitening: f64,
     /// SHA-256 of the matrix, mean and settings: part of a database's identity.
     pub identity: String,
     /// What it was learned on (a key of inputs and settings), so a cached projection
@@ -60,6 +71,12 @@ impl Projection {
     /// Learns a projection to `dims` dimensions (at most `n - 1`, the rank of `n`
     /// centred descriptors) from `descriptors` (`n x input`, half precision).
     pub fn learn(descriptors: &[f16], input: usize, dims: usize) -> Result<Projection> {
+        Self::learn_with(descriptors, input, dims, WHITENING)
+    }
+
+    /// [`Projection::learn`] with a whitening exponent: each component is divided by
+    /// its (regularised) variance to this power; 0.5 is full whitening, 0 plain PCA.
+    pub fn learn_with(descriptors: &[f16], input: usize, dims: usize, whitening: f64) -> Result<Projection> {
         let n = descriptors.len() / input.max(1);
         if n < 3 {
             return Err(Error::Training(format!(
@@ -95,7 +112,7 @@ impl Projection {
         let mut usum = vec![0f64; dims];
         for (j, &c) in order.iter().enumerate() {
             let l = lambdas[j];
-            coef[j] = if l > 0.0 { 1.0 / (l.sqrt() * (l + SHRINK * mean_l).sqrt()) } else { 0.0 };
+            coef[j] = if l > 0.0 { 1.0 / (l.sqrt() * (l + SHRINK * mean_l).powf(whitening)) } else { 0.0 };
             for i in 0..n {
                 ut[j * n + i] = u[(i, c)] as f32;
                 usum[j] += u[(i, c)];
@@ -137,10 +154,17 @@ impl Projection {
         }
         let mut rows = vec![f16::ZERO; dims * input];
         rows.convert_from_f32_slice(&dense);
-        Ok(Self::from_parts(input, dims, mean, rows, lambdas))
+        Ok(Self::from_parts(input, dims, mean, rows, lambdas, whitening))
     }
 
-    fn from_parts(input: usize, dims: usize, mean: Vec<f32>, rows: Vec<f16>, eigenvalues: Vec<f64>) -> Projection {
+    fn from_parts(
+        input: usize,
+        dims: usize,
+        mean: Vec<f32>,
+        rows: Vec<f16>,
+        eigenvalues: Vec<f64>,
+        whitening: f64,
+    ) -> Projection {
         let mut bias = vec![0f32; dims];
         let mut wide = vec![0f32; input];
         for (j, b) in bias.iter_mut().enumerate() {
@@ -149,11 +173,11 @@ impl Projection {
         }
         use sha2::{Digest, Sha256};
         let mut h = Sha256::new();
-        h.update(format!("projection pca-whiten {input}->{dims} shrink {SHRINK}").as_bytes());
+        h.update(format!("projection pca-whiten {input}->{dims} shrink {SHRINK} power {whitening}").as_bytes());
         h.update(bytemuck::cast_slice::<f16, u8>(&rows));
         h.update(bytemuck::cast_slice::<f32, u8>(&mean));
         let identity = format!("sha256:{:x}", h.finalize());
-        Projection { input, dims, mean, rows, bias, eigenvalues, identity, trained_on: String::new() }
+        Projection { input, dims, mean, rows, bias, eigenvalues, whitening, identity, trained_on: String::new() }
     }
 
     /// Dimensions of the full descriptors it takes.
@@ -204,6 +228,7 @@ impl Projection {
         f.tensors.insert("eigenvalues".into(), Tensor::F32 { shape: vec![eig.len()], data: eig });
         f.metadata.insert("camal.kind".into(), "projection".into());
         f.metadata.insert("camal.method".into(), "pca-whiten".into());
+        f.metadata.insert("camal.whitening".into(), self.whitening.to_string());
         f.metadata.insert("camal.identity".into(), self.identity.clone());
         f.metadata.insert("camal.trained_on".into(), self.trained_on.clone());
         f.write(path)
@@ -232,7 +257,9 @@ impl Projection {
         if rows.iter().any(|v| !v.is_finite()) || mean.iter().any(|v| !v.is_finite()) {
             return Err(kind.error(path, "it holds non-finite values"));
         }
-        let mut p = Self::from_parts(input, dims, mean, rows, eigenvalues.iter().map(|&v| v as f64).collect());
+        let whitening = f.metadata.get("camal.whitening").and_then(|w| w.parse().ok()).unwrap_or(WHITENING);
+        let eigenvalues = eigenvalues.iter().map(|&v| v as f64).collect();
+        let mut p = Self::from_parts(input, dims, mean, rows, eigenvalues, whitening);
         p.trained_on = f.metadata.get("camal.trained_on").cloned().unwrap_or_default();
         if f.metadata.get("camal.identity") != Some(&p.identity) {
             return Err(kind.error(path, "its contents do not match its identity (the file was modified or damaged)"));
@@ -371,7 +398,7 @@ mod tests {
     fn projected_reference_is_decorrelated() {
         let (n, dim, k) = (60, 700, 8);
         let x = data(n, dim, 1);
-        let p = Projection::learn(&half(&x), dim, k).unwrap();
+        let p = Projection::learn_with(&half(&x), dim, k, 0.5).unwrap();
         assert_eq!(p.dims(), k);
         // Raw whitened coordinates (before unit scaling): covariance ~ identity * n / (1 + shrink).
         let mut y = vec![0f32; n * k];

@@ -66,6 +66,7 @@ fn projection_index_shards_and_append() {
             let out = std::process::Command::new(py)
                 .arg(root().join("tests/python/check_projection.py"))
                 .args([&full_db, &proj_db])
+                .arg(camal::projection::WHITENING.to_string())
                 .output()
                 .unwrap();
             assert!(

@@ -350,10 +350,11 @@ impl Job {
     /// The key of a projection trained on `images` with `cb` and these settings.
     fn projection_key(&self, cb: &Codebook, images: &dyn FrameSource, dims: usize) -> String {
         let key = format!(
-            "{}|{}|dims {dims}|frames {}",
+            "{}|{}|dims {dims}|frames {}|whitening {}",
             self.spec.settings(cb.words, &cb.identity).json(),
             images.fingerprint(),
-            self.pipeline.projection_frames
+            self.pipeline.projection_frames,
+            self.pipeline.whitening
         );
         format!("sha256:{:x}", Sha256::digest(key.as_bytes()))
     }
@@ -382,7 +383,7 @@ impl Job {
             Err(e) => return Err(e),
         }
         let t = Instant::now();
-        let mut p = Projection::learn(&kept, input, dims)?;
+        let mut p = Projection::learn_with(&kept, input, dims, self.pipeline.whitening)?;
         p.trained_on = self.projection_key(cb, images, dims);
         eprintln!(
             "projection: {input} -> {} dimensions (PCA, whitened) from {} frames in {:.1} s",

@@ -3,7 +3,7 @@ of the centred reference descriptors (numpy), compared with the projected databa
 camal wrote. Components have arbitrary signs, so the comparison is of the projected
 descriptors' Gram matrices, which do not depend on them.
 
-usage: check_projection.py FULL.camaldb PROJECTED.camaldb
+usage: check_projection.py FULL.camaldb PROJECTED.camaldb WHITENING
 """
 import json
 import struct
@@ -28,7 +28,8 @@ mu = full.mean(0)
 xc = full - mu
 _, s, vt = np.linalg.svd(xc, full_matrices=False)
 lam = s[:k] ** 2
-y = (xc @ vt[:k].T) / np.sqrt(lam + 0.01 * lam.mean())
+w = float(sys.argv[3])
+y = (xc @ vt[:k].T) / (lam + 0.01 * lam.mean()) ** w
 y /= np.linalg.norm(y, axis=1, keepdims=True)
 want = y @ y.T
 got = proj @ proj.T
