@@ -26,7 +26,7 @@ use half::slice::HalfFloatSliceExt;
 use safetensors::tensor::{Dtype, SafeTensors};
 
 use crate::error::{Error, Result};
-use crate::tensorfile::{Kind, Tensor, TensorFile};
+use crate::tensorfile::Kind;
 
 /// The file format this version writes.
 const FORMAT: &str = "2";
@@ -256,39 +256,55 @@ impl Database {
         d
     }
 
-    /// Writes the database file (atomically), in its storage.
+    /// Writes the database file (atomically), in its storage. The rows are written
+    /// from where they are (memory or a mapping), never copied: saving a 1 GB map
+    /// needs no second gigabyte.
     pub fn save(&self, path: &Path) -> Result<()> {
+        use safetensors::tensor::TensorView;
         let n = self.len();
-        let mut f = TensorFile::default();
         let names = self.names.join("\n").into_bytes();
         let crcs: Vec<i64> = block_crcs(&self.descriptors, self.dim, n).into_iter().map(i64::from).collect();
-        match &self.descriptors {
-            Rows::F16(h) => {
-                let bits: Vec<u16> = h.iter().map(|v| v.to_bits()).collect();
-                f.tensors.insert("descriptors".into(), Tensor::F16 { shape: vec![n, self.dim], data: bits });
-            }
-            Rows::I8 { values, scales } => {
-                let bytes: Vec<u8> = bytemuck::cast_slice::<i8, u8>(values).to_vec();
-                f.tensors.insert("descriptors_i8".into(), Tensor::I8 { shape: vec![n, self.dim], data: bytes });
-                f.tensors.insert("scales".into(), Tensor::F32 { shape: vec![n], data: scales.to_vec() });
-            }
-        }
-        f.metadata.insert(
-            "camal.checksum".into(),
+        let mut meta = std::collections::HashMap::new();
+        meta.insert(
+            "camal.checksum".to_string(),
             checksum(&crcs, &self.frame_indices, &self.stamps_ns, &names, n, self.dim),
         );
-        f.tensors.insert("crc32".into(), Tensor::I64 { shape: vec![crcs.len()], data: crcs });
-        f.tensors.insert("frame_indices".into(), Tensor::I64 { shape: vec![n], data: self.frame_indices.clone() });
-        f.tensors.insert("stamps_ns".into(), Tensor::I64 { shape: vec![n], data: self.stamps_ns.clone() });
-        f.tensors.insert("names".into(), Tensor::U8 { shape: vec![names.len()], data: names });
-        f.metadata.insert("camal.kind".into(), "database".into());
-        f.metadata.insert("camal.format".into(), FORMAT.into());
-        f.metadata.insert("camal.identity".into(), self.identity.clone());
-        f.metadata.insert("camal.settings".into(), self.settings.clone());
-        f.metadata.insert("camal.source".into(), self.source.clone());
-        f.metadata.insert("camal.first_row".into(), self.first_row.to_string());
-        f.metadata.insert("camal.version".into(), env!("CARGO_PKG_VERSION").into());
-        f.write(path)
+        meta.insert("camal.kind".into(), "database".into());
+        meta.insert("camal.format".into(), FORMAT.into());
+        meta.insert("camal.identity".into(), self.identity.clone());
+        meta.insert("camal.settings".into(), self.settings.clone());
+        meta.insert("camal.source".into(), self.source.clone());
+        meta.insert("camal.first_row".into(), self.first_row.to_string());
+        meta.insert("camal.version".into(), env!("CARGO_PKG_VERSION").into());
+        let bad = |e: safetensors::SafeTensorError| Error::Encode { what: "database", reason: e.to_string() };
+        let mut views: Vec<(&str, TensorView<'_>)> = Vec::new();
+        match &self.descriptors {
+            Rows::F16(h) => views.push((
+                "descriptors",
+                TensorView::new(Dtype::F16, vec![n, self.dim], bytemuck::cast_slice(h)).map_err(bad)?,
+            )),
+            Rows::I8 { values, scales } => {
+                views.push((
+                    "descriptors_i8",
+                    TensorView::new(Dtype::I8, vec![n, self.dim], bytemuck::cast_slice(values)).map_err(bad)?,
+                ));
+                views
+                    .push(("scales", TensorView::new(Dtype::F32, vec![n], bytemuck::cast_slice(scales)).map_err(bad)?));
+            }
+        }
+        fn i64s(v: &[i64]) -> std::result::Result<TensorView<'_>, safetensors::SafeTensorError> {
+            TensorView::new(Dtype::I64, vec![v.len()], bytemuck::cast_slice(v))
+        }
+        views.push(("crc32", i64s(&crcs).map_err(bad)?));
+        views.push(("frame_indices", i64s(&self.frame_indices).map_err(bad)?));
+        views.push(("stamps_ns", i64s(&self.stamps_ns).map_err(bad)?));
+        views.push(("names", TensorView::new(Dtype::U8, vec![names.len()], &names).map_err(bad)?));
+        let file = crate::files::AtomicFile::create(path)?;
+        let (writer, tmp, dest) = file.into_parts();
+        drop(writer);
+        safetensors::serialize_to_file(views, Some(meta), &tmp)
+            .map_err(|e| Error::Output { path: dest.clone(), reason: format!("cannot write the database: {e}") })?;
+        crate::files::commit_path(&tmp, &dest)
     }
 
     /// Checks a descriptor before it joins the database: finite, and unit length (or
@@ -562,6 +578,7 @@ pub fn widen(rows: &Rows, dim: usize, i: usize, out: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::tensorfile::TensorFile;
 
     fn unit(dim: usize, seed: usize) -> Vec<f32> {
         let v: Vec<f32> = (0..dim).map(|i| ((i * 31 + seed * 17) % 13) as f32 - 6.0).collect();
