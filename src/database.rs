@@ -16,7 +16,6 @@
 //! [`Database::load`] does). Files are written atomically and never modified in
 //! place, so a mapping never sees a file change under it.
 
-use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -26,7 +25,8 @@ use half::slice::HalfFloatSliceExt;
 use safetensors::tensor::{Dtype, SafeTensors};
 
 use crate::error::{Error, Result};
-use crate::tensorfile::Kind;
+pub use crate::tensorfile::Slab;
+use crate::tensorfile::{slab, Kind};
 
 /// The file format this version writes.
 const FORMAT: &str = "2";
@@ -44,53 +44,6 @@ pub enum Storage {
     F16,
     /// 8-bit integers, one f32 scale per reference: `v = scale * q`.
     I8,
-}
-
-/// Elements held in memory, or mapped from a database file.
-#[derive(Clone)]
-pub enum Slab<T> {
-    Owned(Vec<T>),
-    Mapped { map: Arc<memmap2::Mmap>, offset: usize, len: usize, of: PhantomData<T> },
-}
-
-impl<T> std::fmt::Debug for Slab<T> {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Slab::Owned(v) => write!(f, "Owned({} elements)", v.len()),
-            Slab::Mapped { len, .. } => write!(f, "Mapped({len} elements)"),
-        }
-    }
-}
-
-impl<T: bytemuck::Pod> std::ops::Deref for Slab<T> {
-    type Target = [T];
-    fn deref(&self) -> &[T] {
-        match self {
-            Slab::Owned(v) => v,
-            // Offset, length and alignment were checked when the slab was made.
-            Slab::Mapped { map, offset, len, .. } => {
-                bytemuck::cast_slice(&map[*offset..*offset + len * std::mem::size_of::<T>()])
-            }
-        }
-    }
-}
-
-impl<T: bytemuck::Pod> Slab<T> {
-    /// The elements as a vector to change (a mapped slab is copied first).
-    pub fn to_mut(&mut self) -> &mut Vec<T> {
-        if let Slab::Mapped { .. } = self {
-            *self = Slab::Owned(self.to_vec());
-        }
-        match self {
-            Slab::Owned(v) => v,
-            Slab::Mapped { .. } => unreachable!("converted above"),
-        }
-    }
-
-    /// Whether the elements live in a mapped file.
-    pub fn is_mapped(&self) -> bool {
-        matches!(self, Slab::Mapped { .. })
-    }
 }
 
 /// The descriptor rows (`len x dim`, row-major, unit length).
@@ -501,16 +454,6 @@ impl Database {
             word.fetch_or(bit, Ordering::AcqRel);
         }
         Ok(())
-    }
-}
-
-/// A slab over `len` elements at `offset` of `map`, or an owned copy where the file
-/// does not align them for `T`.
-fn slab<T: bytemuck::Pod>(map: &Arc<memmap2::Mmap>, offset: usize, len: usize) -> Slab<T> {
-    let size = std::mem::size_of::<T>();
-    match bytemuck::try_cast_slice::<u8, T>(&map[offset..offset + len * size]) {
-        Ok(_) => Slab::Mapped { map: map.clone(), offset, len, of: PhantomData },
-        Err(_) => Slab::Owned(bytemuck::pod_collect_to_vec(&map[offset..offset + len * size])),
     }
 }
 

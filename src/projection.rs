@@ -28,7 +28,8 @@ use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::tensorfile::{Kind, Tensor, TensorFile};
+use crate::tensorfile::{slab, Kind, Slab, Tensor, TensorFile};
+use safetensors::tensor::Dtype;
 
 /// Regularisation of the whitening: this share of the kept eigenvalues' mean is added
 /// to each before dividing by its square root.
@@ -52,8 +53,9 @@ pub struct Projection {
     dims: usize,
     /// The reference descriptors' mean (`input`).
     mean: Vec<f32>,
-    /// `dims x input`, row-major: direction `j` divided by its whitened spread.
-    rows: Vec<f16>,
+    /// `dims x input`, row-major: direction `j` divided by its whitened spread
+    /// (mapped from the file when loaded: at 512 x 86,016 it is 88 MB).
+    rows: Slab<f16>,
     /// `rows[j] . mean`, subtracted after the product (same f16 rows, same sums).
     bias: Vec<f32>,
     /// The eigenvalues of the kept components, largest first (for reports).
@@ -154,14 +156,14 @@ impl Projection {
         }
         let mut rows = vec![f16::ZERO; dims * input];
         rows.convert_from_f32_slice(&dense);
-        Ok(Self::from_parts(input, dims, mean, rows, lambdas, whitening))
+        Ok(Self::from_parts(input, dims, mean, Slab::Owned(rows), lambdas, whitening))
     }
 
     fn from_parts(
         input: usize,
         dims: usize,
         mean: Vec<f32>,
-        rows: Vec<f16>,
+        rows: Slab<f16>,
         eigenvalues: Vec<f64>,
         whitening: f64,
     ) -> Projection {
@@ -234,36 +236,54 @@ impl Projection {
         f.write(path)
     }
 
-    /// Loads a projection file; its identity is recomputed from its contents, so a
-    /// damaged file is refused.
+    /// Loads a projection file by mapping it; its identity is recomputed from its
+    /// contents, so a damaged file is refused.
     pub fn load(path: &Path) -> Result<Projection> {
         let kind = Kind::Projection;
-        let mut f = TensorFile::read(path, kind)?;
-        if f.metadata.get("camal.kind").map(String::as_str) != Some("projection") {
+        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        // SAFETY: camal writes these files atomically and never in place; read-only.
+        let map = Arc::new(unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?);
+        let bytes: &[u8] = &map;
+        let st = safetensors::SafeTensors::deserialize(bytes)
+            .map_err(|e| kind.error(path, format!("{e} (the file is truncated or is not a safetensors file)")))?;
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| kind.error(path, e.to_string()))?;
+        let meta = meta.metadata().clone().unwrap_or_default();
+        if meta.get("camal.kind").map(String::as_str) != Some("projection") {
             return Err(kind.error(path, "not a camal projection (metadata camal.kind is not \"projection\")"));
         }
-        let (shape, rows) = match f.tensors.remove("rows") {
-            Some(Tensor::F16 { shape, data }) if shape.len() == 2 && shape[0] * shape[1] == data.len() => {
-                (shape, data.into_iter().map(f16::from_bits).collect::<Vec<_>>())
+        let tensor = |name: &str, dtype: Dtype| {
+            let t = st.tensor(name).map_err(|_| kind.error(path, format!("missing tensor {name:?}")))?;
+            if t.dtype() != dtype {
+                return Err(kind.error(path, format!("tensor {name:?} is {:?}, not {dtype:?}", t.dtype())));
             }
-            _ => return Err(kind.error(path, "tensor \"rows\" is missing or not a 2-d f16 matrix")),
+            Ok((t.shape().to_vec(), t.data().as_ptr() as usize - bytes.as_ptr() as usize, t.data().len()))
         };
-        let (_, mean) = f.take_f32("mean", 1, path, kind)?;
-        let eigenvalues = f.take_f32("eigenvalues", 1, path, kind).map(|(_, e)| e).unwrap_or_default();
+        let (shape, off, len) = tensor("rows", Dtype::F16)?;
+        if shape.len() != 2 || shape[0] == 0 {
+            return Err(kind.error(path, format!("tensor \"rows\" should be a 2-d matrix, found shape {shape:?}")));
+        }
         let (dims, input) = (shape[0], shape[1]);
-        if mean.len() != input || dims == 0 {
+        let rows: Slab<f16> = slab(&map, off, len / 2);
+        let (_, moff, mlen) = tensor("mean", Dtype::F32)?;
+        let mean: Vec<f32> = bytemuck::pod_collect_to_vec(&bytes[moff..moff + mlen]);
+        let eigenvalues: Vec<f64> = match tensor("eigenvalues", Dtype::F32) {
+            Ok((_, o, l)) => {
+                bytemuck::pod_collect_to_vec::<u8, f32>(&bytes[o..o + l]).iter().map(|&v| v as f64).collect()
+            }
+            Err(_) => Vec::new(),
+        };
+        if mean.len() != input {
             return Err(kind.error(path, format!("a {dims} x {input} matrix with a mean of {}", mean.len())));
         }
         if rows.iter().any(|v| !v.is_finite()) || mean.iter().any(|v| !v.is_finite()) {
             return Err(kind.error(path, "it holds non-finite values"));
         }
-        let whitening = f.metadata.get("camal.whitening").and_then(|w| w.parse().ok()).unwrap_or(WHITENING);
-        let eigenvalues = eigenvalues.iter().map(|&v| v as f64).collect();
+        let whitening = meta.get("camal.whitening").and_then(|w| w.parse().ok()).unwrap_or(WHITENING);
         let mut p = Self::from_parts(input, dims, mean, rows, eigenvalues, whitening);
-        p.trained_on = f.metadata.get("camal.trained_on").cloned().unwrap_or_default();
-        if f.metadata.get("camal.identity") != Some(&p.identity) {
+        if meta.get("camal.identity") != Some(&p.identity) {
             return Err(kind.error(path, "its contents do not match its identity (the file was modified or damaged)"));
         }
+        p.trained_on = meta.get("camal.trained_on").cloned().unwrap_or_default();
         Ok(p)
     }
 }
