@@ -197,7 +197,10 @@ pub fn run(
     let start = Instant::now();
     let stop = AtomicBool::new(false);
     let source_error: Mutex<Option<Error>> = Mutex::new(None);
-    let depth = 2 * (opts.decoders + opts.cnn + opts.regions + opts.vlad).max(1);
+    // Every item in flight carries its buffers (a decoded image, activations, regional
+    // rows: megabytes), so the channels hold about one item per worker downstream: enough
+    // to keep each stage fed, and memory flat.
+    let depth = (opts.decoders + opts.cnn + opts.regions + opts.vlad).max(2);
     let (pool_tx, pool_rx) = bounded::<Item>(4 * depth);
     let (job_tx, job_rx) = bounded::<Item>(depth);
     let (dec_tx, dec_rx) = bounded::<Item>(depth);
