@@ -202,9 +202,11 @@ pub struct MatchArgs {
     pub pipeline: PathBuf,
     #[command(flatten)]
     pub overrides: PipelineOverrides,
-    /// Database file from `camal index` (default: OUTPUT/reference.camaldb).
+    /// Database file from `camal index` (default: OUTPUT/reference.camaldb); repeat it
+    /// for each shard of a map written with `camal index --shards` (answers are the
+    /// same as from one database of them all).
     #[arg(long, value_name = "FILE")]
-    pub database: Option<PathBuf>,
+    pub database: Vec<PathBuf>,
     /// Print the summary as JSON on stdout instead of the report.
     #[arg(long)]
     pub json: bool,
@@ -222,6 +224,10 @@ pub struct VocabArgs {
     /// Codebook file to write.
     #[arg(long, value_name = "FILE")]
     pub codebook: PathBuf,
+    /// Also learn the pipeline's projection (`[descriptor] dims`) on the same images
+    /// with the new codebook, and write it here.
+    #[arg(long, value_name = "FILE")]
+    pub projection: Option<PathBuf>,
 }
 
 #[derive(Debug, Subcommand)]

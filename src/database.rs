@@ -392,6 +392,21 @@ impl Database {
         })
     }
 
+    /// The references of a map held as `shards` (consecutive, in order), without their
+    /// rows: what outputs need to name answers. Its rows must not be read.
+    pub fn catalog(shards: &[&Database]) -> Database {
+        let first = shards[0];
+        let mut c = Database::new(first.dim, first.identity.clone(), first.settings.clone());
+        c.source = first.source.clone();
+        c.first_row = first.first_row;
+        for s in shards {
+            c.frame_indices.extend_from_slice(&s.frame_indices);
+            c.stamps_ns.extend_from_slice(&s.stamps_ns);
+            c.names.extend(s.names.iter().cloned());
+        }
+        c
+    }
+
     /// An identity of the contents (the checksum its file carries): an index records
     /// it, so a stale index is refused.
     pub fn content_id(&self) -> String {

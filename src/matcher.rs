@@ -249,6 +249,9 @@ pub struct BlockMatcher<T> {
     scratch: Vec<f32>,
     /// An approximate index: queries are scored against its candidates only.
     index: Option<(Arc<Index>, SearchParams)>,
+    /// A map held as shards: scored shard by shard, answers merged.
+    shards: Vec<Shard>,
+    params: Option<SearchParams>,
     found: Vec<Vec<Candidate>>,
     top_k: usize,
     block: Vec<f32>,
@@ -268,6 +271,8 @@ impl<T> BlockMatcher<T> {
             projected: Vec::new(),
             scratch: Vec::new(),
             index: None,
+            shards: Vec::new(),
+            params: None,
             found: Vec::new(),
             top_k: top_k.max(1),
             block: Vec::new(),
@@ -289,6 +294,16 @@ impl<T> BlockMatcher<T> {
     /// instead of scored against every reference.
     pub fn with_index(mut self, index: Option<(Arc<Index>, SearchParams)>) -> Self {
         self.index = index;
+        self
+    }
+
+    /// The map is these shards (`db` given to `push` and `flush` then only names the
+    /// references: see [`Database::catalog`]); with `params`, they are searched by
+    /// their indexes ([`search_shards`]), else scored in full, shard by shard.
+    pub fn with_shards(mut self, shards: Vec<Shard>, params: Option<SearchParams>) -> Self {
+        self.index = None;
+        self.params = params;
+        self.shards = shards;
         self
     }
 
@@ -332,7 +347,42 @@ impl<T> BlockMatcher<T> {
             None => &self.block,
         };
         let m = self.tags.len();
-        if let Some((index, params)) = &self.index {
+        let sharded_search = !self.shards.is_empty() && self.params.is_some();
+        if sharded_search {
+            self.found.resize_with(m, Vec::new);
+            let (shards, params, dim) = (&self.shards, self.params.unwrap_or_default(), db.dim);
+            let found: Vec<Result<(), crate::Error>> = self.found[..m]
+                .par_iter_mut()
+                .enumerate()
+                .map_init(
+                    || (SearchScratch::default(), Vec::new()),
+                    |(scratch, cands), (i, out)| {
+                        search_shards(shards, &queries[i * dim..(i + 1) * dim], &params, scratch, cands, out)
+                    },
+                )
+                .collect();
+            self.scores.clear();
+            if let Some(Err(e)) = found.into_iter().find(Result::is_err) {
+                self.block.clear();
+                self.tags.clear();
+                return Err(e.into());
+            }
+        } else if !self.shards.is_empty() {
+            // Full rows, shard by shard into their columns: the same scores as one
+            // database of every row.
+            let total: usize = self.shards.iter().map(|s| s.db.len()).sum();
+            self.scores.resize(m * total, 0.0);
+            let mut part = Vec::new();
+            let mut col = 0;
+            for s in &self.shards {
+                score_many(&s.db, queries, &mut part);
+                let n = s.db.len();
+                for q in 0..m {
+                    self.scores[q * total + col..q * total + col + n].copy_from_slice(&part[q * n..(q + 1) * n]);
+                }
+                col += n;
+            }
+        } else if let Some((index, params)) = &self.index {
             self.found.resize_with(m, Vec::new);
             let dim = db.dim;
             let found: Vec<Result<(), crate::Error>> = self.found[..m]
@@ -364,7 +414,7 @@ impl<T> BlockMatcher<T> {
             if first_error.is_some() {
                 continue;
             }
-            let result = if self.index.is_some() {
+            let result = if self.index.is_some() || sharded_search {
                 let c = &self.found[i];
                 done(Matched { tag, scores: &[], candidates: c, top: &c[..self.top_k.min(c.len())], ms })
             } else {
@@ -407,6 +457,50 @@ pub fn rerank(db: &Database, query: &[f32], candidates: &[(u32, f32)], out: &mut
             }
         };
         out.push(Candidate { reference: r, score });
+    }
+    out.sort_unstable_by(|a, b| b.score.total_cmp(&a.score).then(a.reference.cmp(&b.reference)));
+    Ok(())
+}
+
+/// One shard of a map: a database of consecutive rows of it (from `first_row` on) and,
+/// optionally, its index. A map's shards share their index's quantisers.
+#[derive(Debug)]
+pub struct Shard {
+    pub db: Database,
+    pub index: Option<Arc<Index>>,
+}
+
+/// Searches a map held as shards with indexes, and answers exactly as one index of
+/// the whole map would: each shard's approximate candidates (their estimated scores do
+/// not depend on the other rows) are merged, the best `params.candidates` of them all
+/// kept, and those re-ranked exactly from the shard that holds each. References in
+/// `out` are rows of the whole map (counted from the first shard's first row).
+pub fn search_shards(
+    shards: &[Shard],
+    query: &[f32],
+    params: &SearchParams,
+    scratch: &mut SearchScratch,
+    found: &mut Vec<(u32, f32)>,
+    out: &mut Vec<Candidate>,
+) -> crate::Result<()> {
+    let base = shards.first().map_or(0, |s| s.db.first_row);
+    let mut all: Vec<(usize, f32)> = Vec::new();
+    for s in shards {
+        let Some(ix) = &s.index else { continue };
+        ix.search(query, params, scratch, found);
+        let offset = s.db.first_row - base;
+        all.extend(found.iter().map(|&(r, a)| (r as usize + offset, a)));
+    }
+    all.sort_unstable_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    all.truncate(params.candidates);
+    out.clear();
+    let mut one = Vec::new();
+    for (row, _) in all {
+        let k = shards.partition_point(|s| s.db.first_row - base <= row) - 1;
+        let s = &shards[k];
+        let local = row - (s.db.first_row - base);
+        rerank(&s.db, query, &[(local as u32, 0.0)], &mut one)?;
+        out.extend(one.iter().map(|c| Candidate { reference: row, score: c.score }));
     }
     out.sort_unstable_by(|a, b| b.score.total_cmp(&a.score).then(a.reference.cmp(&b.reference)));
     Ok(())

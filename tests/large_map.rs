@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use camal::database::Database;
 use camal::index::{Index, SearchParams, SearchScratch};
-use camal::matcher::{merge, rerank, Candidate};
+use camal::matcher::{rerank, search_shards, Shard};
 use common::camal;
 
 fn root() -> PathBuf {
@@ -100,42 +100,53 @@ fn projection_index_shards_and_append() {
     assert_eq!(index.len(), single.len());
     assert_eq!(index.database, single.content_id());
 
-    // Shards: each a valid database with its own index; per-query answers merge to
-    // exactly the single database's (same rows, same score bits).
-    let shards: Vec<(Database, Index)> = (0..2)
+    // Shards: each a valid database with its own index; searched together they answer
+    // exactly as the single database does (same rows, same score bits).
+    let shards: Vec<Shard> = (0..2)
         .map(|i| {
             let p = d.join(format!("shard-{i:02}-of-02.camaldb"));
             let db = Database::load(&p).unwrap();
-            let ix = Index::load(&p.with_extension("camalidx")).unwrap();
-            (db, ix)
+            let index = Some(std::sync::Arc::new(Index::load(&p.with_extension("camalidx")).unwrap()));
+            Shard { db, index }
         })
         .collect();
-    assert_eq!(shards[0].0.len() + shards[1].0.len(), single.len());
-    assert_eq!(shards[1].0.first_row, shards[0].0.len());
+    assert_eq!(shards[0].db.len() + shards[1].db.len(), single.len());
+    assert_eq!(shards[1].db.first_row, shards[0].db.len());
     let params = SearchParams { nprobe: 4, candidates: 64 };
-    let (mut scratch, mut cands, mut out) = (SearchScratch::default(), Vec::new(), Vec::new());
+    let (mut scratch, mut cands, mut out, mut merged) = (SearchScratch::default(), Vec::new(), Vec::new(), Vec::new());
     for q in 0..single.len() {
         let query = single.descriptor_f32(q);
         index.search(&query, &params, &mut scratch, &mut cands);
         rerank(&single, &query, &cands, &mut out).unwrap();
-        let want: Vec<Candidate> = out.iter().take(10).copied().collect();
-        assert_eq!(want[0].score, want.iter().map(|c| c.score).fold(f32::MIN, f32::max));
-        let mut per_shard = Vec::new();
-        for (db, ix) in &shards {
-            ix.search(&query, &params, &mut scratch, &mut cands);
-            rerank(db, &query, &cands, &mut out).unwrap();
-            per_shard.push(
-                out.iter()
-                    .map(|c| Candidate { reference: c.reference + db.first_row, score: c.score })
-                    .collect::<Vec<_>>(),
-            );
-        }
-        let merged = merge(&[&per_shard[0], &per_shard[1]], 10);
-        assert_eq!(merged.len(), want.len());
-        for (a, b) in merged.iter().zip(&want) {
+        search_shards(&shards, &query, &params, &mut scratch, &mut cands, &mut merged).unwrap();
+        assert_eq!(merged.len(), out.len());
+        for (a, b) in merged.iter().zip(&out) {
             assert_eq!((a.reference, a.score.to_bits()), (b.reference, b.score.to_bits()), "query {q}");
         }
     }
+    // And through the command line, with the index and exhaustively.
+    for (pipeline, what) in [(&proj, "indexed"), (&plain, "exhaustive")] {
+        let one = d.join(format!("one-{what}"));
+        let two = d.join(format!("two-{what}"));
+        run(&["match", &s(pipeline), "--database", &s(&proj_db), "-o", &s(&one)]);
+        let (a, b) = (s(&d.join("shard-00-of-02.camaldb")), s(&d.join("shard-01-of-02.camaldb")));
+        run(&["match", &s(pipeline), "--database", &b, "--database", &a, "-o", &s(&two)]);
+        let cols = |p: &Path| -> Vec<String> {
+            std::fs::read_to_string(p.join("matches.csv"))
+                .unwrap()
+                .lines()
+                .map(|l| l.split(',').take(8).collect::<Vec<_>>().join(","))
+                .collect()
+        };
+        assert_eq!(cols(&one), cols(&two), "{what}: shards answer as the single database");
+    }
+    // One shard alone is a valid map of its part of the route; a shard given twice is
+    // not a map.
+    let b = s(&d.join("shard-01-of-02.camaldb"));
+    run(&["match", &s(&plain), "--database", &b, "-o", &s(&d.join("alone"))]);
+    let out = camal().args(["match", &s(&plain), "--database", &b, "--database", &b]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("starts at row"), "{err}");
 
     // Matching through the index: every query finds its own frame among the
     // appended ones (the query drive is in the map now), so each best answer is a

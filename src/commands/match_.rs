@@ -17,7 +17,7 @@ use crate::cli::MatchArgs;
 use crate::database::Database;
 use crate::error::{Error, Result};
 use crate::index::{Index, SearchParams};
-use crate::matcher::{self, BlockMatcher, Candidate, Matched};
+use crate::matcher::{self, BlockMatcher, Candidate, Matched, Shard};
 use crate::pipeline::Product;
 use crate::projection::Projection;
 use crate::sequence::{Observation, SequenceMatcher, SequenceResult};
@@ -30,32 +30,60 @@ pub fn run(args: &MatchArgs) -> Result<()> {
     let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
     job.preflight(true)?;
     let out = job.output_dir()?;
-    let db_path = args.database.clone().unwrap_or_else(|| out.join("reference.camaldb"));
-    // With an index only the candidates' rows are read: map the file and check each
-    // block of rows when it is first used, instead of reading it all now.
-    let mut db = if job.pipeline.index.is_some() { Database::open(&db_path)? } else { Database::load(&db_path)? };
+    let paths = if args.database.is_empty() { vec![out.join("reference.camaldb")] } else { args.database.clone() };
     let mut job = job;
-    job.inputs.add(&db_path);
-    db.set_storage(job.pipeline.storage);
     let cb = Arc::new(job.codebook()?);
     let projection = job.projection(&cb)?;
-    if db.identity != job.database_identity(&cb, projection.as_deref()) {
-        return Err(Error::Database {
-            path: db_path,
-            reason: format!(
-                "it was built by a different pipeline (model, layers, N, input size or codebook differ): \
-                 rebuild it with `camal index {}`.\n  database: {}\n  pipeline: {}",
-                args.pipeline.display(),
-                db.settings,
-                job.database_settings(&cb, projection.as_deref())
-            ),
-        });
+    let identity = job.database_identity(&cb, projection.as_deref());
+    let mut shards = Vec::new();
+    for path in &paths {
+        // With an index only the candidates' rows are read: map the file and check
+        // each block of rows when it is first used, instead of reading it all now.
+        let mut db = if job.pipeline.index.is_some() { Database::open(path)? } else { Database::load(path)? };
+        job.inputs.add(path);
+        db.set_storage(job.pipeline.storage);
+        if db.identity != identity {
+            return Err(Error::Database {
+                path: path.clone(),
+                reason: format!(
+                    "it was built by a different pipeline (model, layers, N, input size, codebook or projection \
+                     differ): rebuild it with `camal index {}`.\n  database: {}\n  pipeline: {}",
+                    args.pipeline.display(),
+                    db.settings,
+                    job.database_settings(&cb, projection.as_deref())
+                ),
+            });
+        }
+        let index = match job.pipeline.index {
+            Some(_) => Some(Arc::new(super::index::load_index(path, &db)?)),
+            None => None,
+        };
+        shards.push((path.clone(), Shard { db, index }));
     }
-    let index = match job.pipeline.index {
-        Some(s) => Some((Arc::new(super::index::load_index(&db_path, &db)?), search_params(&s))),
-        None => None,
+    let params = job.pipeline.index.as_ref().map(search_params);
+    let outcome = if shards.len() == 1 {
+        let (_, Shard { db, index }) = shards.pop().expect("one shard");
+        match_and_report(&job, &db, &cb, projection, index.zip(params))?
+    } else {
+        shards.sort_by_key(|(_, s)| s.db.first_row);
+        let mut next = shards[0].1.db.first_row;
+        for (path, s) in &shards {
+            if s.db.first_row != next {
+                return Err(Error::Database {
+                    path: path.clone(),
+                    reason: format!(
+                        "this shard starts at row {} of its map but the shards before it end at row {next}: \
+                         give every shard of the map, once",
+                        s.db.first_row
+                    ),
+                });
+            }
+            next += s.db.len();
+        }
+        let catalog = Database::catalog(&shards.iter().map(|(_, s)| &s.db).collect::<Vec<_>>());
+        let shards: Vec<Shard> = shards.into_iter().map(|(_, s)| s).collect();
+        match_shards(&job, &catalog, &cb, projection, shards, params)?
     };
-    let outcome = match_and_report(&job, &db, &cb, projection, index)?;
     print_summary(&outcome.summary, args.json);
     outcome.result()
 }
@@ -83,6 +111,34 @@ pub fn match_and_report(
     cb: &Arc<Codebook>,
     projection: Option<Arc<Projection>>,
     index: Option<(Arc<Index>, SearchParams)>,
+) -> Result<Outcome> {
+    let matcher = BlockMatcher::new(job.pipeline.top_k, matcher::BLOCK).with_projection(projection).with_index(index);
+    stream_and_report(job, db, db, cb, matcher)
+}
+
+/// [`match_and_report`] against a map held as shards; `catalog` names its references.
+fn match_shards(
+    job: &Job,
+    catalog: &Database,
+    cb: &Arc<Codebook>,
+    projection: Option<Arc<Projection>>,
+    shards: Vec<Shard>,
+    params: Option<SearchParams>,
+) -> Result<Outcome> {
+    let first = shards[0].db.clone();
+    let matcher =
+        BlockMatcher::new(job.pipeline.top_k, matcher::BLOCK).with_projection(projection).with_shards(shards, params);
+    stream_and_report(job, catalog, &first, cb, matcher)
+}
+
+/// The run itself: `db` names the references (its rows are read only when `matcher`
+/// has no shards of its own), `probe` is a database whose rows time M_m.
+fn stream_and_report(
+    job: &Job,
+    db: &Database,
+    probe: &Database,
+    cb: &Arc<Codebook>,
+    mut matcher: BlockMatcher<QueryResult>,
 ) -> Result<Outcome> {
     if db.is_empty() {
         return Err(Error::Database { path: "the reference database".into(), reason: "it is empty".into() });
@@ -138,7 +194,6 @@ pub fn match_and_report(
         sparse: Vec::new(),
     });
     let mut down = Downstream { db, sequence, outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
-    let mut matcher = BlockMatcher::new(p.top_k, matcher::BLOCK).with_projection(projection).with_index(index);
     let started = Instant::now();
     let (res, skipped) = job.stream(&*query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
         down.outputs.query(item)?;
@@ -170,7 +225,7 @@ pub fn match_and_report(
     let wall_s = started.elapsed().as_secs_f64();
     let facts = RunFacts {
         wall_s,
-        match_per_reference: match_per_reference(db),
+        match_per_reference: match_per_reference(probe),
         skipped_frames: skipped,
         descriptor_floats: db.dim,
         model: format!("{} ({})", job.model.spec.name, job.model.identity),
