@@ -25,7 +25,8 @@ pub enum Command {
     /// Train a VLAD codebook (k-means) on the regional features of a set of images.
     Vocab(VocabArgs),
     /// Describe an MCAP log: channels, schemas, encodings, counts, time range, and
-    /// which channels camal can read as images, at what size.
+    /// which channels camal can read as images, at what size. Given a database
+    /// (.camaldb): its references, dimensions, bytes, and the index beside it.
     Info(InfoArgs),
     /// Recover an MCAP log cut short (a run killed by SIGKILL or a power loss leaves its
     /// results in `.results.mcap.camal-PID.tmp`): every message up to the damage, into
@@ -80,7 +81,7 @@ pub struct BenchArgs {
 
 #[derive(Debug, Args)]
 pub struct InfoArgs {
-    /// The MCAP log.
+    /// The MCAP log, or a database (`.camaldb`) with the index beside it.
     pub log: PathBuf,
     /// Print JSON.
     #[arg(long)]

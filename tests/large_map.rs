@@ -140,6 +140,13 @@ fn projection_index_shards_and_append() {
         };
         assert_eq!(cols(&one), cols(&two), "{what}: shards answer as the single database");
     }
+    // `camal info` describes a shard and its index.
+    let out = run(&["info", &s(&d.join("shard-01-of-02.camaldb")), "--json"]);
+    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(info["references"], shards[1].db.len());
+    assert_eq!(info["first_row"], shards[0].db.len());
+    assert_eq!(info["index"]["current"], true);
+
     // One shard alone is a valid map of its part of the route; a shard given twice is
     // not a map.
     let b = s(&d.join("shard-01-of-02.camaldb"));

@@ -36,8 +36,92 @@ struct Info<'a> {
     channels: Vec<Channel<'a>>,
 }
 
+/// What a map file holds (`camal info reference.camaldb`).
+#[derive(Serialize)]
+struct MapInfo {
+    path: String,
+    references: usize,
+    dims: usize,
+    storage: crate::database::Storage,
+    bytes_per_reference: usize,
+    file_bytes: u64,
+    first_row: usize,
+    settings: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    index: Option<IndexInfo>,
+}
+
+#[derive(Serialize)]
+struct IndexInfo {
+    path: String,
+    lists: usize,
+    pq_bytes: usize,
+    bytes: usize,
+    current: bool,
+}
+
+/// Describes a database (and the index beside it), checking every row.
+fn map_info(args: &InfoArgs) -> Result<()> {
+    let db = crate::database::Database::load(&args.log)?;
+    let ip = super::index::index_path(&args.log);
+    let index = if ip.exists() {
+        let ix = crate::index::Index::load(&ip)?;
+        Some(IndexInfo {
+            path: ip.display().to_string(),
+            lists: ix.lists(),
+            pq_bytes: ix.pq_bytes(),
+            bytes: ix.bytes(),
+            current: ix.database == db.content_id(),
+        })
+    } else {
+        None
+    };
+    let info = MapInfo {
+        path: args.log.display().to_string(),
+        references: db.len(),
+        dims: db.dim,
+        storage: db.storage(),
+        bytes_per_reference: db.bytes_per_reference(),
+        file_bytes: std::fs::metadata(&args.log).map(|m| m.len()).unwrap_or(0),
+        first_row: db.first_row,
+        settings: db.settings.clone(),
+        index,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&info).unwrap_or_default());
+        return Ok(());
+    }
+    println!("{}", info.path);
+    println!(
+        "  {} references (rows {}..{} of the map), {} dimensions, {:?}: {} bytes each, {:.1} MB on disk; every row checks",
+        info.references,
+        info.first_row,
+        info.first_row + info.references,
+        info.dims,
+        info.storage,
+        info.bytes_per_reference,
+        info.file_bytes as f64 / 1e6
+    );
+    match &info.index {
+        Some(ix) => println!(
+            "  index {}: {} lists, {} bytes of code per reference, {:.1} MB{}",
+            ix.path,
+            ix.lists,
+            ix.pq_bytes,
+            ix.bytes as f64 / 1e6,
+            if ix.current { "" } else { " (STALE: it indexes another database; rebuild with `camal index`)" }
+        ),
+        None => println!("  no index beside it (matching is exhaustive)"),
+    }
+    println!("  settings: {}", info.settings);
+    Ok(())
+}
+
 /// Runs the command.
 pub fn run(args: &InfoArgs) -> Result<()> {
+    if args.log.extension().is_some_and(|e| e == "camaldb") {
+        return map_info(args);
+    }
     let log = McapLog::open_all(&args.log)?;
     let sizes = log.probe_sizes();
     let channels: Vec<Channel> = log
