@@ -110,7 +110,7 @@ pub struct PipelineOverrides {
     /// (caffemodel and mean file beside it), instead of the pipeline's.
     #[arg(long, value_name = "MODEL")]
     pub model: Option<String>,
-    /// Folder the model's files are read from, instead of the pipeline's [model] dir
+    /// Folder the model's files are read from, instead of the pipeline's `[model] dir`
     /// (Caffe: its prototxt, weights and mean file).
     #[arg(long, value_name = "DIR")]
     pub model_dir: Option<PathBuf>,

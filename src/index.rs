@@ -491,7 +491,7 @@ impl Index {
     }
 
     /// Saves as a tensor file (atomically): `coarse` [lists, dim], `pq` [m, 256, dsub],
-    /// `offsets` [lists + 1], `rows` [n], `codes` [n, m]; metadata `camal.kind` =
+    /// `offsets` \[lists + 1\], `rows` \[n\], `codes` \[n, m\]; metadata `camal.kind` =
     /// "index", `camal.params`, `camal.database` and a SHA-256 over all of it.
     pub fn save(&self, path: &Path) -> Result<()> {
         let (lists, m) = (self.lists(), self.pq_bytes);

@@ -4,12 +4,14 @@
 //!
 //! ```text
 //! source (image folders, MCAP logs) -> decode -> cnn -> regions -> vlad
-//!     -> matcher -> sequence -> sink (matches.csv, results.mcap, Rerun, summary.json)
+//!     -> projection -> matcher -> sequence -> sink (matches.csv, results.mcap, Rerun, summary.json)
 //! ```
 //!
 //! Where things happen: a frame is read and decoded in [`source`], encoded by the
 //! [`encoder`] (CNN, regions, VLAD; [`pipeline`] runs those stages concurrently over
-//! bounded channels), matched against the [`database`] by the [`matcher`], followed
+//! bounded channels), optionally made compact by the [`projection`], matched against
+//! the [`database`] (memory-mapped; through its IVF-PQ [`index`] for large maps) by the
+//! [`matcher`], followed
 //! along the route by the [`sequence`] stage, and written by [`sink::Outputs`];
 //! [`eval`] scores it, [`timing`] measures it. [`config`] resolves pipeline files;
 //! [`commands`] are the CLI's jobs, wiring these parts together.

@@ -348,21 +348,22 @@ impl<T> BlockMatcher<T> {
         };
         let m = self.tags.len();
         let sharded_search = !self.shards.is_empty() && self.params.is_some();
-        if sharded_search {
-            self.found.resize_with(m, Vec::new);
-            let (shards, params, dim) = (&self.shards, self.params.unwrap_or_default(), db.dim);
-            let found: Vec<Result<(), crate::Error>> = self.found[..m]
-                .par_iter_mut()
-                .enumerate()
-                .map_init(
-                    || (SearchScratch::default(), Vec::new()),
-                    |(scratch, cands), (i, out)| {
-                        search_shards(shards, &queries[i * dim..(i + 1) * dim], &params, scratch, cands, out)
-                    },
-                )
-                .collect();
+        let searched = if sharded_search {
+            let (shards, params) = (&self.shards, self.params.unwrap_or_default());
+            Some(search_each(&mut self.found, queries, db.dim, m, &|q, scratch, cands, out| {
+                search_shards(shards, q, &params, scratch, cands, out)
+            }))
+        } else if let Some((index, params)) = &self.index {
+            Some(search_each(&mut self.found, queries, db.dim, m, &|q, scratch, cands, out| {
+                index.search(q, params, scratch, cands);
+                rerank(db, q, cands, out)
+            }))
+        } else {
+            None
+        };
+        if let Some(result) = searched {
             self.scores.clear();
-            if let Some(Err(e)) = found.into_iter().find(Result::is_err) {
+            if let Err(e) = result {
                 self.block.clear();
                 self.tags.clear();
                 return Err(e.into());
@@ -381,27 +382,6 @@ impl<T> BlockMatcher<T> {
                     self.scores[q * total + col..q * total + col + n].copy_from_slice(&part[q * n..(q + 1) * n]);
                 }
                 col += n;
-            }
-        } else if let Some((index, params)) = &self.index {
-            self.found.resize_with(m, Vec::new);
-            let dim = db.dim;
-            let found: Vec<Result<(), crate::Error>> = self.found[..m]
-                .par_iter_mut()
-                .enumerate()
-                .map_init(
-                    || (SearchScratch::default(), Vec::new()),
-                    |(scratch, cands), (i, out)| {
-                        let q = &queries[i * dim..(i + 1) * dim];
-                        index.search(q, params, scratch, cands);
-                        rerank(db, q, cands, out)
-                    },
-                )
-                .collect();
-            self.scores.clear();
-            if let Some(Err(e)) = found.into_iter().find(Result::is_err) {
-                self.block.clear();
-                self.tags.clear();
-                return Err(e.into());
             }
         } else {
             score_many(db, queries, &mut self.scores);
@@ -428,6 +408,31 @@ impl<T> BlockMatcher<T> {
         }
         first_error.map_or(Ok(()), Err)
     }
+}
+
+/// The search's answer for each of the `m` queries of a block (`dim` wide) into
+/// `found`, queries in parallel; the first error is returned.
+#[allow(clippy::type_complexity)]
+fn search_each(
+    found: &mut Vec<Vec<Candidate>>,
+    queries: &[f32],
+    dim: usize,
+    m: usize,
+    search: &(dyn Fn(&[f32], &mut SearchScratch, &mut Vec<(u32, f32)>, &mut Vec<Candidate>) -> crate::Result<()>
+          + Sync),
+) -> crate::Result<()> {
+    found.resize_with(m, Vec::new);
+    found[..m]
+        .par_iter_mut()
+        .enumerate()
+        .map_init(
+            || (SearchScratch::default(), Vec::new()),
+            |(scratch, cands), (i, out)| search(&queries[i * dim..(i + 1) * dim], scratch, cands, out),
+        )
+        .collect::<Vec<_>>()
+        .into_iter()
+        .find(Result::is_err)
+        .unwrap_or(Ok(()))
 }
 
 /// Exact scores of an index's candidates (database rows) against `query`, best first,

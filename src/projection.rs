@@ -220,7 +220,7 @@ impl Projection {
         }
     }
 
-    /// Saves as a tensor file (`rows` [dims, input] f16, `mean` [input] f32).
+    /// Saves as a tensor file (`rows` \[dims, input\] f16, `mean` \[input\] f32).
     pub fn save(&self, path: &Path) -> Result<()> {
         let mut f = TensorFile::default();
         let bits: Vec<u16> = self.rows.iter().map(|v| v.to_bits()).collect();
