@@ -57,28 +57,46 @@ pub fn run(args: &IndexArgs) -> Result<()> {
         Some(section) => Some(train_index(&db, section)?),
         None => None,
     };
+    // Nothing is written until the map and its index are complete: a signal during the
+    // index's training (minutes at a million references) stops here, with the old
+    // files, if any, untouched.
+    if job.pipeline.runtime.interrupt.load(std::sync::atomic::Ordering::Relaxed) {
+        return Err(Error::InterruptedBefore { doing: "training the index" });
+    }
     let shards = split(&db, args.shards);
-    let mut written = Vec::new();
-    for (i, shard) in shards.iter().enumerate() {
-        let p = if args.shards == 1 { path.clone() } else { shard_path(&path, i, args.shards) };
-        job.inputs.check(&p)?;
-        shard.save(&p)?;
-        if let Some(template) = &index {
+    let mut indexes = Vec::new();
+    if let Some(template) = &index {
+        for shard in &shards {
             let t = Instant::now();
             let mut ix = template.empty_like();
             fill(&mut ix, shard)?;
             ix.database = shard.content_id();
-            let ip = index_path(&p);
-            job.inputs.check(&ip)?;
-            ix.save(&ip)?;
             eprintln!(
-                "index: {} lists, {} bytes of code per reference, filled in {:.1} s: {}",
+                "index: {} lists, {} bytes of code per reference, filled in {:.1} s",
                 ix.lists(),
                 ix.pq_bytes(),
-                t.elapsed().as_secs_f64(),
-                ip.display()
+                t.elapsed().as_secs_f64()
             );
+            indexes.push(ix);
         }
+    }
+    if job.pipeline.runtime.interrupt.load(std::sync::atomic::Ordering::Relaxed) {
+        return Err(Error::InterruptedBefore { doing: "filling the index" });
+    }
+    let mut written = Vec::new();
+    for (i, shard) in shards.iter().enumerate() {
+        let p = if args.shards == 1 { path.clone() } else { shard_path(&path, i, args.shards) };
+        job.inputs.check(&p)?;
+        let ip = index_path(&p);
+        job.inputs.check(&ip)?;
+        // The index first: a database is never left beside an index of its previous
+        // contents (which would be refused as stale anyway).
+        match indexes.get(i) {
+            Some(ix) => ix.save(&ip)?,
+            None if ip.exists() => std::fs::remove_file(&ip).map_err(|e| Error::io(&ip, e))?,
+            None => {}
+        }
+        shard.save(&p)?;
         written.push(p);
     }
     let what = if args.append {
