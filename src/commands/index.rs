@@ -151,7 +151,17 @@ pub fn train_index(db: &Database, section: &IndexSection) -> Result<Index> {
             db.len()
         )));
     }
-    let params = IndexParams { lists: section.lists, pq_bytes: section.pq_bytes, ..IndexParams::default() };
+    let mut params = IndexParams { lists: section.lists, pq_bytes: section.pq_bytes, ..IndexParams::default() };
+    // The training sample is held as f32: at most 256 MB of it (65,536 rows at 512
+    // dimensions; a few thousand of full 86,016-float descriptors).
+    params.train_rows = params.train_rows.min((256 << 20) / (4 * db.dim.max(1))).max(256);
+    if db.dim > 8192 {
+        eprintln!(
+            "warning: indexing {}-dimension descriptors; a projection ([descriptor] dims = 512) makes the map \
+             and the index 100x smaller and recognises better",
+            db.dim
+        );
+    }
     let n = db.len();
     let step = n.div_ceil(params.train_rows.max(1)).max(1);
     let mut sample = Vec::with_capacity(n.div_ceil(step) * db.dim);
