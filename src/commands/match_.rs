@@ -41,7 +41,11 @@ pub fn run(args: &MatchArgs) -> Result<()> {
         // each block of rows when it is first used, instead of reading it all now.
         let mut db = if job.pipeline.index.is_some() { Database::open(path)? } else { Database::load(path)? };
         job.inputs.add(path);
-        db.set_storage(job.pipeline.storage);
+        if db.storage() != job.pipeline.storage {
+            // Converting reads every row: check them first.
+            db.verify()?;
+            db.set_storage(job.pipeline.storage);
+        }
         if db.identity != identity {
             return Err(Error::Database {
                 path: path.clone(),
@@ -306,8 +310,18 @@ impl Downstream<'_> {
 }
 
 /// M_m: the single-query path (one descriptor against every reference), the paper's
-/// per-comparison figure; the batched path is what the run used.
+/// per-comparison figure; the batched path is what the run used. Timed on at most
+/// `PROBE_ROWS` references: a mapped map searched through its index must not be read
+/// whole (made resident) for a timing.
 fn match_per_reference(db: &Database) -> f64 {
+    const PROBE_ROWS: usize = 20_000;
+    let sample;
+    let db = if db.len() > PROBE_ROWS {
+        sample = db.slice(0..PROBE_ROWS);
+        &sample
+    } else {
+        db
+    };
     let probes = 16.min(db.len());
     let mut scores = Vec::new();
     let t = Instant::now();
