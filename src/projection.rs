@@ -127,10 +127,11 @@ impl Projection {
             mean.iter_mut().zip(&wide).for_each(|(a, &x)| *a += x as f64);
         }
         let mean: Vec<f32> = mean.iter().map(|&x| (x / n as f64) as f32).collect();
-        let mut dense = vec![0f32; dims * input];
-        // Column blocks of X^T U, each from its own widened slice of the reference.
+        // Column blocks of X^T U, each from its own widened slice of the reference,
+        // finished (centred, scaled) and narrowed to f16 as soon as they are made: no
+        // full f32 copy of the matrix (176 MB at 512 x 86,016) is ever held.
         let span = crate::gemm::SPAN;
-        let blocks: Vec<(usize, Vec<f32>)> = (0..input)
+        let blocks: Vec<(usize, Vec<f16>)> = (0..input)
             .step_by(span)
             .collect::<Vec<_>>()
             .into_par_iter()
@@ -142,20 +143,24 @@ impl Projection {
                 }
                 let mut out = vec![0f32; dims * w];
                 crate::gemm::sgemm(dims, w, n, &ut, &x, &mut out, 1);
-                (d0, out)
+                for j in 0..dims {
+                    let (c, us) = (coef[j], usum[j]);
+                    for (k, v) in out[j * w..(j + 1) * w].iter_mut().enumerate() {
+                        *v = ((*v as f64 - mean[d0 + k] as f64 * us) * c) as f32;
+                    }
+                }
+                let mut narrow = vec![f16::ZERO; out.len()];
+                narrow.convert_from_f32_slice(&out);
+                (d0, narrow)
             })
             .collect();
+        let mut rows = vec![f16::ZERO; dims * input];
         for (d0, block) in blocks {
             let w = block.len() / dims;
             for j in 0..dims {
-                let (c, us) = (coef[j], usum[j]);
-                for (k, &v) in block[j * w..(j + 1) * w].iter().enumerate() {
-                    dense[j * input + d0 + k] = ((v as f64 - mean[d0 + k] as f64 * us) * c) as f32;
-                }
+                rows[j * input + d0..j * input + d0 + w].copy_from_slice(&block[j * w..(j + 1) * w]);
             }
         }
-        let mut rows = vec![f16::ZERO; dims * input];
-        rows.convert_from_f32_slice(&dense);
         Ok(Self::from_parts(input, dims, mean, Slab::Owned(rows), lambdas, whitening))
     }
 
