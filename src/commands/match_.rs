@@ -94,7 +94,7 @@ pub fn run(args: &MatchArgs) -> Result<()> {
 
 /// The search settings of a pipeline's `[index]`.
 pub fn search_params(s: &crate::config::IndexSection) -> SearchParams {
-    SearchParams { nprobe: s.nprobe, candidates: s.candidates.max(s.nprobe.min(1)) }
+    SearchParams { nprobe: s.nprobe, candidates: s.candidates }
 }
 
 /// Prints the report, or the summary as JSON.
