@@ -61,23 +61,8 @@ fn projection_index_shards_and_append() {
     let before = Database::open(&proj_db).unwrap();
     assert_eq!(before.dim, 48);
     assert_eq!(before.bytes_per_reference(), 96);
-    match std::env::var("CAMAL_PYTHON") {
-        Ok(py) => {
-            let out = std::process::Command::new(py)
-                .arg(root().join("tests/python/check_projection.py"))
-                .args([&full_db, &proj_db])
-                .arg(camal::projection::WHITENING.to_string())
-                .output()
-                .unwrap();
-            assert!(
-                out.status.success(),
-                "{}{}",
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
-            );
-        }
-        Err(_) => eprintln!("skipped the numpy projection check: CAMAL_PYTHON is not set (.ci/run sets it)"),
-    }
+    let whitening = camal::projection::WHITENING.to_string();
+    common::python_check("check_projection.py", &[full_db.as_os_str(), proj_db.as_os_str(), whitening.as_ref()]);
 
     // Too small a map for an index is refused with a reason.
     let out = camal().args(["index", &s(&proj), "--database", &s(&d.join("small.camaldb"))]).output().unwrap();

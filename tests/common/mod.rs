@@ -44,24 +44,26 @@ pub fn camal() -> std::process::Command {
     std::process::Command::new(env!("CARGO_BIN_EXE_camal"))
 }
 
-/// Checks an output log with the official Python `mcap` reader
-/// (`tests/python/check_results_mcap.py`) when CAMAL_PYTHON names a venv with it.
-pub fn check_results_mcap(path: &std::path::Path, queries: usize) {
+/// Runs `tests/python/SCRIPT` with `args` in the venv CAMAL_PYTHON names (the official
+/// readers, numpy), asserting it succeeds; skipped with a message when it is not set.
+pub fn python_check(script: &str, args: &[&std::ffi::OsStr]) {
     let Ok(py) = std::env::var("CAMAL_PYTHON") else {
-        eprintln!("skipped the Python mcap check: CAMAL_PYTHON is not set (.ci/run sets it)");
+        eprintln!("skipped the Python check {script}: CAMAL_PYTHON is not set (.ci/run sets it)");
         return;
     };
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python/check_results_mcap.py");
-    let check = std::process::Command::new(py)
-        .arg(script)
-        .arg(path)
-        .args(["--queries", &queries.to_string()])
-        .output()
-        .unwrap();
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python").join(script);
+    let check = std::process::Command::new(py).arg(path).args(args).output().unwrap();
     assert!(
         check.status.success(),
-        "{}\n{}",
+        "{script}:\n{}\n{}",
         String::from_utf8_lossy(&check.stdout),
         String::from_utf8_lossy(&check.stderr)
     );
+}
+
+/// Checks an output log with the official Python `mcap` reader
+/// (`tests/python/check_results_mcap.py`) when CAMAL_PYTHON names a venv with it.
+pub fn check_results_mcap(path: &std::path::Path, queries: usize) {
+    let queries = queries.to_string();
+    python_check("check_results_mcap.py", &[path.as_os_str(), "--queries".as_ref(), queries.as_ref()]);
 }
