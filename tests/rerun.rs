@@ -1,5 +1,6 @@
 //! Rerun recordings: written on the sample logs, read back with the official
-//! rerun-sdk (0.36.3), every entity present with one row per query frame.
+//! rerun-sdk (0.36.3): every entity present with one row per query frame, failures
+//! listed, the log's clock as a timeline, and the review layout.
 #![cfg(feature = "rerun")]
 
 mod common;
@@ -33,7 +34,8 @@ fn sample_recording_has_every_entity() {
     let check = std::process::Command::new(py)
         .arg(repo.join("tests/python/check_rerun.py"))
         .arg(&rrd)
-        .args(["--queries", "50", "--layers", "b9.dw", "b10.dw"])
+        .args(["--queries", "50", "--layers", "b9.dw", "b10.dw", "--every", "4", "--log"])
+        .arg(repo.join("sample_logs/query.mcap"))
         .output()
         .unwrap();
     if check.status.code() == Some(77) {

@@ -21,7 +21,7 @@ use crate::matcher::{self, BlockMatcher, Candidate, Matched, Shard};
 use crate::pipeline::Product;
 use crate::projection::Projection;
 use crate::sequence::{Observation, SequenceMatcher, SequenceResult};
-use crate::sink::review::Review;
+use crate::sink::review::{Review, ReviewSetup};
 use crate::sink::{Outcome, OutputPaths, Outputs, QueryResult, RunFacts, SequenceAnswer, Summary};
 use crate::vlad::Codebook;
 
@@ -176,12 +176,23 @@ fn stream_and_report(
     let review = if job.pipeline.rerun.is_empty() {
         Review::default()
     } else {
+        let clock = if query_path.is_dir() {
+            None
+        } else if job.pipeline.selection.stamp == crate::source::StampSource::Header {
+            Some("header_stamp")
+        } else {
+            Some("log_time")
+        };
         Review::open(
             &job.pipeline.rerun,
             &*job.reference()?,
-            &layer_names,
-            job.spec.layer_shapes(),
-            query.len_hint().unwrap_or(1),
+            ReviewSetup {
+                layer_names: &layer_names,
+                shapes: job.spec.layer_shapes(),
+                expected_queries: query.len_hint().unwrap_or(1),
+                clock,
+                has_truth: gt.is_some(),
+            },
         )?
     };
     let p = &job.pipeline;
@@ -262,6 +273,8 @@ impl Downstream<'_> {
         let Matched { mut tag, scores, candidates, top, ms } = m;
         if !scores.is_empty() {
             self.outputs.scores(tag.seq, scores);
+        } else {
+            self.outputs.candidates(tag.seq, candidates);
         }
         tag.times.matching = ms;
         // Answers name references by their position in the reference traverse, which

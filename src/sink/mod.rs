@@ -87,12 +87,14 @@ impl QueryResult {
 }
 
 /// One query's match, as the review shows it.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Default)]
 pub struct MatchView {
     /// Position of the query in the stream (the `frame` timeline).
     pub seq: usize,
+    /// The query's index in its traverse.
+    pub query_index: usize,
     pub stamp_ns: i64,
-    /// The final answer and its score.
+    /// The final answer (a position in the reference traverse) and its score.
     pub best: usize,
     pub score: f32,
     /// The second best score (NaN with one reference).
@@ -103,4 +105,10 @@ pub struct MatchView {
     pub confidence: Option<f32>,
     /// A correct reference (the middle one of the ground truth's), when known.
     pub truth: Option<usize>,
+    /// The single-image best match, when the sequence stage gave the answer.
+    pub image_best: Option<usize>,
+    /// The first candidates of the final ranking, best first, each with whether it is
+    /// right (when there is ground truth).
+    pub top: Vec<(Candidate, Option<bool>)>,
+    pub times: FrameTimes,
 }

@@ -130,7 +130,7 @@ impl<'a> Outputs<'a> {
 
     /// A query frame as it leaves the pipeline: its image and attention.
     pub fn query(&mut self, item: &Item) -> Result<()> {
-        self.review.query(item)?;
+        self.review.query(item);
         if let (Some((renderer, jpeg, shapes)), Some(m)) = (&mut self.attention, &mut self.mcap) {
             let layers: Vec<_> = item.layers.iter().collect();
             renderer.render_jpeg(&item.frame, &layers, shapes, jpeg)?;
@@ -142,6 +142,11 @@ impl<'a> Outputs<'a> {
     /// A query's scores against every reference, as the matcher computes them.
     pub fn scores(&mut self, seq: usize, row: &[f32]) {
         self.review.scores(seq, row);
+    }
+
+    /// An index's candidates for a query (database rows), when there are no full scores.
+    pub fn candidates(&mut self, seq: usize, candidates: &[crate::matcher::Candidate]) {
+        self.review.candidates(seq, candidates);
     }
 
     /// A query's final answer (in frame order).
@@ -187,17 +192,27 @@ impl<'a> Outputs<'a> {
             m.write_timing(&TimingMessage { query_index: r.query_index, times: &r.times }, log_time)?;
         }
         if self.review.is_active() {
+            let gt = self.gt.as_ref();
             let view = MatchView {
                 seq: r.seq,
+                query_index: r.query_index,
                 stamp_ns: r.query_stamp_ns,
                 best: best.reference,
                 score: best.score,
                 runner_up: r.top().get(1).map(|c| c.score).unwrap_or(f32::NAN),
                 correct,
                 confidence: r.sequence.as_ref().map(|s| s.confidence),
-                truth: self.gt.as_ref().and_then(|g| g.truth(r.query_index, db.len())),
+                truth: gt.and_then(|g| g.truth(r.query_index, db.traverse_len())),
+                image_best: r.sequence.as_ref().map(|_| image.reference),
+                top: r
+                    .top()
+                    .iter()
+                    .take(super::review::STRIP)
+                    .map(|c| (*c, gt.map(|g| g.is_correct(r.query_index, c.reference))))
+                    .collect(),
+                times: r.times,
             };
-            self.review.matched(&view, &r.times)?;
+            self.review.matched(&view);
         }
         self.sequence_on |= r.sequence.is_some();
         self.scored.push(Scored {
@@ -263,8 +278,14 @@ impl<'a> Outputs<'a> {
             meta.insert("summary".to_string(), serde_json::to_string(&summary).unwrap_or_default());
             mcap_done = m.finish(meta);
         }
-        let review_done =
-            std::mem::take(&mut self.review).finish(metrics.as_ref().map(|m| &m.curve), &summary.markdown());
+        let mut curves = Vec::new();
+        if let Some(m) = &metrics {
+            curves.push((if image_metrics.is_some() { "sequence" } else { "single images" }, &m.curve, m.auc_pr));
+        }
+        if let Some(m) = &image_metrics {
+            curves.push(("single images", &m.curve, m.auc_pr));
+        }
+        let review_done = std::mem::take(&mut self.review).finish(&curves, &summary.markdown());
         summary.write(&self.dir.join("summary.json"))?;
         review_done?;
         csv_done?;

@@ -1,68 +1,265 @@
-//! The Rerun review sinks of a run, or nothing when none is asked for (or camal was
-//! built without the `rerun` feature, in which case asking only warns).
+//! The Rerun review of a run: zero or more recordings, or nothing when none is asked
+//! for (or camal was built without the `rerun` feature, in which case asking only
+//! warns).
+//!
+//! Each recording is written on its own thread, fed through bounded channels, so the
+//! pipeline never waits on the viewer. A saved recording is complete: when its thread
+//! is behind, the pipeline waits for it. A live one (`--rerun-connect`,
+//! `--rerun-spawn`) is thinned instead: a query frame's pictures are dropped when the
+//! thread is behind, the facts (scores, matches, timing, failures) never are, and the
+//! run says how many frames went without pictures.
 
 #[cfg(feature = "rerun")]
 use std::sync::Arc;
 
+#[cfg(feature = "rerun")]
+use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
+
 use super::{MatchView, RerunTarget};
 use crate::cnn::Shape;
 use crate::error::Result;
+use crate::eval::PrCurve;
+use crate::matcher::Candidate;
 use crate::pipeline::Item;
 #[cfg(feature = "rerun")]
 use crate::source;
 use crate::source::FrameSource;
-use crate::timing::FrameTimes;
+
+#[cfg(feature = "rerun")]
+use super::rerun::{AttentionView, QueryView, References, RerunSink, Setup};
+
+/// Candidates shown in the strip under the images.
+pub const STRIP: usize = 6;
+
+/// What the review needs to know about a run before it starts.
+pub struct ReviewSetup<'a> {
+    pub layer_names: &'a [String],
+    pub shapes: &'a [Shape],
+    /// About how many queries the drive has.
+    pub expected_queries: usize,
+    /// The query log's clock, as a timeline name (None: the source has no clock).
+    pub clock: Option<&'static str>,
+    /// Whether correctness is known.
+    pub has_truth: bool,
+}
 
 /// Zero or more open recordings.
 #[derive(Default)]
 pub struct Review {
     #[cfg(feature = "rerun")]
-    sinks: Vec<super::rerun::RerunSink>,
+    workers: Vec<Worker>,
+    #[cfg(feature = "rerun")]
+    shapes: Vec<Shape>,
+    #[cfg(feature = "rerun")]
+    references: usize,
+    #[cfg(feature = "rerun")]
+    pooled: Vec<f32>,
+    /// Query pictures handed back by the review threads, to be filled again.
+    #[cfg(feature = "rerun")]
+    spare: Option<Receiver<Arc<QueryView>>>,
+    #[cfg(feature = "rerun")]
+    grid: Vec<f32>,
+    #[cfg(feature = "rerun")]
+    frames: usize,
+}
+
+/// What a review thread is told, in order.
+#[cfg(feature = "rerun")]
+enum Fact {
+    Match(Box<MatchView>),
+    Scores(usize, Vec<f32>),
+    Finish(Box<Ending>),
+}
+
+#[cfg(feature = "rerun")]
+struct Ending {
+    curves: Vec<(String, PrCurve, f64)>,
+    summary: String,
+    dropped: usize,
+}
+
+/// One recording's thread and its channels.
+#[cfg(feature = "rerun")]
+struct Worker {
+    what: String,
+    lossless: bool,
+    frames: Option<Sender<Arc<QueryView>>>,
+    facts: Option<Sender<Fact>>,
+    /// Query pictures not sent because the thread was behind.
+    dropped: usize,
+    handle: Option<std::thread::JoinHandle<Result<usize>>>,
+}
+
+/// How far behind (queued facts) a live recording's thread may be before it logs a
+/// query's answer without pictures.
+#[cfg(feature = "rerun")]
+const BEHIND: usize = 16;
+
+#[cfg(feature = "rerun")]
+impl Worker {
+    /// Closes the channels and waits for the thread: frames thinned, or its error.
+    fn close(&mut self) -> Option<Result<usize>> {
+        self.frames.take();
+        self.facts.take();
+        let h = self.handle.take()?;
+        Some(h.join().unwrap_or_else(|_| {
+            Err(crate::error::Error::Rerun {
+                what: format!("{}: the recording thread failed", self.what),
+                source: "panic".into(),
+            })
+        }))
+    }
+}
+
+#[cfg(feature = "rerun")]
+impl Drop for Worker {
+    /// A run that stopped without [`Review::finish`] still closes its recordings.
+    fn drop(&mut self) {
+        if let Some(Err(e)) = self.close() {
+            eprintln!("warning: {e}");
+        }
+    }
+}
+
+#[cfg(feature = "rerun")]
+fn describe(t: &RerunTarget) -> String {
+    match t {
+        RerunTarget::Save(p) => p.display().to_string(),
+        RerunTarget::Connect(Some(url)) => format!("the viewer at {url}"),
+        RerunTarget::Connect(None) => "the viewer".into(),
+        RerunTarget::Spawn => "the spawned viewer".into(),
+    }
+}
+
+/// The review thread: logs what arrives until told to finish or left alone.
+#[cfg(feature = "rerun")]
+fn run(
+    mut sink: RerunSink,
+    frames: Receiver<Arc<QueryView>>,
+    facts: Receiver<Fact>,
+    spare: Sender<Arc<QueryView>>,
+    lossless: bool,
+) -> Result<usize> {
+    let never = crossbeam_channel::never();
+    let mut frames_open = true;
+    let mut ending = None;
+    loop {
+        let frames_rx = if frames_open { &frames } else { &never };
+        crossbeam_channel::select! {
+            recv(facts) -> f => match f {
+                Ok(Fact::Match(m)) => sink.log_match(&m, lossless || facts.len() < BEHIND)?,
+                Ok(Fact::Scores(seq, row)) => sink.add_scores(seq, &row),
+                Ok(Fact::Finish(e)) => {
+                    ending = Some(e);
+                    break;
+                }
+                Err(_) => break,
+            },
+            recv(frames_rx) -> q => match q {
+                Ok(q) => {
+                    sink.log_query(&q)?;
+                    let _ = spare.try_send(q);
+                }
+                Err(_) => frames_open = false,
+            },
+        }
+    }
+    while let Ok(q) = frames.try_recv() {
+        sink.log_query(&q)?;
+    }
+    let thinned = sink.thinned();
+    let Ending { curves, summary, dropped } =
+        ending.map(|e| *e).unwrap_or(Ending { curves: Vec::new(), summary: String::new(), dropped: 0 });
+    let curves: Vec<(&str, &PrCurve, f64)> = curves.iter().map(|(n, c, a)| (n.as_str(), c, *a)).collect();
+    sink.finish(&curves, &summary, dropped)?;
+    Ok(thinned + dropped)
 }
 
 impl Review {
-    /// Opens a recording per target; reads the reference traverse once for the
-    /// thumbnails shown as matched references.
-    pub fn open(
-        targets: &[RerunTarget],
-        reference: &dyn FrameSource,
-        layer_names: &[String],
-        shapes: &[Shape],
-        expected_queries: usize,
-    ) -> Result<Review> {
+    /// Opens a recording per target, each on its own thread; reads the reference
+    /// traverse once for the pictures of matched references.
+    pub fn open(targets: &[RerunTarget], reference: &dyn FrameSource, setup: ReviewSetup<'_>) -> Result<Review> {
         if targets.is_empty() {
             return Ok(Review::default());
         }
         #[cfg(feature = "rerun")]
         {
-            let mut thumbs = Vec::new();
+            let mut refs = References::default();
             let mut err = None;
+            let mut failed = None;
             reference.stream(&|_| true, &mut |raw| {
                 let mut f = source::Frame::default();
-                match source::decode(&raw, &mut f).and_then(|_| super::rerun::RerunSink::thumbnail(&f)) {
-                    Ok(t) => thumbs.push(t),
+                let pushed = match source::decode(&raw, &mut f) {
+                    Ok(()) => refs.push(Some(&f)),
                     Err(e) => {
-                        // Keep indices aligned with the database; the frame has no picture.
+                        // Keep indices aligned with the traverse; the frame has no picture.
                         err.get_or_insert(e);
-                        thumbs.push(Vec::new());
+                        refs.push(None)
                     }
+                };
+                if let Err(e) = pushed {
+                    failed = Some(e);
+                    return false;
                 }
                 true
             })?;
-            if let Some(e) = err {
-                eprintln!("warning: some reference thumbnails for the recording could not be made: {e}");
+            if let Some(e) = failed {
+                return Err(e);
             }
-            let thumbs = Arc::new(thumbs);
-            let sinks = targets
-                .iter()
-                .map(|t| super::rerun::RerunSink::open(t, layer_names, shapes, thumbs.clone(), expected_queries))
-                .collect::<Result<Vec<_>>>()?;
-            Ok(Review { sinks })
+            if let Some(e) = err {
+                eprintln!("warning: some reference pictures for the recording could not be made: {e}");
+            }
+            let refs = Arc::new(refs);
+            let (spare_tx, spare_rx) = bounded(8);
+            let mut workers = Vec::new();
+            for t in targets {
+                let live = !matches!(t, RerunTarget::Save(_));
+                let sink = RerunSink::open(
+                    t,
+                    Setup {
+                        layer_names: setup.layer_names.to_vec(),
+                        shapes: setup.shapes.to_vec(),
+                        references: refs.clone(),
+                        expected_queries: setup.expected_queries.max(1),
+                        clock: setup.clock,
+                        has_truth: setup.has_truth,
+                        live,
+                    },
+                )?;
+                let (frames_tx, frames_rx) = bounded(if live { 4 } else { 16 });
+                let (facts_tx, facts_rx) = bounded(4096);
+                let spare = spare_tx.clone();
+                let lossless = !live;
+                let handle = std::thread::Builder::new()
+                    .name("camal-rerun".into())
+                    .spawn(move || run(sink, frames_rx, facts_rx, spare, lossless))
+                    .map_err(|e| crate::error::Error::Rerun {
+                        what: "cannot start the recording thread".into(),
+                        source: Box::new(e),
+                    })?;
+                workers.push(Worker {
+                    what: describe(t),
+                    lossless,
+                    frames: Some(frames_tx),
+                    facts: Some(facts_tx),
+                    dropped: 0,
+                    handle: Some(handle),
+                });
+            }
+            Ok(Review {
+                workers,
+                shapes: setup.shapes.to_vec(),
+                references: refs.len(),
+                pooled: Vec::new(),
+                spare: Some(spare_rx),
+                grid: Vec::new(),
+                frames: 0,
+            })
         }
         #[cfg(not(feature = "rerun"))]
         {
             // A pipeline file that asks for a recording still runs on such a build.
-            let _ = (reference, layer_names, shapes, expected_queries);
+            let _ = (reference, setup);
             eprintln!(
                 "warning: no Rerun recording: this camal was built without the `rerun` feature (rebuild with default features)"
             );
@@ -73,49 +270,133 @@ impl Review {
     /// Whether anything is recorded.
     pub fn is_active(&self) -> bool {
         #[cfg(feature = "rerun")]
-        return !self.sinks.is_empty();
+        return !self.workers.is_empty();
         #[cfg(not(feature = "rerun"))]
         false
     }
 
-    /// A query frame as it leaves the pipeline.
-    pub fn query(&mut self, item: &Item) -> Result<()> {
+    /// A query frame as it leaves the pipeline: its picture and attention.
+    pub fn query(&mut self, item: &Item) {
         #[cfg(feature = "rerun")]
-        for s in &mut self.sinks {
-            s.log_query(item.seq, &item.frame, &item.layers)?;
+        if !self.workers.is_empty() {
+            self.frames += 1;
+            let mut q = self
+                .spare
+                .as_ref()
+                .and_then(|s| s.try_iter().find_map(|a| Arc::try_unwrap(a).ok()))
+                .unwrap_or_default();
+            self.fill(item, &mut q);
+            let q = Arc::new(q);
+            for w in &mut self.workers {
+                let Some(tx) = &w.frames else { continue };
+                if w.lossless {
+                    let _ = tx.send(q.clone());
+                } else if let Err(TrySendError::Full(_)) = tx.try_send(q.clone()) {
+                    w.dropped += 1;
+                }
+            }
         }
         let _ = item;
-        Ok(())
+    }
+
+    #[cfg(feature = "rerun")]
+    fn fill(&mut self, item: &Item, q: &mut QueryView) {
+        let f = &item.frame;
+        q.seq = item.seq;
+        q.index = f.index;
+        q.stamp_ns = f.stamp_ns;
+        q.width = f.width;
+        q.height = f.height;
+        q.rgb.clear();
+        q.rgb.extend_from_slice(&f.rgb);
+        q.layers.resize_with(item.layers.len(), AttentionView::default);
+        for ((l, s), v) in item.layers.iter().zip(&self.shapes).zip(&mut q.layers) {
+            let max = super::attention::grid(l, *s, &mut self.grid).max(f32::MIN_POSITIVE);
+            v.heat.clear();
+            v.heat.extend(self.grid.iter().map(|g| g / max));
+            let (sx, sy) = (f.width as f32 / s.w as f32, f.height as f32 / s.h as f32);
+            v.boxes.clear();
+            v.boxes.extend(l.regions.iter().take(super::rerun::BOXES).map(|r| {
+                let [y0, x0, y1, x1] = r.bbox.map(f32::from);
+                ([x0 * sx, y0 * sy, x1 * sx, y1 * sy], r.channel)
+            }));
+        }
     }
 
     /// A query's scores against every reference, as they are computed (the
     /// similarity matrix).
     pub fn scores(&mut self, seq: usize, row: &[f32]) {
         #[cfg(feature = "rerun")]
-        for s in &mut self.sinks {
-            s.add_scores(seq, row);
+        if !self.workers.is_empty() {
+            let cols = super::rerun::SimMatrix::columns_for(self.references);
+            super::rerun::pool_row(row, cols, &mut self.pooled);
+            self.send_pooled(seq);
         }
         let _ = (seq, row);
     }
 
-    /// A query's final answer and its stage times.
-    pub fn matched(&mut self, m: &MatchView, times: &FrameTimes) -> Result<()> {
+    /// An index's candidates for a query (the similarity matrix, where known).
+    pub fn candidates(&mut self, seq: usize, candidates: &[Candidate]) {
         #[cfg(feature = "rerun")]
-        for s in &mut self.sinks {
-            s.log_match(m)?;
-            s.log_timing(m.seq, m.stamp_ns, times)?;
+        if !self.workers.is_empty() {
+            let cols = super::rerun::SimMatrix::columns_for(self.references);
+            super::rerun::pool_candidates(candidates, self.references, cols, &mut self.pooled);
+            self.send_pooled(seq);
         }
-        let _ = (m, times);
-        Ok(())
+        let _ = (seq, candidates);
     }
 
-    /// The end-of-run views; flushes.
-    pub fn finish(self, curve: Option<&crate::eval::PrCurve>, summary_markdown: &str) -> Result<()> {
-        #[cfg(feature = "rerun")]
-        for s in self.sinks {
-            s.finish(curve, summary_markdown)?;
+    #[cfg(feature = "rerun")]
+    fn send_pooled(&mut self, seq: usize) {
+        for w in &self.workers {
+            if let Some(tx) = &w.facts {
+                let _ = tx.send(Fact::Scores(seq, self.pooled.clone()));
+            }
         }
-        let _ = (curve, summary_markdown);
+    }
+
+    /// A query's final answer and its stage times.
+    pub fn matched(&mut self, m: &MatchView) {
+        #[cfg(feature = "rerun")]
+        for w in &self.workers {
+            if let Some(tx) = &w.facts {
+                let _ = tx.send(Fact::Match(Box::new(m.clone())));
+            }
+        }
+        let _ = m;
+    }
+
+    /// The end-of-run views (`curves`: name, precision-recall curve, AUC); closes every
+    /// recording and says when a live one was thinned.
+    pub fn finish(self, curves: &[(&str, &PrCurve, f64)], summary_markdown: &str) -> Result<()> {
+        #[cfg(feature = "rerun")]
+        {
+            let mut first_err = None;
+            let mut workers = self.workers;
+            for w in &mut workers {
+                if let Some(tx) = &w.facts {
+                    let _ = tx.send(Fact::Finish(Box::new(Ending {
+                        curves: curves.iter().map(|(n, c, a)| (n.to_string(), (*c).clone(), *a)).collect(),
+                        summary: summary_markdown.to_string(),
+                        dropped: w.dropped,
+                    })));
+                }
+                match w.close() {
+                    Some(Ok(thinned)) if thinned > 0 => eprintln!(
+                        "warning: Rerun ({}) could not keep up with the pipeline: {thinned} of {} frames were sent without their images (scores, matches, failures and timing are complete)",
+                        w.what, self.frames
+                    ),
+                    Some(Err(e)) => {
+                        first_err.get_or_insert(e);
+                    }
+                    _ => {}
+                }
+            }
+            if let Some(e) = first_err {
+                return Err(e);
+            }
+        }
+        let _ = (curves, summary_markdown);
         Ok(())
     }
 }
