@@ -34,7 +34,7 @@ pub fn send(rec: &RecordingStream, s: &Setup) -> Result<()> {
             .with_contents(["+ match/reference_index", "+ match/truth_index", "+ match/image_reference_index"])
             .into(),
     );
-    let shares: Vec<f32> = if s.has_truth { vec![0.45, 0.15, 0.4] } else { vec![0.55, 0.45] };
+    let shares: Vec<f32> = if s.has_truth { vec![0.4, 0.2, 0.4] } else { vec![0.55, 0.45] };
     let plots = Vertical::new(plots).with_row_shares(shares);
 
     let similarity = Spatial2DView::new("similarity (red: matched, white: correct)").with_origin("eval/similarity");
@@ -48,10 +48,10 @@ pub fn send(rec: &RecordingStream, s: &Setup) -> Result<()> {
         TimeSeriesView::new("queued in the pipeline (ms)").with_contents(["+ timing/queued"]).into(),
         TimeSeriesView::new("sequence confidence").with_contents(["+ match/confidence"]).into(),
     ]);
-    let side = Vertical::new([review.into(), end.into()]).with_row_shares([0.5, 0.5]);
+    let side = Vertical::new([review.into(), end.into()]).with_row_shares([0.42, 0.58]);
     let bottom = Horizontal::new([plots.into(), similarity.into(), side.into()]).with_column_shares([1.3, 1.0, 1.0]);
-    let root = Vertical::new([Horizontal::new(images).into(), strip.into(), bottom.into()])
-        .with_row_shares([0.42, 0.13, 0.45]);
+    let root =
+        Vertical::new([Horizontal::new(images).into(), strip.into(), bottom.into()]).with_row_shares([0.38, 0.12, 0.5]);
 
     let time = TimePanel::new()
         .with_timeline("frame")

@@ -38,10 +38,9 @@ fn rr_err<E: std::error::Error + Send + Sync + 'static>(e: E) -> Error {
     Error::Rerun { what: "cannot log to the recording".into(), source: Box::new(e) }
 }
 
-/// How many of each layer's strongest regions are drawn as boxes, and how many of them
-/// are labelled.
+/// How many of each layer's strongest regions are drawn as boxes (the strongest one is
+/// labelled with its layer and channel: more labels hide the image).
 pub const BOXES: usize = 8;
-const LABELLED_BOXES: usize = 3;
 /// Gap between two thumbnails of the strip, in pixels.
 const STRIP_GAP: f32 = 8.0;
 
@@ -264,12 +263,21 @@ impl RerunSink {
         };
         let rec = &self.rec;
         let blue = Color::from_rgb(70, 150, 255);
-        let styles: [(&str, &dyn rerun::AsComponents); 9] = [
+        // `match/correct` is coloured per frame (green or red), so only its name and
+        // marker are static.
+        rec.log_static(
+            "match/correct",
+            &SeriesPoints::new()
+                .with_names(["correct (1) / wrong (0)"])
+                .with_markers([MarkerShape::Circle])
+                .with_marker_sizes([2.5]),
+        )
+        .map_err(rr_err)?;
+        let styles: [(&str, &dyn rerun::AsComponents); 8] = [
             ("match/score", &line("best score", blue, 1.5)),
             ("match/runner_up", &line("runner-up score", Color::from_rgb(255, 170, 40), 1.0)),
             ("match/margin", &line("margin (best - runner-up)", Color::from_rgb(190, 120, 255), 1.0)),
             ("match/wrong", &points("wrong match", RED, MarkerShape::Cross, 4.0)),
-            ("match/correct", &points("correct (1) / wrong (0)", GREEN, MarkerShape::Circle, 2.0)),
             ("match/confidence", &line("sequence confidence", blue, 1.5)),
             ("match/reference_index", &points("matched reference", blue, MarkerShape::Circle, 2.0)),
             ("match/truth_index", &line("correct reference", GREEN, 2.0)),
@@ -321,13 +329,16 @@ impl RerunSink {
             Some(t) => format!("query {} · {t:.1} s", q.index),
             None => format!("query {}", q.index),
         };
-        self.rec.log("query/frame", &frame_box(q.width as f32, q.height as f32, 0.0, label, GREY)).map_err(rr_err)?;
+        self.rec.log("query/frame", &frame_box(q.width as f32, q.height as f32, GREY)).map_err(rr_err)?;
+        self.rec.log("query/caption", &caption(q.width as f32 / 2.0, q.height as f32, label, GREY)).map_err(rr_err)?;
         for (l, ((name, s), view)) in self.setup.layer_names.iter().zip(&self.setup.shapes).zip(&q.layers).enumerate() {
             let [r, g, b] = layer_colour(l);
             self.heat.clear();
             for t in &view.heat {
                 // Translucent, so the scene stays readable under the strongest regions.
-                self.heat.extend_from_slice(&[r, g, b, (t * 150.0) as u8]);
+                // (quadratic: the few strongest regions show, the rest of the scene
+                // stays clear).
+                self.heat.extend_from_slice(&[r, g, b, (t * t * 110.0) as u8]);
             }
             let path = format!("query/attention/{name}");
             // The heat map stays at feature-grid resolution; a scale transform on the
@@ -350,9 +361,7 @@ impl RerunSink {
             )
             .with_colors([colour])
             .with_radii([0.6])
-            .with_labels(
-                view.boxes.iter().take(LABELLED_BOXES).enumerate().map(|(i, (_, c))| format!("{name} #{} c{c}", i + 1)),
-            )
+            .with_labels(view.boxes.iter().take(1).map(|(_, c)| format!("{name} c{c}")))
             .with_show_labels(true)
             .with_draw_order(10.0 + l as f32);
             self.rec.log(format!("{path}/boxes").as_str(), &boxes).map_err(rr_err)?;
@@ -390,7 +399,14 @@ impl RerunSink {
             scalar("match/image_reference_index", i as f64)?;
         }
         if let Some(c) = m.correct {
-            scalar("match/correct", if c { 1.0 } else { 0.0 })?;
+            rec.log(
+                "match/correct",
+                &[
+                    &rerun::Scalars::single(if c { 1.0 } else { 0.0 }) as &dyn rerun::AsComponents,
+                    &rerun::SeriesPoints::update_fields().with_colors([if c { GREEN } else { RED }]),
+                ],
+            )
+            .map_err(rr_err)?;
             if !c {
                 scalar("match/wrong", m.score as f64)?;
             }
@@ -429,9 +445,15 @@ impl RerunSink {
                 self.rec.log("match/reference/image", &t.image()).map_err(rr_err)?;
                 self.shown_reference = Some(m.best);
             }
-            let label = format!("{} ref {}{} · score {:.3}", verdict.0, m.best, time(m.best), m.score);
-            let frame = frame_box(t.width as f32, t.height as f32, 0.0, label.trim_start().to_string(), verdict.1);
-            self.rec.log("match/reference/frame", &frame).map_err(rr_err)?;
+            let score = match m.confidence {
+                Some(c) => format!("confidence {c:.2}"),
+                None => format!("score {:.3}", m.score),
+            };
+            let label = format!("{} ref {}{} · {score}", verdict.0, m.best, time(m.best));
+            let (w, h) = (t.width as f32, t.height as f32);
+            self.rec.log("match/reference/frame", &frame_box(w, h, verdict.1)).map_err(rr_err)?;
+            let caption = caption(w / 2.0, h, label.trim_start().to_string(), verdict.1);
+            self.rec.log("match/reference/caption", &caption).map_err(rr_err)?;
         }
         if let Some(truth) = m.truth {
             if let Some(Some(t)) = refs.large.get(truth) {
@@ -445,13 +467,15 @@ impl RerunSink {
                     String::new()
                 };
                 let label = format!("correct ref {truth}{}{off}", time(truth));
-                let frame = frame_box(t.width as f32, t.height as f32, 0.0, label, GREEN);
-                self.rec.log("match/truth/frame", &frame).map_err(rr_err)?;
+                let (w, h) = (t.width as f32, t.height as f32);
+                self.rec.log("match/truth/frame", &frame_box(w, h, GREEN)).map_err(rr_err)?;
+                self.rec.log("match/truth/caption", &caption(w / 2.0, h, label, GREEN)).map_err(rr_err)?;
             }
         }
         // The strip: slot k holds the k-th candidate, translated into place.
         let stride = refs.small.iter().flatten().map(|t| t.width).max().unwrap_or(128) as f32 + STRIP_GAP;
         let (mut mins, mut sizes, mut labels, mut colours) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut label_at = Vec::new();
         for k in 0..STRIP {
             let slot = format!("match/candidates/{k}");
             let Some(&(c, correct)) = m.top.get(k) else {
@@ -472,8 +496,13 @@ impl RerunSink {
                 self.shown_strip[k] = Some(c.reference);
             }
             mins.push((k as f32 * stride, 0.0));
+            label_at.push([k as f32 * stride + t.width as f32 / 2.0, -0.15 * t.height as f32]);
             sizes.push((t.width as f32, t.height as f32));
-            labels.push(format!("#{} ref {} · {:.3}", k + 1, c.reference, c.score));
+            labels.push(if m.confidence.is_some() {
+                format!("#{} ref {} · p {:.2}", k + 1, c.reference, c.score)
+            } else {
+                format!("#{} ref {} · {:.3}", k + 1, c.reference, c.score)
+            });
             colours.push(match correct {
                 Some(true) => GREEN,
                 Some(false) => RED,
@@ -481,12 +510,17 @@ impl RerunSink {
             });
         }
         let frames = rerun::Boxes2D::from_mins_and_sizes(mins, sizes)
-            .with_labels(labels)
             .with_colors(colours)
             .with_radii([1.5])
-            .with_show_labels(true)
             .with_draw_order(10.0);
         self.rec.log("match/candidates/frames", &frames).map_err(rr_err)?;
+        // Grey text: red on a red frame does not read at this size.
+        let captions = rerun::Points2D::new(label_at)
+            .with_labels(labels)
+            .with_colors([Color::from_rgb(220, 220, 220)])
+            .with_radii([0.01])
+            .with_show_labels(true);
+        self.rec.log("match/candidates/captions", &captions).map_err(rr_err)?;
         Ok(())
     }
 
@@ -499,7 +533,11 @@ impl RerunSink {
             (Some(false), truth) => {
                 let right =
                     truth.map(|t| format!("; correct ref {t}, off by {}", m.best.abs_diff(t))).unwrap_or_default();
-                format!("query {}{at}: matched ref {} (score {:.3}){right}", m.query_index, m.best, m.score)
+                let score = match m.confidence {
+                    Some(c) => format!("confidence {c:.2}"),
+                    None => format!("score {:.3}", m.score),
+                };
+                format!("query {}{at}: matched ref {} ({score}){right}", m.query_index, m.best)
             }
             _ if low => format!(
                 "query {}{at}: low confidence {:.2} in ref {}{}",
@@ -592,13 +630,21 @@ impl RerunSink {
     }
 }
 
-/// A box around a whole image with its label: the view's caption, and the verdict's
-/// colour around a matched reference.
-fn frame_box(w: f32, h: f32, x: f32, label: String, colour: Color) -> rerun::Boxes2D {
-    rerun::Boxes2D::from_mins_and_sizes([(x, 0.0)], [(w, h)])
-        .with_labels([label])
+/// A box around a whole image: the verdict's colour around a matched reference.
+fn frame_box(w: f32, h: f32, colour: Color) -> rerun::Boxes2D {
+    rerun::Boxes2D::from_mins_and_sizes([(0.0, 0.0)], [(w, h)])
         .with_colors([colour])
         .with_radii([(w.max(h) / 100.0).max(1.0)])
-        .with_show_labels(true)
         .with_draw_order(20.0)
+}
+
+/// An image's caption, centred above it (an image `h` high): a label of an invisible
+/// point, which also widens the view's bounds to show it (a box's label at the image's
+/// top edge would be cut off).
+fn caption(x: f32, h: f32, text: String, colour: Color) -> rerun::Points2D {
+    rerun::Points2D::new([[x, -0.08 * h]])
+        .with_labels([text])
+        .with_colors([colour])
+        .with_radii([0.01])
+        .with_show_labels(true)
 }

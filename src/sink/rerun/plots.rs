@@ -175,7 +175,7 @@ impl SimMatrix {
         )
         .map_err(rr_err)?;
         let (w, h) = (self.cols as f32, self.rows as f32);
-        let pad = w.max(h) * 0.04;
+        let pad = w.max(h) * 0.07;
         rec.log(
             "eval/similarity/axes",
             &rerun::Points2D::new([[w / 2.0, -pad], [-pad, h / 2.0]])
@@ -238,7 +238,7 @@ pub fn pr_curve(rec: &RecordingStream, curves: &[(&str, &PrCurve, f64)]) -> Resu
     let n = title.len();
     rec.log_static(
         "eval/pr_curve/legend",
-        &rerun::Points2D::new((0..n).map(|i| [50.0, -8.0 - 7.0 * (n - 1 - i) as f32]))
+        &rerun::Points2D::new((0..n).map(|i| [50.0, 124.0 + 9.0 * i as f32]))
             .with_labels(title.iter().map(|t| t.0.clone()))
             .with_colors(title.iter().map(|t| t.1))
             .with_radii([0.01])
