@@ -2,12 +2,13 @@
 //! for (or camal was built without the `rerun` feature, in which case asking only
 //! warns).
 //!
-//! Each recording is written on its own thread, fed through bounded channels, so the
-//! pipeline never waits on the viewer. A saved recording is complete: when its thread
-//! is behind, the pipeline waits for it. A live one (`--rerun-connect`,
-//! `--rerun-spawn`) is thinned instead: a query frame's pictures are dropped when the
-//! thread is behind, the facts (scores, matches, timing, failures) never are, and the
-//! run says how many frames went without pictures.
+//! Each recording is written on its own thread, fed through bounded channels. A saved
+//! recording is complete: when its thread is behind, the pipeline waits for it. A live
+//! one (`--rerun-connect`, `--rerun-spawn`) never holds the pipeline up: its pictures
+//! (query, attention, references, candidates) are sent for at most [`LIVE_FPS`] frames
+//! a second, which is what a person watching can follow, and dropped when its thread
+//! is behind all the same; the facts (scores, matches, timing, failures) are sent for
+//! every frame. The run says how many frames went without pictures.
 
 #[cfg(feature = "rerun")]
 use std::sync::Arc;
@@ -28,8 +29,11 @@ use crate::source::FrameSource;
 #[cfg(feature = "rerun")]
 use super::rerun::{AttentionView, QueryView, References, RerunSink, Setup};
 
+/// Frames a second whose pictures a live recording gets.
+pub const LIVE_FPS: f64 = 15.0;
+
 /// Candidates shown in the strip under the images.
-pub const STRIP: usize = 6;
+pub const STRIP: usize = 5;
 
 /// What the review needs to know about a run before it starts.
 pub struct ReviewSetup<'a> {
@@ -66,7 +70,8 @@ pub struct Review {
 /// What a review thread is told, in order.
 #[cfg(feature = "rerun")]
 enum Fact {
-    Match(Box<MatchView>),
+    /// A query's answer, and whether its pictures are to be drawn.
+    Match(Box<MatchView>, bool),
     Scores(usize, Vec<f32>),
     Finish(Box<Ending>),
 }
@@ -75,7 +80,6 @@ enum Fact {
 struct Ending {
     curves: Vec<(String, PrCurve, f64)>,
     summary: String,
-    dropped: usize,
 }
 
 /// One recording's thread and its channels.
@@ -85,8 +89,10 @@ struct Worker {
     lossless: bool,
     frames: Option<Sender<Arc<QueryView>>>,
     facts: Option<Sender<Fact>>,
-    /// Query pictures not sent because the thread was behind.
-    dropped: usize,
+    /// When the last picture went to a live recording.
+    last_picture: Option<std::time::Instant>,
+    /// Whether frame `seq` got its pictures, at `seq % PICTURED`.
+    pictured: Vec<bool>,
     handle: Option<std::thread::JoinHandle<Result<usize>>>,
 }
 
@@ -94,6 +100,11 @@ struct Worker {
 /// query's answer without pictures.
 #[cfg(feature = "rerun")]
 const BEHIND: usize = 16;
+
+/// Frames between a query's picture and its answer are far fewer than this (a matcher
+/// block and the sequence lag).
+#[cfg(feature = "rerun")]
+const PICTURED: usize = 4096;
 
 #[cfg(feature = "rerun")]
 impl Worker {
@@ -147,7 +158,7 @@ fn run(
         let frames_rx = if frames_open { &frames } else { &never };
         crossbeam_channel::select! {
             recv(facts) -> f => match f {
-                Ok(Fact::Match(m)) => sink.log_match(&m, lossless || facts.len() < BEHIND)?,
+                Ok(Fact::Match(m, pictures)) => sink.log_match(&m, pictures && (lossless || facts.len() < BEHIND))?,
                 Ok(Fact::Scores(seq, row)) => sink.add_scores(seq, &row),
                 Ok(Fact::Finish(e)) => {
                     ending = Some(e);
@@ -168,11 +179,11 @@ fn run(
         sink.log_query(&q)?;
     }
     let thinned = sink.thinned();
-    let Ending { curves, summary, dropped } =
-        ending.map(|e| *e).unwrap_or(Ending { curves: Vec::new(), summary: String::new(), dropped: 0 });
+    let Ending { curves, summary } =
+        ending.map(|e| *e).unwrap_or(Ending { curves: Vec::new(), summary: String::new() });
     let curves: Vec<(&str, &PrCurve, f64)> = curves.iter().map(|(n, c, a)| (n.as_str(), c, *a)).collect();
-    sink.finish(&curves, &summary, dropped)?;
-    Ok(thinned + dropped)
+    sink.finish(&curves, &summary)?;
+    Ok(thinned)
 }
 
 impl Review {
@@ -242,7 +253,8 @@ impl Review {
                     lossless,
                     frames: Some(frames_tx),
                     facts: Some(facts_tx),
-                    dropped: 0,
+                    last_picture: None,
+                    pictured: vec![false; PICTURED],
                     handle: Some(handle),
                 });
             }
@@ -287,13 +299,22 @@ impl Review {
                 .unwrap_or_default();
             self.fill(item, &mut q);
             let q = Arc::new(q);
+            let now = std::time::Instant::now();
+            let every = std::time::Duration::from_secs_f64(1.0 / LIVE_FPS);
             for w in &mut self.workers {
                 let Some(tx) = &w.frames else { continue };
-                if w.lossless {
-                    let _ = tx.send(q.clone());
-                } else if let Err(TrySendError::Full(_)) = tx.try_send(q.clone()) {
-                    w.dropped += 1;
-                }
+                let sent = if w.lossless {
+                    tx.send(q.clone()).is_ok()
+                } else if w.last_picture.is_some_and(|t| now.duration_since(t) < every) {
+                    false
+                } else {
+                    let sent = !matches!(tx.try_send(q.clone()), Err(TrySendError::Full(_)));
+                    if sent {
+                        w.last_picture = Some(now);
+                    }
+                    sent
+                };
+                w.pictured[item.seq % PICTURED] = sent;
             }
         }
         let _ = item;
@@ -360,7 +381,7 @@ impl Review {
         #[cfg(feature = "rerun")]
         for w in &self.workers {
             if let Some(tx) = &w.facts {
-                let _ = tx.send(Fact::Match(Box::new(m.clone())));
+                let _ = tx.send(Fact::Match(Box::new(m.clone()), w.pictured[m.seq % PICTURED]));
             }
         }
         let _ = m;
@@ -378,12 +399,11 @@ impl Review {
                     let _ = tx.send(Fact::Finish(Box::new(Ending {
                         curves: curves.iter().map(|(n, c, a)| (n.to_string(), (*c).clone(), *a)).collect(),
                         summary: summary_markdown.to_string(),
-                        dropped: w.dropped,
                     })));
                 }
                 match w.close() {
                     Some(Ok(thinned)) if thinned > 0 => eprintln!(
-                        "warning: Rerun ({}) could not keep up with the pipeline: {thinned} of {} frames were sent without their images (scores, matches, failures and timing are complete)",
+                        "note: Rerun ({}): {thinned} of {} frames were sent without their pictures, to keep up with the pipeline (at most {LIVE_FPS} a second live); scores, matches, failures and timing are complete",
                         w.what, self.frames
                     ),
                     Some(Err(e)) => {

@@ -93,7 +93,7 @@ impl Thumb {
 }
 
 /// The reference traverse as the review shows it: a thumbnail (at most 320 pixels
-/// wide) for the matched and the correct reference, a smaller one (at most 128) for
+/// wide) for the matched and the correct reference, a smaller one (at most 96) for
 /// the candidate strip, and each frame's stamp. A frame that could not be decoded has
 /// no picture, so indices stay those of the traverse.
 #[derive(Debug, Default)]
@@ -107,7 +107,7 @@ impl References {
     /// Adds the next frame of the traverse (None: it could not be read).
     pub fn push(&mut self, f: Option<&Frame>) -> Result<()> {
         let (large, small) = match f {
-            Some(f) => (Some(Thumb::of(f, 320)?), Some(Thumb::of(f, 128)?)),
+            Some(f) => (Some(Thumb::of(f, 320)?), Some(Thumb::of(f, 96)?)),
             None => (None, None),
         };
         self.large.push(large);
@@ -473,7 +473,7 @@ impl RerunSink {
             }
         }
         // The strip: slot k holds the k-th candidate, translated into place.
-        let stride = refs.small.iter().flatten().map(|t| t.width).max().unwrap_or(128) as f32 + STRIP_GAP;
+        let stride = refs.small.iter().flatten().map(|t| t.width).max().unwrap_or(96) as f32 + STRIP_GAP;
         let (mut mins, mut sizes, mut labels, mut colours) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut label_at = Vec::new();
         for k in 0..STRIP {
@@ -555,15 +555,16 @@ impl RerunSink {
     /// Logs the end-of-run views (static): the precision-recall curves, the summary
     /// (with the worst stretches) and the whole similarity matrix; flushes and, for a
     /// saved recording, moves the file into place.
-    pub fn finish(mut self, curves: &[(&str, &PrCurve, f64)], summary_markdown: &str, dropped: usize) -> Result<()> {
+    pub fn finish(mut self, curves: &[(&str, &PrCurve, f64)], summary_markdown: &str) -> Result<()> {
         plots::pr_curve(&self.rec, curves)?;
         let mut md = summary_markdown.to_string();
         md += &self.worst_stretches();
-        let thinned = self.thinned + dropped;
+        let thinned = self.thinned;
         if thinned > 0 {
             md += &format!(
-                "\n\n**{thinned} of {} frames were recorded without their images**: the viewer could not keep up with the pipeline. Scores, matches, failures and timing are complete.\n",
-                self.outcomes.len()
+                "\n\n**{thinned} of {} frames were recorded without their pictures**, to keep up with the pipeline (a live recording gets pictures for at most {} frames a second). Scores, matches, failures and timing are complete.\n",
+                self.outcomes.len(),
+                super::review::LIVE_FPS
             );
         }
         self.rec.log_static("eval/summary", &rerun::TextDocument::from_markdown(md)).map_err(rr_err)?;
