@@ -138,13 +138,17 @@ pub struct PipelineOverrides {
     /// Do not write results.mcap.
     #[arg(long)]
     pub no_mcap: bool,
-    /// Write a Rerun recording (.rrd) of the run.
+    /// Write a Rerun recording (.rrd) of the run, laid out for review (open it with
+    /// `rerun FILE.rrd`). Complete: the pipeline waits for it when it is behind.
     #[arg(long, value_name = "FILE.rrd")]
     pub rerun_save: Option<PathBuf>,
-    /// Stream the run to a running Rerun viewer (default: the viewer's local address).
+    /// Stream the run to a running Rerun viewer (default: the viewer's local address,
+    /// rerun+http://127.0.0.1:9876/proxy). Never slows the pipeline: pictures go for at
+    /// most 15 frames a second, scores and matches for every frame.
     #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
     pub rerun_connect: Option<String>,
-    /// Start the `rerun` viewer found on PATH and stream the run to it.
+    /// Start the `rerun` viewer found on PATH and stream the run to it (as
+    /// --rerun-connect).
     #[arg(long)]
     pub rerun_spawn: bool,
     /// No Rerun recording, whatever the pipeline file says.

@@ -52,7 +52,7 @@ def main():
         frame = table.column("frame").to_pylist()
         return {frame[i]: v for i, v in enumerate(col.to_pylist()) if v is not None}
 
-    per_frame = ["query/image", "query/frame", "match/reference/frame", "match/truth/frame",
+    per_frame = ["query/image", "query/frame", "query/caption", "match/reference/frame", "match/reference/caption", "match/truth/frame",
                  "match/candidates/frames", "match/score", "match/runner_up", "match/margin",
                  "match/correct", "match/reference_index", "match/truth_index", "eval/similarity/cursor"]
     per_frame += [f"query/attention/{l}/{part}" for l in args.layers for part in ["heat", "boxes"]]

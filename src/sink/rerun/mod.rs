@@ -558,7 +558,7 @@ impl RerunSink {
     pub fn finish(mut self, curves: &[(&str, &PrCurve, f64)], summary_markdown: &str) -> Result<()> {
         plots::pr_curve(&self.rec, curves)?;
         let mut md = summary_markdown.to_string();
-        md += &self.worst_stretches();
+        md += &worst_stretches(&self.outcomes, self.setup.clock.is_some());
         let thinned = self.thinned;
         if thinned > 0 {
             md += &format!(
@@ -585,50 +585,6 @@ impl RerunSink {
     pub fn thinned(&self) -> usize {
         self.thinned
     }
-
-    /// The longest runs of wrong matches, as a markdown section.
-    fn worst_stretches(&mut self) -> String {
-        let mut runs: Vec<(usize, usize)> = Vec::new();
-        let mut start = None;
-        for (i, o) in self.outcomes.iter().enumerate() {
-            match (o.correct, start) {
-                (Some(false), None) => start = Some(i),
-                (Some(false), Some(_)) => {}
-                (_, Some(s)) => {
-                    runs.push((s, i));
-                    start = None;
-                }
-                _ => {}
-            }
-        }
-        if let Some(s) = start {
-            runs.push((s, self.outcomes.len()));
-        }
-        if runs.is_empty() {
-            return if self.outcomes.iter().any(|o| o.correct.is_some()) {
-                "\n\nNo wrong matches.\n".into()
-            } else {
-                String::new()
-            };
-        }
-        runs.sort_by_key(|&(a, b)| (std::cmp::Reverse(b - a), a));
-        let mut s = String::from("\n\n## Worst stretches\n\nRuns of consecutive wrong matches, longest first (the text log `eval/failures` lists every one).\n\n| frames | length |");
-        let clock = self.setup.clock.is_some();
-        s += if clock { " time |\n|---|---|---|\n" } else { "\n|---|---|\n" };
-        let first = self.outcomes.first().map_or(0, |o| o.stamp_ns);
-        for &(a, b) in runs.iter().take(5) {
-            let (oa, ob) = (self.outcomes[a], self.outcomes[b - 1]);
-            s += &format!("| {}–{} | {} |", oa.seq, ob.seq, b - a);
-            if clock {
-                let t = |o: Outcome| (o.stamp_ns - first) as f64 * 1e-9;
-                s += &format!(" {:.1}–{:.1} s |", t(oa), t(ob));
-            }
-            s += "\n";
-        }
-        let wrong: usize = runs.iter().map(|(a, b)| b - a).sum();
-        s += &format!("\n{wrong} wrong in {} runs.\n", runs.len());
-        s
-    }
 }
 
 /// A box around a whole image: the verdict's colour around a matched reference.
@@ -648,4 +604,72 @@ fn caption(x: f32, h: f32, text: String, colour: Color) -> rerun::Points2D {
         .with_colors([colour])
         .with_radii([0.01])
         .with_show_labels(true)
+}
+
+/// The longest runs of consecutive wrong matches, as a markdown section (times from the
+/// first query when the source has a clock).
+fn worst_stretches(outcomes: &[Outcome], clock: bool) -> String {
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    let mut start = None;
+    for (i, o) in outcomes.iter().enumerate() {
+        match (o.correct, start) {
+            (Some(false), None) => start = Some(i),
+            (Some(false), Some(_)) => {}
+            (_, Some(s)) => {
+                runs.push((s, i));
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    if let Some(s) = start {
+        runs.push((s, outcomes.len()));
+    }
+    if runs.is_empty() {
+        return if outcomes.iter().any(|o| o.correct.is_some()) {
+            "\n\nNo wrong matches.\n".into()
+        } else {
+            String::new()
+        };
+    }
+    runs.sort_by_key(|&(a, b)| (std::cmp::Reverse(b - a), a));
+    let mut s = String::from("\n\n## Worst stretches\n\nRuns of consecutive wrong matches, longest first (the text log `eval/failures` lists every one).\n\n| frames | length |");
+    s += if clock { " time |\n|---|---|---|\n" } else { "\n|---|---|\n" };
+    let first = outcomes.first().map_or(0, |o| o.stamp_ns);
+    for &(a, b) in runs.iter().take(5) {
+        let (oa, ob) = (outcomes[a], outcomes[b - 1]);
+        s += &format!("| {}–{} | {} |", oa.seq, ob.seq, b - a);
+        if clock {
+            let t = |o: Outcome| (o.stamp_ns - first) as f64 * 1e-9;
+            s += &format!(" {:.1}–{:.1} s |", t(oa), t(ob));
+        }
+        s += "\n";
+    }
+    let wrong: usize = runs.iter().map(|(a, b)| b - a).sum();
+    s += &format!("\n{wrong} wrong in {} runs.\n", runs.len());
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn outcomes(correct: &[Option<bool>]) -> Vec<Outcome> {
+        correct
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| Outcome { seq: i, stamp_ns: 1_000 + i as i64 * 100_000_000, correct: c })
+            .collect()
+    }
+
+    #[test]
+    fn worst_stretches_are_the_longest_runs_of_wrong_matches_first() {
+        let (t, f) = (Some(true), Some(false));
+        let md = worst_stretches(&outcomes(&[t, f, f, t, f, f, f, t, f]), true);
+        let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| frames")).collect();
+        assert_eq!(rows, ["| 4–6 | 3 | 0.4–0.6 s |", "| 1–2 | 2 | 0.1–0.2 s |", "| 8–8 | 1 | 0.8–0.8 s |"], "{md}");
+        assert!(md.contains("6 wrong in 3 runs"), "{md}");
+        assert!(worst_stretches(&outcomes(&[t, t]), false).contains("No wrong matches"));
+        assert_eq!(worst_stretches(&outcomes(&[None, None]), false), "", "no ground truth: nothing to say");
+    }
 }

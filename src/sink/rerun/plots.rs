@@ -255,3 +255,34 @@ pub fn pr_curve(rec: &RecordingStream, curves: &[(&str, &PrCurve, f64)]) -> Resu
     )
     .map_err(rr_err)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_and_candidates_are_max_pooled_into_the_columns() {
+        let mut out = Vec::new();
+        pool_row(&[0.1, 0.5, 0.2, 0.3, 0.9, 0.0], 3, &mut out);
+        assert_eq!(out, [0.5, 0.3, 0.9]);
+        pool_row(&[0.1, 0.2], 4, &mut out);
+        assert_eq!(out[0], 0.1);
+        assert_eq!(out[2], 0.2);
+        assert_eq!(out[1], f32::NEG_INFINITY, "a column with no reference stays unknown");
+        let c = |reference, score| Candidate { reference, score };
+        pool_candidates(&[c(5, 0.4), c(4, 0.6), c(0, 0.1)], 6, 3, &mut out);
+        assert_eq!(out, [0.1, f32::NEG_INFINITY, 0.6]);
+    }
+
+    #[test]
+    fn the_matrix_is_bounded_and_maps_queries_and_references_onto_it() {
+        let m = SimMatrix::new(100_000, 2_000_000);
+        assert_eq!((m.rows, m.cols), (SIM_MAX, SIM_MAX));
+        assert_eq!(m.row(99_999), SIM_MAX - 1);
+        assert_eq!(m.row(150_000), SIM_MAX - 1, "a longer drive than announced stays in the last row");
+        assert_eq!(m.col(1_999_999), SIM_MAX as f32 - 0.5);
+        let small = SimMatrix::new(50, 200);
+        assert_eq!((small.rows, small.cols), (50, 200));
+        assert_eq!(small.row(7), 7);
+    }
+}
