@@ -22,6 +22,7 @@ pub mod cli;
 pub mod cnn;
 pub mod commands;
 pub mod config;
+pub mod cpu;
 pub mod database;
 pub mod encoder;
 pub mod error;

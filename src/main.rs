@@ -14,6 +14,8 @@ use camal::cli::{Cli, Command, ModelCommand};
 use camal::{commands, Error};
 
 fn main() -> ExitCode {
+    // The CPU was checked before main (see camal::cpu); the call keeps the check linked.
+    camal::cpu::checked();
     // Like other Unix tools, end quietly when the reader of our output goes away
     // (`camal info log.mcap | head`) instead of panicking on a broken pipe.
     #[cfg(unix)]
