@@ -1,0 +1,19 @@
+"""camal: visual place recognition (CAMAL) on robot drive logs, from Python.
+
+The library's stages, as the `camal` CLI runs them (same numerics, bit-identical
+descriptors):
+
+    import camal
+    pipeline = camal.Pipeline.load("pipelines/sample.toml")
+    encoder = pipeline.encoder()                 # codebook trained or loaded as the CLI does
+    descriptors = encoder.encode(images)         # uint8 (N, H, W, 3) -> float32 (N, D)
+    db = camal.Database.open("camal-out/sample/reference.camaldb")
+    indices, scores = db.search(descriptors, k=5)
+
+`decode_image` turns an MCAP image message's bytes into pixels; `evaluate` computes the
+metrics on any score source. Errors are `camal.CamalError`, with the CLI's messages.
+"""
+
+from ._camal import CamalError, Database, Encoder, Pipeline, __version__, decode_image, evaluate
+
+__all__ = ["CamalError", "Database", "Encoder", "Pipeline", "decode_image", "evaluate", "__version__"]

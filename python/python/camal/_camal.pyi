@@ -1,0 +1,90 @@
+"""Type stubs of camal's extension module (see camal/__init__.py)."""
+
+from os import PathLike
+from typing import Any, Optional, Sequence, Union
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+class CamalError(Exception):
+    """An error of camal, with the CLI's message (the file and what is wrong)."""
+
+class Pipeline:
+    """A pipeline file, resolved with overrides, with its model loaded."""
+
+    @staticmethod
+    def load(path: Union[str, PathLike[str]], **overrides: Any) -> "Pipeline":
+        """Loads a pipeline file; keyword arguments override it as the CLI's options do:
+        reference, query, ground_truth, tolerance, output, model, topics, start, end,
+        every, stamp ("log-time" or "header"), no_sequence, lag."""
+    def encoder(self, threads: Optional[int] = None) -> "Encoder":
+        """The pipeline's encoder: its codebook (the named file, or trained on the
+        reference traverse and cached in the output directory, as the CLI does) and its
+        projection, when the pipeline has one."""
+    @property
+    def path(self) -> str: ...
+    @property
+    def layers(self) -> list[str]: ...
+    @property
+    def model(self) -> str: ...
+
+class Encoder:
+    """Images in, descriptors out, with the CLI's stages and numerics."""
+
+    def encode(self, images: Union[npt.NDArray[np.uint8], Sequence[npt.NDArray[np.uint8]]]) -> npt.NDArray[np.float32]:
+        """Encodes a uint8 array (N, H, W, 3), or a list of (H, W, 3) arrays of any
+        sizes, to float32 descriptors (N, D). Releases the GIL while it works."""
+    @property
+    def dim(self) -> int: ...
+
+def decode_image(
+    schema_name: str, message_encoding: str, data: bytes, schema_encoding: Optional[str] = None
+) -> npt.NDArray[np.uint8]:
+    """Decodes one image message's bytes (ROS 1/2 sensor_msgs Image and CompressedImage,
+    Foxglove RawImage and CompressedImage in protobuf or JSON) to RGB8 (H, W, 3)."""
+
+class Database:
+    """A reference database (map), memory-mapped when opened from a file."""
+
+    @staticmethod
+    def open(path: Union[str, PathLike[str]]) -> "Database":
+        """Opens a file written by `camal index` or Database.save; every row checked."""
+    @staticmethod
+    def build(
+        descriptors: npt.NDArray[np.float32],
+        stamps_ns: Optional[Sequence[int]] = None,
+        names: Optional[Sequence[str]] = None,
+        frame_indices: Optional[Sequence[int]] = None,
+        storage: str = "f16",
+    ) -> "Database":
+        """Builds a database from unit-length descriptors (N, D) and frame metadata."""
+    def save(self, path: Union[str, PathLike[str]]) -> None:
+        """Writes the database atomically."""
+    def search(
+        self, queries: npt.NDArray[np.float32], k: int = 10
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
+        """The k best references of each query (M, D) as `camal match` ranks them:
+        (indices, scores), each (M, k); indices are traverse positions."""
+    def descriptors(self) -> npt.NDArray[np.float32]:
+        """The stored descriptors, widened to float32 (N, D)."""
+    def __len__(self) -> int: ...
+    @property
+    def dim(self) -> int: ...
+    @property
+    def stamps_ns(self) -> list[int]: ...
+    @property
+    def names(self) -> list[str]: ...
+    @property
+    def frame_indices(self) -> list[int]: ...
+
+def evaluate(
+    top: Sequence[Sequence[int]],
+    best_scores: Sequence[float],
+    references: int,
+    tolerance: Optional[int] = None,
+    truth: Optional[Sequence[Sequence[int]]] = None,
+) -> dict[str, Any]:
+    """Recall@N (1, 5, 10), AUC-PR, extended precision and the PR curve, with the
+    ground truth as a tolerance or per-query lists of correct references."""
