@@ -1,0 +1,97 @@
+"""A fleet on one machine: several drive logs made from the sample logs (repeated, cut
+and shifted in time), matched on a local Ray cluster against a map in two shards, and
+the same logs through `camal match`, for the distribution's overhead.
+
+    pip install ./python "ray[data]" aiohttp mcap
+    cargo build --release
+    python examples/ray_fleet.py [--logs 6] [--actors 2]
+
+On a real cluster, start Ray there (KubeRay, or `ray up cluster.yaml`), pass the logs'
+URIs (s3://bucket/drive-*.mcap: read_mcap reads them in place) and a pipeline, model
+and codebook every node can read, and drop the local `camal match` comparison.
+"""
+
+import argparse
+import random
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import ray
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+import camal.ray
+
+REPO = Path(__file__).resolve().parents[1]
+CLI = REPO / "target" / "release" / "camal"
+PIPELINE = REPO / "pipelines" / "sample.toml"
+
+
+def make_logs(out: Path, n: int, seed: int = 7) -> list:
+    """`n` logs of the sample query drive: each a random stretch of it (cut), repeated
+    twice, shifted to its own start time."""
+    with open(REPO / "sample_logs" / "query.mcap", "rb") as f:
+        msgs = list(make_reader(f).iter_messages(log_time_order=True))
+    rng = random.Random(seed)
+    logs = []
+    for i in range(n):
+        a = rng.randrange(0, len(msgs) // 3)
+        b = rng.randrange(2 * len(msgs) // 3, len(msgs))
+        stretch = msgs[a:b] * 2
+        shift = rng.randrange(1, 10**6) * 10**9
+        path = out / f"drive-{i:02}.mcap"
+        with open(path, "wb") as f:
+            w = Writer(f)
+            w.start()
+            s = stretch[0][0]
+            sid = w.register_schema(s.name, s.encoding, s.data)
+            cid = w.register_channel(stretch[0][1].topic, stretch[0][1].message_encoding, sid)
+            step = 100_000_000
+            for k, (_, _, m) in enumerate(stretch):
+                t = shift + k * step
+                w.add_message(cid, log_time=t, data=m.data, publish_time=t, sequence=k)
+            w.finish()
+        logs.append(path)
+    return logs
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--logs", type=int, default=6)
+    ap.add_argument("--actors", type=int, default=None, help="encoding actors (default: CPUs less one)")
+    ap.add_argument("--cpus", type=int, default=None, help="logical CPUs of the local cluster")
+    args = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="camal-fleet-"))
+    logs = make_logs(work, args.logs)
+    frames = 0
+    for p in logs:
+        with open(p, "rb") as f:
+            frames += sum(1 for _ in make_reader(f).iter_messages())
+    subprocess.run([CLI, "index", PIPELINE, "--output", work / "map", "--shards", "2"], check=True,
+                   capture_output=True)
+    shards = sorted((work / "map").glob("reference-*-of-02.camaldb"))
+
+    t = time.perf_counter()
+    for p in logs:
+        subprocess.run([CLI, "match", PIPELINE, "--query", p, "--output", work / "map", "--no-sequence",
+                        "--no-mcap", "--no-rerun", *sum((["--database", s] for s in shards), [])],
+                       check=True, capture_output=True)
+    cli_s = time.perf_counter() - t
+
+    ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False)
+    actors = args.actors or max(1, int(ray.cluster_resources()["CPU"]) - 1)
+    t = time.perf_counter()
+    answers = camal.ray.match_logs(logs, shards, PIPELINE, k=10, actors=actors, output=work / "map")
+    ray_s = time.perf_counter() - t
+    assert sum(len(a[0]) for a in answers.values()) == frames
+    print(f"{len(logs)} logs, {frames} frames, map of {sum(len(camal.Database.open(s)) for s in shards)} references in 2 shards")
+    print(f"camal match, one log after the other: {frames / cli_s:7.1f} frames/s ({cli_s:.1f} s)")
+    print(f"camal.ray, {actors} actors:            {frames / ray_s:7.1f} frames/s ({ray_s:.1f} s), "
+          f"{frames / ray_s / actors:.1f} per actor")
+    print(f"ratio ray / cli: {cli_s / ray_s:.2f}")
+
+
+if __name__ == "__main__":
+    main()
