@@ -29,9 +29,9 @@ CLI = REPO / "target" / "release" / "camal"
 PIPELINE = REPO / "pipelines" / "sample.toml"
 
 
-def make_logs(out: Path, n: int, seed: int = 7) -> list:
+def make_logs(out: Path, n: int, repeat: int = 2, seed: int = 7) -> list:
     """`n` logs of the sample query drive: each a random stretch of it (cut), repeated
-    twice, shifted to its own start time."""
+    `repeat` times, shifted to its own start time."""
     with open(REPO / "sample_logs" / "query.mcap", "rb") as f:
         msgs = list(make_reader(f).iter_messages(log_time_order=True))
     rng = random.Random(seed)
@@ -39,7 +39,7 @@ def make_logs(out: Path, n: int, seed: int = 7) -> list:
     for i in range(n):
         a = rng.randrange(0, len(msgs) // 3)
         b = rng.randrange(2 * len(msgs) // 3, len(msgs))
-        stretch = msgs[a:b] * 2
+        stretch = msgs[a:b] * repeat
         shift = rng.randrange(1, 10**6) * 10**9
         path = out / f"drive-{i:02}.mcap"
         with open(path, "wb") as f:
@@ -60,37 +60,46 @@ def make_logs(out: Path, n: int, seed: int = 7) -> list:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--logs", type=int, default=6)
+    ap.add_argument("--repeat", type=int, default=2, help="times each log repeats its stretch of the drive")
     ap.add_argument("--actors", type=int, default=None, help="encoding actors (default: CPUs less one)")
     ap.add_argument("--cpus", type=int, default=None, help="logical CPUs of the local cluster")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="camal-fleet-"))
-    logs = make_logs(work, args.logs)
+    logs = make_logs(work, args.logs, repeat=args.repeat)
     frames = 0
     for p in logs:
         with open(p, "rb") as f:
             frames += sum(1 for _ in make_reader(f).iter_messages())
+    # The map, by camal index into its own directory (the codebook is cached there).
     subprocess.run([CLI, "index", PIPELINE, "--output", work / "map", "--shards", "2"], check=True,
                    capture_output=True)
     shards = sorted((work / "map").glob("reference-*-of-02.camaldb"))
 
+    # camal match, one log after the other, every output written (no Rerun recording).
     t = time.perf_counter()
     for p in logs:
-        subprocess.run([CLI, "match", PIPELINE, "--query", p, "--output", work / "map", "--no-sequence",
-                        "--no-mcap", "--no-rerun", *sum((["--database", s] for s in shards), [])],
-                       check=True, capture_output=True)
+        d = work / "cli" / p.stem
+        d.mkdir(parents=True)
+        for f in (work / "map").glob("codebook.safetensors"):
+            (d / f.name).write_bytes(f.read_bytes())
+        subprocess.run([CLI, "match", PIPELINE, "--query", p, "--output", d, "--no-rerun",
+                        *sum((["--database", s] for s in shards), [])], check=True, capture_output=True)
     cli_s = time.perf_counter() - t
 
     ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False)
     actors = args.actors or max(1, int(ray.cluster_resources()["CPU"]) - 1)
     t = time.perf_counter()
-    answers = camal.ray.match_logs(logs, shards, PIPELINE, k=10, actors=actors, output=work / "map")
+    summaries = camal.ray.match_logs(logs, shards, PIPELINE, work / "ray", actors=actors, output=work / "map")
     ray_s = time.perf_counter() - t
-    assert sum(len(a[0]) for a in answers.values()) == frames
-    print(f"{len(logs)} logs, {frames} frames, map of {sum(len(camal.Database.open(s)) for s in shards)} references in 2 shards")
+    assert sum(s["queries"] for s in summaries.values()) == frames
+    same = all((work / "ray" / p.stem / "matches.csv").read_bytes() == (work / "cli" / p.stem / "matches.csv").read_bytes()
+               for p in logs)
+    print(f"{len(logs)} logs, {frames} frames, map of {sum(len(camal.Database.open(s)) for s in shards)} references "
+          f"in 2 shards; outputs in {work}")
     print(f"camal match, one log after the other: {frames / cli_s:7.1f} frames/s ({cli_s:.1f} s)")
     print(f"camal.ray, {actors} actors:            {frames / ray_s:7.1f} frames/s ({ray_s:.1f} s), "
           f"{frames / ray_s / actors:.1f} per actor")
-    print(f"ratio ray / cli: {cli_s / ray_s:.2f}")
+    print(f"ray / cli throughput: {cli_s / ray_s:.2f}; every matches.csv equal: {same}")
 
 
 if __name__ == "__main__":

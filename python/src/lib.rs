@@ -11,16 +11,19 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
+use camal::commands::match_::{match_encoded, EncodedFrame};
 use camal::commands::Job;
 use camal::config::Overrides;
 use camal::database::{Database as Db, Storage};
 use camal::encoder::Encoder as StageEncoder;
 use camal::eval::{evaluate as eval_metrics, GroundTruth};
 use camal::projection::Projection;
+use camal::sink::attention::AttentionRenderer;
 use camal::source::messages::{classify, decode};
 use camal::source::{Frame, StampSource};
 use camal::timing::FrameTimes;
 use camal::vlad::Codebook;
+use pyo3::pybacked::PyBackedBytes;
 
 pyo3::create_exception!(
     _camal,
@@ -75,6 +78,34 @@ fn overrides(kw: Option<&Bound<'_, PyDict>>) -> PyResult<Overrides> {
 #[pyclass(module = "camal", frozen)]
 struct Pipeline {
     job: Arc<Job>,
+    /// What it was loaded from, for the jobs of its own that writing calls open.
+    path: PathBuf,
+    overrides: Overrides,
+}
+
+impl Pipeline {
+    /// A job of this pipeline of its own (each run holds its output directory's lock).
+    fn job(&self, with: impl FnOnce(&mut Overrides)) -> camal::Result<Job> {
+        let mut ov = self.overrides.clone();
+        with(&mut ov);
+        Job::open(&self.path, &ov)
+    }
+}
+
+/// `(N, D)` float32 rows as one flat vector, refused unless `D == dim`.
+fn rows_of(a: &PyReadonlyArray2<'_, f32>, dim: usize, what: &str) -> PyResult<Vec<f32>> {
+    let a = a.as_array();
+    if a.ncols() != dim {
+        return Err(PyValueError::new_err(format!("{what} have {} dimensions, this pipeline's {dim}", a.ncols())));
+    }
+    Ok(a.iter().copied().collect())
+}
+
+fn check_len<T>(what: &str, v: &Option<Vec<T>>, n: usize) -> PyResult<()> {
+    match v.as_ref().map(Vec::len).filter(|&l| l != n) {
+        Some(len) => Err(PyValueError::new_err(format!("{what} has {len} entries for {n} descriptors"))),
+        None => Ok(()),
+    }
 }
 
 #[pymethods]
@@ -87,7 +118,117 @@ impl Pipeline {
     fn load(py: Python<'_>, path: PathBuf, overrides_: Option<&Bound<'_, PyDict>>) -> PyResult<Pipeline> {
         let ov = overrides(overrides_)?;
         let job = py.allow_threads(|| Job::open(&path, &ov)).map_err(err)?;
-        Ok(Pipeline { job: Arc::new(job) })
+        Ok(Pipeline { job: Arc::new(job), path, overrides: ov })
+    }
+
+    /// Writes a map of this pipeline (what `camal index` writes, which `camal match`
+    /// accepts) from descriptors `(N, D)` as `encoder().encode` gives them, with each
+    /// frame's stamp (ns), name (topic or file) and position in its traverse (default:
+    /// 0..N): one database at `path`, or `shards` files beside it
+    /// (`NAME-00-of-04.camaldb`, ...), each with its index when the pipeline has
+    /// `[index]`. Returns the files written.
+    #[pyo3(signature = (path, descriptors, stamps_ns, names=None, frame_indices=None, shards=1))]
+    #[allow(clippy::too_many_arguments)]
+    fn write_map(
+        &self,
+        py: Python<'_>,
+        path: PathBuf,
+        descriptors: PyReadonlyArray2<'_, f32>,
+        stamps_ns: Vec<i64>,
+        names: Option<Vec<String>>,
+        frame_indices: Option<Vec<i64>>,
+        shards: usize,
+    ) -> PyResult<Vec<PathBuf>> {
+        let n = descriptors.as_array().nrows();
+        check_len("stamps_ns", &Some(stamps_ns.clone()), n)?;
+        check_len("names", &names, n)?;
+        check_len("frame_indices", &frame_indices, n)?;
+        let job = py.allow_threads(|| self.job(|_| {})).map_err(err)?;
+        let (cb, projection) = py
+            .allow_threads(|| -> camal::Result<_> {
+                let cb = Arc::new(job.codebook()?);
+                let projection = job.projection(&cb)?;
+                Ok((cb, projection))
+            })
+            .map_err(err)?;
+        let mut db = job.new_database(&cb, projection.as_deref());
+        let flat = rows_of(&descriptors, db.dim, "descriptors")?;
+        for (i, row) in flat.chunks_exact(db.dim.max(1)).enumerate() {
+            Db::check_descriptor(row).map_err(|e| PyValueError::new_err(format!("descriptor {i}: {e}")))?;
+            let index = frame_indices.as_ref().map_or(i as i64, |f| f[i]);
+            db.push(row, index, stamps_ns[i], names.as_ref().map_or("", |v| v[i].as_str()));
+        }
+        // The map's directory is this job's output while it writes (its lock held).
+        let dir =
+            path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new(".")).to_path_buf();
+        let job = job.with_output(dir);
+        py.allow_threads(|| {
+            job.output_dir()?;
+            camal::commands::index::write_map(&job, &mut db, &path, shards)
+        })
+        .map_err(err)
+    }
+
+    /// `camal match` on a query log whose frames were encoded elsewhere (an encoder, a
+    /// Ray actor): `descriptors` `(N, D)` in frame order with each frame's stamp (ns),
+    /// name and position (default: 0..N) and, optionally, the encoder's stage times
+    /// `(N, 3)` ms (cnn, regions, vlad). Matches against the map (`databases`: one
+    /// database or its shards; default: the output directory's `reference.camaldb`),
+    /// runs the sequence stage when the pipeline has one, and writes matches.csv,
+    /// results.mcap and summary.json into `results`, as `camal match --query QUERY`
+    /// does; `attention`: each frame's heatmap (`encode(..., details=True)`), written
+    /// when the pipeline writes heatmaps. Returns the summary (summary.json's contents).
+    #[pyo3(signature = (query, descriptors, stamps_ns, results, databases=None, names=None, frame_indices=None, times=None, attention=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn match_encoded<'py>(
+        &self,
+        py: Python<'py>,
+        query: PathBuf,
+        descriptors: PyReadonlyArray2<'py, f32>,
+        stamps_ns: Vec<i64>,
+        results: PathBuf,
+        databases: Option<Vec<PathBuf>>,
+        names: Option<Vec<String>>,
+        frame_indices: Option<Vec<usize>>,
+        times: Option<PyReadonlyArray2<'py, f64>>,
+        attention: Option<Vec<PyBackedBytes>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let n = descriptors.as_array().nrows();
+        if let Some(a) = attention.as_ref().filter(|a| a.len() != n) {
+            return Err(PyValueError::new_err(format!("attention has {} entries for {n} descriptors", a.len())));
+        }
+        check_len("stamps_ns", &Some(stamps_ns.clone()), n)?;
+        check_len("names", &names, n)?;
+        check_len("frame_indices", &frame_indices, n)?;
+        let times = times.map(|t| t.as_array().to_owned());
+        if let Some(t) = &times {
+            if t.dim() != (n, 3) {
+                return Err(PyValueError::new_err(format!("times must be ({n}, 3), got {:?}", t.dim())));
+            }
+        }
+        let frames: Vec<EncodedFrame> = (0..n)
+            .map(|i| EncodedFrame {
+                index: frame_indices.as_ref().map_or(i, |f| f[i]),
+                stamp_ns: stamps_ns[i],
+                name: names.as_ref().map_or(String::new(), |v| v[i].clone()),
+                times: times.as_ref().map_or_else(FrameTimes::default, |t| FrameTimes {
+                    cnn: t[[i, 0]],
+                    regions: t[[i, 1]],
+                    vlad: t[[i, 2]],
+                    ..FrameTimes::default()
+                }),
+                attention: attention.as_ref().map_or_else(Vec::new, |a| a[i].to_vec()),
+            })
+            .collect();
+        let flat: Vec<f32> = descriptors.as_array().iter().copied().collect();
+        let job = py.allow_threads(|| self.job(|ov| ov.query = Some(query.clone()))).map_err(err)?;
+        let paths = databases.unwrap_or_else(|| vec![job.pipeline.output.join("reference.camaldb")]);
+        let outcome = py.allow_threads(|| match_encoded(job, &paths, &results, &frames, &flat)).map_err(err)?;
+        let json = serde_json::to_string(&outcome.summary).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        if let Some(e) = outcome.stopped {
+            return Err(err(e));
+        }
+        py.import("json")?.call_method1("loads", (json,))
     }
 
     /// The encoder of this pipeline: its codebook (the named file, or trained on the
@@ -115,6 +256,9 @@ impl Pipeline {
                 vlad: Vec::new(),
                 out: Vec::new(),
                 scratch: Vec::new(),
+                times: Vec::new(),
+                renderer: AttentionRenderer::new(),
+                attention: Vec::new(),
             }),
         })
     }
@@ -149,6 +293,11 @@ struct EncoderState {
     vlad: Vec<f32>,
     out: Vec<f32>,
     scratch: Vec<f32>,
+    /// The last call's stage times, 3 a frame (cnn, regions, vlad).
+    times: Vec<f64>,
+    renderer: AttentionRenderer,
+    /// The last call's attention heatmaps (JPEG), when asked for.
+    attention: Vec<Vec<u8>>,
 }
 
 impl EncoderState {
@@ -156,13 +305,23 @@ impl EncoderState {
         self.projection.as_ref().map_or(self.codebook.descriptor_len(), |p| p.dims())
     }
 
-    /// Encodes frames (RGB8, `h x w x 3` each) into `self.out`, one descriptor a row.
-    fn encode(&mut self, frames: &[(Vec<u8>, usize, usize)]) {
+    /// Encodes frames into `self.out`, one descriptor a row; with `attention`, renders
+    /// each frame's heatmap as `camal match` writes it into results.mcap.
+    fn encode(&mut self, frames: &[Frame], attention: bool) -> camal::Result<()> {
         let d = self.codebook.descriptor_len();
         self.vlad.resize(frames.len() * d, 0.0);
-        let mut times = FrameTimes::default();
-        for ((rgb, w, h), out) in frames.iter().zip(self.vlad.chunks_mut(d)) {
-            self.stages.encode(rgb, *w, *h, &self.codebook, out, &mut times);
+        self.times.clear();
+        self.attention.clear();
+        for (f, out) in frames.iter().zip(self.vlad.chunks_mut(d)) {
+            let mut times = FrameTimes::default();
+            self.stages.encode(&f.rgb, f.width, f.height, &self.codebook, out, &mut times);
+            self.times.extend([times.cnn, times.regions, times.vlad]);
+            if attention {
+                let layers: Vec<_> = self.stages.layer_regions().iter().collect();
+                let mut jpeg = Vec::new();
+                self.renderer.render_jpeg(f, &layers, self.stages.spec().layer_shapes(), &mut jpeg)?;
+                self.attention.push(jpeg);
+            }
         }
         match &self.projection {
             Some(p) => p.apply(&self.vlad, &mut self.out, &mut self.scratch),
@@ -171,6 +330,7 @@ impl EncoderState {
                 self.out.extend_from_slice(&self.vlad);
             }
         }
+        Ok(())
     }
 }
 
@@ -181,7 +341,7 @@ struct Encoder {
     inner: std::sync::Mutex<EncoderState>,
 }
 
-fn frame_of(view: ArrayView3<'_, u8>) -> PyResult<(Vec<u8>, usize, usize)> {
+fn frame_of(view: ArrayView3<'_, u8>) -> PyResult<Frame> {
     let (h, w, c) = view.dim();
     if c != 3 || h == 0 || w == 0 {
         return Err(PyValueError::new_err(format!("an image must be (H, W, 3) uint8 RGB, got ({h}, {w}, {c})")));
@@ -190,14 +350,17 @@ fn frame_of(view: ArrayView3<'_, u8>) -> PyResult<(Vec<u8>, usize, usize)> {
         Some(s) => s.to_vec(),
         None => view.iter().copied().collect(),
     };
-    Ok((rgb, w, h))
+    Ok(Frame { width: w, height: h, rgb, ..Frame::default() })
 }
 
 #[pymethods]
 impl Encoder {
     /// Encodes images: a uint8 array `(N, H, W, 3)`, or a list of `(H, W, 3)` arrays of
-    /// any sizes. Returns the descriptors as float32 `(N, D)`.
-    fn encode<'py>(&self, py: Python<'py>, images: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    /// any sizes. Returns the descriptors as float32 `(N, D)`; with `details`, a dict:
+    /// `descriptors`, `stage_times` (float64 `(N, 3)` ms: cnn, regions, vlad) and
+    /// `attention` (each frame's heatmap, JPEG bytes, as results.mcap carries it).
+    #[pyo3(signature = (images, details=false))]
+    fn encode<'py>(&self, py: Python<'py>, images: &Bound<'py, PyAny>, details: bool) -> PyResult<Bound<'py, PyAny>> {
         let mut frames = Vec::new();
         if let Ok(batch) = images.extract::<PyReadonlyArray4<'py, u8>>() {
             for view in batch.as_array().outer_iter() {
@@ -218,15 +381,29 @@ impl Encoder {
         let n = frames.len();
         let inner = &self.inner;
         // Locked without the GIL: another thread's encode may hold the encoder.
-        let (dim, out) = py
-            .allow_threads(|| {
-                let mut state = inner.lock().ok()?;
-                state.encode(&frames);
-                Some((state.dim(), state.out.clone()))
-            })
-            .ok_or_else(|| PyValueError::new_err("the encoder failed earlier"))?;
+        let (dim, out, times, attention) = py.allow_threads(|| {
+            let mut state = inner.lock().map_err(|_| CamalError::new_err("the encoder failed earlier"))?;
+            state.encode(&frames, details).map_err(err)?;
+            Ok::<_, PyErr>((
+                state.dim(),
+                state.out.clone(),
+                std::mem::take(&mut state.times),
+                std::mem::take(&mut state.attention),
+            ))
+        })?;
         let arr = Array2::from_shape_vec((n, dim), out).map_err(|e| PyValueError::new_err(e.to_string()))?;
-        Ok(arr.into_pyarray(py))
+        let arr = arr.into_pyarray(py).into_any();
+        if !details {
+            return Ok(arr);
+        }
+        let t = Array2::from_shape_vec((n, 3), times).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        let d = PyDict::new(py);
+        d.set_item("descriptors", arr)?;
+        d.set_item("stage_times", t.into_pyarray(py))?;
+        let jpegs: Vec<Bound<'py, pyo3::types::PyBytes>> =
+            attention.iter().map(|j| pyo3::types::PyBytes::new(py, j)).collect();
+        d.set_item("attention", PyList::new(py, jpegs)?)?;
+        Ok(d.into_any())
     }
 
     /// Floats per descriptor.
@@ -264,6 +441,20 @@ fn decode_image<'py>(
     let mut frame = Frame::default();
     py.allow_threads(|| decode(kind, data, &mut frame))
         .map_err(|e| CamalError::new_err(format!("{schema_name} message: {e}")))?;
+    let arr = numpy::ndarray::Array3::from_shape_vec((frame.height, frame.width, 3), frame.rgb)
+        .map_err(|e| PyValueError::new_err(e.to_string()))?;
+    Ok(arr.into_pyarray(py))
+}
+
+/// Decodes an image file's bytes (PNG or JPEG, as in an image folder) to RGB8
+/// `(H, W, 3)` with the decoder the CLI uses (EXIF orientation applied); `name` names
+/// the file in errors.
+#[pyfunction]
+#[pyo3(signature = (data, name="image"))]
+fn decode_image_file<'py>(py: Python<'py>, data: &[u8], name: &str) -> PyResult<Bound<'py, PyArray3<u8>>> {
+    let mut frame = Frame::default();
+    py.allow_threads(|| camal::source::images::decode_into(data, std::path::Path::new(name), &mut frame))
+        .map_err(err)?;
     let arr = numpy::ndarray::Array3::from_shape_vec((frame.height, frame.width, 3), frame.rgb)
         .map_err(|e| PyValueError::new_err(e.to_string()))?;
     Ok(arr.into_pyarray(py))
@@ -456,6 +647,7 @@ fn _camal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Encoder>()?;
     m.add_class::<Database>()?;
     m.add_function(wrap_pyfunction!(decode_image, m)?)?;
+    m.add_function(wrap_pyfunction!(decode_image_file, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

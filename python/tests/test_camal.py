@@ -169,3 +169,53 @@ def test_bad_images_raise(indexed):
         encoder.encode([np.zeros((4, 4), np.uint8)])
     with pytest.raises(TypeError):
         encoder.encode("not images")
+
+
+def test_match_encoded_writes_what_camal_match_writes(indexed, tmp_path):
+    """`camal index` and `camal match` on frames encoded in Python (no Ray): the same
+    map and the same matches.csv, with the sequence stage on."""
+    out, pipeline = indexed
+    ref = list(frames(REPO / "sample_logs" / "reference.mcap"))
+    encoder = pipeline.encoder()
+    enc = encoder.encode([camal.decode_image(s.name, c.message_encoding, m.data, s.encoding) for s, c, m in ref])
+    written = pipeline.write_map(tmp_path / "map" / "reference.camaldb", enc, [m.log_time for _, _, m in ref],
+                                 names=[c.topic for _, c, _ in ref])
+    theirs = camal.Database.open(out / "reference.camaldb")
+    ours = camal.Database.open(written[0])
+    assert np.array_equal(ours.descriptors(), theirs.descriptors()) and ours.names == theirs.names
+
+    qry = list(frames(REPO / "sample_logs" / "query.mcap"))
+    got = encoder.encode([camal.decode_image(s.name, c.message_encoding, m.data, s.encoding) for s, c, m in qry],
+                         details=True)
+    assert got["stage_times"].shape == (200, 3) and len(got["attention"]) == 200
+    assert got["attention"][0][:2] == b"\xff\xd8", "a JPEG"
+    summary = pipeline.match_encoded(REPO / "sample_logs" / "query.mcap", got["descriptors"],
+                                     [m.log_time for _, _, m in qry], tmp_path / "ours", databases=written,
+                                     names=[c.topic for _, c, _ in qry], times=got["stage_times"],
+                                     attention=got["attention"])
+    assert summary["queries"] == 200 and "sequence" in summary
+    cli_out = tmp_path / "cli"
+    cli_out.mkdir()
+    for name in ["codebook.safetensors", "reference.camaldb"]:
+        (cli_out / name).write_bytes((out / name).read_bytes())
+    cli("match", PIPELINE, "--output", cli_out, "--no-rerun")
+    assert (tmp_path / "ours" / "matches.csv").read_bytes() == (cli_out / "matches.csv").read_bytes()
+    assert summary["recall_at"] == json.loads((cli_out / "summary.json").read_text())["recall_at"]
+
+    # Wrong shapes are refused before anything is written.
+    with pytest.raises(camal.CamalError, match="the map takes 86016 per frame"):
+        pipeline.match_encoded(REPO / "sample_logs" / "query.mcap", got["descriptors"][:, :7], [0] * 200,
+                               tmp_path / "bad")
+    with pytest.raises(ValueError, match="stamps_ns has 3 entries for 200"):
+        pipeline.write_map(tmp_path / "bad.camaldb", enc, [0, 1, 2])
+
+
+def test_decode_image_file_reads_a_folder_as_the_cli(indexed):
+    folder = REPO / "sample_logs" / "query"
+    first = sorted(folder.iterdir())[0]
+    img = camal.decode_image_file(first.read_bytes(), first.name)
+    schema, channel, message = next(frames(REPO / "sample_logs" / "query.mcap"))
+    # The folder holds the log's JPEG bytes: the same pixels either way.
+    assert np.array_equal(img, camal.decode_image(schema.name, channel.message_encoding, message.data, schema.encoding))
+    with pytest.raises(camal.CamalError, match="broken.jpg"):
+        camal.decode_image_file(first.read_bytes()[:30], "broken.jpg")

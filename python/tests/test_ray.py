@@ -1,8 +1,11 @@
-"""camal.ray on a local Ray cluster of 2 CPUs: descriptors equal to the encoder's,
-matches of two logs against a map in two shards equal to `camal match`, and a worker
-killed mid-run (Ray restarts it; the results are still complete and identical)."""
+"""camal.ray on a local Ray cluster (2 encoding actors): descriptors equal to the
+encoder's, a map in two shards equal to `camal index --shards 2`, the outputs of two
+query logs matched against it equal to `camal match` (sequence stage on), an image
+folder as a log, and a worker killed mid-run (Ray restarts it; the results are still
+complete and identical)."""
 
 import csv
+import json
 import os
 import subprocess
 from pathlib import Path
@@ -18,7 +21,10 @@ import camal.ray as cray  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 CLI = os.environ.get("CAMAL_BIN", str(REPO / "target" / "release" / "camal"))
 PIPELINE = REPO / "pipelines" / "sample.toml"
-LOGS = [REPO / "sample_logs" / "query.mcap", REPO / "sample_logs" / "reference.mcap"]
+SAMPLE = REPO / "sample_logs"
+LOGS = [SAMPLE / "query.mcap", SAMPLE / "reference.mcap"]
+# summary.json's figures that are measured, not computed: they differ run to run.
+MEASURED = {"timing_ms", "frames_per_second"}
 
 
 def cli(*args):
@@ -40,11 +46,27 @@ def cluster(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def sharded(tmp_path_factory):
+    """The sample map in two shards, by the CLI."""
     out = tmp_path_factory.mktemp("map")
     cli("index", PIPELINE, "--output", out, "--shards", "2")
     shards = sorted(out.glob("reference-*-of-02.camaldb"))
     assert len(shards) == 2, list(out.iterdir())
     return out, shards
+
+
+@pytest.fixture(scope="module")
+def ray_map(cluster, sharded):
+    """The same map in two shards, by camal.ray.index (the codebook: the CLI's, cached
+    in its output directory)."""
+    out, _ = sharded
+    written = cray.index(SAMPLE / "reference.mcap", PIPELINE, out / "ray" / "reference.camaldb", shards=2,
+                         actors=2, output=out)
+    return [Path(p) for p in written]
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
 
 
 def test_encoded_logs_equal_the_encoder(cluster, sharded):
@@ -57,35 +79,76 @@ def test_encoded_logs_equal_the_encoder(cluster, sharded):
     for log in LOGS:
         with open(log, "rb") as f:
             msgs = list(make_reader(f).iter_messages(log_time_order=True))
-        times, desc = got[str(log)]
-        assert times.tolist() == [m.log_time for _, _, m in msgs]
+        e = got[str(log)]
+        assert e.log_times.tolist() == [m.log_time for _, _, m in msgs]
+        assert e.topics == [c.topic for _, c, _ in msgs]
+        assert e.stage_times.shape == (len(msgs), 3) and (e.stage_times > 0).all()
         images = [camal.decode_image(s.name, c.message_encoding, m.data, s.encoding) for s, c, m in msgs]
-        assert np.array_equal(desc, encoder.encode(images)), log
+        assert np.array_equal(e.descriptors, encoder.encode(images)), log
 
 
-def test_matches_of_two_logs_on_two_shards_equal_camal_match(cluster, sharded, tmp_path):
+def test_index_equals_camal_index(sharded, ray_map):
+    _, shards = sharded
+    assert [p.name for p in ray_map] == [p.name for p in shards]
+    for ours, theirs in zip(ray_map, shards):
+        a, b = camal.Database.open(ours), camal.Database.open(theirs)
+        assert np.array_equal(a.descriptors(), b.descriptors()), ours
+        assert a.stamps_ns == b.stamps_ns and a.names == b.names and a.frame_indices == b.frame_indices
+
+
+def test_matches_of_two_logs_on_two_shards_equal_camal_match(cluster, sharded, ray_map, tmp_path):
     out, shards = sharded
     # A worker dies during this run: Ray restarts it and retries its batch.
     cluster.write_text("crash")
-    got = cray.match_logs(LOGS, shards, PIPELINE, k=10, actors=2, output=out)
+    summaries = cray.match_logs(LOGS, ray_map, PIPELINE, tmp_path / "ray", actors=2, output=out)
     assert not cluster.exists(), "the fault was injected"
-    for i, log in enumerate(LOGS):
-        d = tmp_path / f"m{i}"
-        d.mkdir()
+    assert sorted(summaries) == sorted(str(p) for p in LOGS)
+    for log in LOGS:
+        mine = tmp_path / "ray" / log.stem
+        theirs = tmp_path / "cli" / log.stem
+        # `camal match` writes into its output directory: run it on a copy of the map's.
+        theirs.mkdir(parents=True)
         for f in out.iterdir():
-            if f.suffix in (".safetensors",) or f.name.startswith("reference-"):
-                (d / f.name).write_bytes(f.read_bytes())
-        args = ["match", PIPELINE, "--query", log, "--output", d, "--no-sequence", "--no-mcap", "--no-rerun"]
-        for s in shards:
-            args += ["--database", d / s.name]
-        cli(*args)
-        with open(d / "matches.csv") as f:
-            rows = list(csv.DictReader(f))
-        indices, scores = got[str(log)]
-        assert indices.shape == (len(rows), 10)
-        for q, r in enumerate(rows):
-            assert [int(x) for x in r["top_references"].split(";")] == indices[q].tolist(), (log, q)
-            assert np.allclose([float(x) for x in r["top_scores"].split(";")], scores[q], atol=5e-7), (log, q)
+            if f.is_file() and not f.name.startswith("."):
+                (theirs / f.name).write_bytes(f.read_bytes())
+        cli("match", PIPELINE, "--query", log, "--output", theirs, "--no-rerun",
+            *[a for s in shards for a in ("--database", theirs / s.name)])
+        assert (mine / "matches.csv").read_bytes() == (theirs / "matches.csv").read_bytes(), log
+        assert len(rows(mine / "matches.csv")) == 200
+        a = json.loads((mine / "summary.json").read_text())
+        b = json.loads((theirs / "summary.json").read_text())
+        assert a == summaries[str(log)]
+        assert "sequence" in a and a["recall_at"]
+        for key in set(a) | set(b):
+            if key not in MEASURED | {"pipeline"}:
+                assert a.get(key) == b.get(key), (log, key)
+        assert matches_in(mine / "results.mcap") == matches_in(theirs / "results.mcap"), log
+
+
+def matches_in(path):
+    """The messages of a results.mcap (matches, attention heatmaps), not the timing: it
+    is measured."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        got = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages() if c.topic != "/camal/timing"]
+    assert {t for t, _, _ in got} == {"/camal/match", "/camal/attention"}, path
+    return got
+
+
+def test_a_folder_is_a_log(cluster, sharded, tmp_path):
+    out, shards = sharded
+    folder = SAMPLE / "query"
+    got = cray.collect(cray.encode_logs(folder, PIPELINE, actors=2, output=out))
+    e = got[str(folder)]
+    names = sorted(p.name for p in folder.iterdir())
+    assert e.topics == names and e.log_times.tolist() == list(range(len(names)))
+    encoder = camal.Pipeline.load(PIPELINE, output=out).encoder()
+    images = [camal.decode_image_file((folder / n).read_bytes(), n) for n in names]
+    assert np.array_equal(e.descriptors, encoder.encode(images))
+    # The folder's pixels are the CLI's: the same JPEGs as the log's messages.
+    log = cray.collect(cray.encode_logs(SAMPLE / "query.mcap", PIPELINE, actors=2, output=out))
+    assert np.array_equal(e.descriptors, log[str(SAMPLE / "query.mcap")].descriptors)
 
 
 def test_shard_merge_equals_one_database(sharded):
@@ -96,3 +159,10 @@ def test_shard_merge_equals_one_database(sharded):
     a = cray.search_shards(parts, q, k=9)
     b = whole.search(q, k=9)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_a_log_without_images_is_an_error(cluster, sharded):
+    out, _ = sharded
+    with pytest.raises(camal.CamalError, match="no image frames"):
+        cray.match_logs(SAMPLE / "query.mcap", sharded[1], PIPELINE, out / "none", topics=["/no/such/topic"],
+                        actors=1, output=out)

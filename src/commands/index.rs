@@ -52,9 +52,33 @@ pub fn run(args: &IndexArgs) -> Result<()> {
         old.extend(&db);
         db = old;
     }
+    let written = write_map(&job, &mut db, &path, args.shards)?;
+    let what = if args.append {
+        format!("appended {encoded} references ({} in all)", db.len())
+    } else {
+        format!("indexed {} references", db.len())
+    };
+    println!(
+        "{what} ({} dimensions, {} bytes each) in {:.1} s into {}",
+        db.dim,
+        db.bytes_per_reference(),
+        times.wall_s,
+        written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+    );
+    Ok(())
+}
+
+/// Writes a map: `db` in the pipeline's storage, as one file at `path` or as `shards`
+/// files beside it (`NAME-03-of-08.camaldb`), each with its index when the pipeline has
+/// `[index]` (quantisers trained once on the whole map). Nothing is written until every
+/// part is ready; each file is written atomically. Returns the files written.
+pub fn write_map(job: &Job, db: &mut Database, path: &Path, count: usize) -> Result<Vec<PathBuf>> {
+    if count == 0 {
+        return Err(Error::Usage("--shards must be at least 1".into()));
+    }
     db.set_storage(job.pipeline.storage);
     let index = match &job.pipeline.index {
-        Some(section) => Some(train_index(&db, section)?),
+        Some(section) => Some(train_index(db, section)?),
         None => None,
     };
     // Nothing is written until the map and its index are complete: a signal during the
@@ -63,7 +87,7 @@ pub fn run(args: &IndexArgs) -> Result<()> {
     if job.pipeline.runtime.interrupt.load(std::sync::atomic::Ordering::Relaxed) {
         return Err(Error::InterruptedBefore { doing: "training the index" });
     }
-    let shards = split(&db, args.shards);
+    let shards = split(db, count);
     let mut indexes = Vec::new();
     if let Some(template) = &index {
         for shard in &shards {
@@ -85,7 +109,7 @@ pub fn run(args: &IndexArgs) -> Result<()> {
     }
     let mut written = Vec::new();
     for (i, shard) in shards.iter().enumerate() {
-        let p = if args.shards == 1 { path.clone() } else { shard_path(&path, i, args.shards) };
+        let p = if count == 1 { path.to_path_buf() } else { shard_path(path, i, count) };
         job.inputs.check(&p)?;
         let ip = index_path(&p);
         job.inputs.check(&ip)?;
@@ -99,19 +123,7 @@ pub fn run(args: &IndexArgs) -> Result<()> {
         shard.save(&p)?;
         written.push(p);
     }
-    let what = if args.append {
-        format!("appended {encoded} references ({} in all)", db.len())
-    } else {
-        format!("indexed {} references", db.len())
-    };
-    println!(
-        "{what} ({} dimensions, {} bytes each) in {:.1} s into {}",
-        db.dim,
-        db.bytes_per_reference(),
-        times.wall_s,
-        written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
-    );
-    Ok(())
+    Ok(written)
 }
 
 /// The index file beside a database file.

@@ -9,6 +9,7 @@
 //! [`Outputs`] in frame order.
 
 use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -23,20 +24,44 @@ use crate::projection::Projection;
 use crate::sequence::{Observation, SequenceMatcher, SequenceResult};
 use crate::sink::review::{Review, ReviewSetup};
 use crate::sink::{Outcome, OutputPaths, Outputs, QueryResult, RunFacts, SequenceAnswer, Summary};
+use crate::timing::FrameTimes;
 use crate::vlad::Codebook;
 
 /// Runs the command.
 pub fn run(args: &MatchArgs) -> Result<()> {
-    let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
+    let mut job = Job::open(&args.pipeline, &args.overrides.to_config())?;
     job.preflight(true)?;
     let out = job.output_dir()?;
     let paths = if args.database.is_empty() { vec![out.join("reference.camaldb")] } else { args.database.clone() };
-    let mut job = job;
     let cb = Arc::new(job.codebook()?);
     let projection = job.projection(&cb)?;
-    let identity = job.database_identity(&cb, projection.as_deref());
+    let map = open_map(&mut job, &paths, &cb, projection.as_deref())?;
+    let outcome = match_map(&job, map, &cb, projection, Feed::Log)?;
+    print_summary(&outcome.summary, args.json);
+    outcome.result()
+}
+
+/// A map opened for matching: one database (with its index when the pipeline has
+/// `[index]`) or every shard of one.
+pub enum Map {
+    One {
+        db: Database,
+        index: Option<Arc<Index>>,
+    },
+    /// `catalog` names the references of all the shards, in map order.
+    Shards {
+        catalog: Database,
+        shards: Vec<Shard>,
+    },
+}
+
+/// Opens the map's files (one database, or all its shards in any order), each checked
+/// to be built by this pipeline (model, layers, codebook, projection) and the shards to
+/// cover the map once, contiguously.
+pub fn open_map(job: &mut Job, paths: &[PathBuf], cb: &Codebook, projection: Option<&Projection>) -> Result<Map> {
+    let identity = job.database_identity(cb, projection);
     let mut shards = Vec::new();
-    for path in &paths {
+    for path in paths {
         // With an index only the candidates' rows are read: map the file and check
         // each block of rows when it is first used, instead of reading it all now.
         let mut db = if job.pipeline.index.is_some() { Database::open(path)? } else { Database::load(path)? };
@@ -52,9 +77,9 @@ pub fn run(args: &MatchArgs) -> Result<()> {
                 reason: format!(
                     "it was built by a different pipeline (model, layers, N, input size, codebook or projection \
                      differ): rebuild it with `camal index {}`.\n  database: {}\n  pipeline: {}",
-                    args.pipeline.display(),
+                    job.pipeline.source.display(),
                     db.settings,
-                    job.database_settings(&cb, projection.as_deref())
+                    job.database_settings(cb, projection)
                 ),
             });
         }
@@ -64,32 +89,101 @@ pub fn run(args: &MatchArgs) -> Result<()> {
         };
         shards.push((path.clone(), Shard { db, index }));
     }
-    let params = job.pipeline.index.as_ref().map(search_params);
-    let outcome = if shards.len() == 1 {
+    if shards.len() == 1 {
         let (_, Shard { db, index }) = shards.pop().expect("one shard");
-        match_and_report(&job, &db, &cb, projection, index.zip(params))?
-    } else {
-        shards.sort_by_key(|(_, s)| s.db.first_row);
-        let mut next = shards[0].1.db.first_row;
-        for (path, s) in &shards {
-            if s.db.first_row != next {
-                return Err(Error::Database {
-                    path: path.clone(),
-                    reason: format!(
-                        "this shard starts at row {} of its map but the shards before it end at row {next}: \
-                         give every shard of the map, once",
-                        s.db.first_row
-                    ),
-                });
-            }
-            next += s.db.len();
+        return Ok(Map::One { db, index });
+    }
+    shards.sort_by_key(|(_, s)| s.db.first_row);
+    let mut next = shards.first().map_or(0, |(_, s)| s.db.first_row);
+    for (path, s) in &shards {
+        if s.db.first_row != next {
+            return Err(Error::Database {
+                path: path.clone(),
+                reason: format!(
+                    "this shard starts at row {} of its map but the shards before it end at row {next}: \
+                     give every shard of the map, once",
+                    s.db.first_row
+                ),
+            });
         }
-        let catalog = Database::catalog(&shards.iter().map(|(_, s)| &s.db).collect::<Vec<_>>());
-        let shards: Vec<Shard> = shards.into_iter().map(|(_, s)| s).collect();
-        match_shards(&job, &catalog, &cb, projection, shards, params)?
+        next += s.db.len();
+    }
+    let catalog = Database::catalog(&shards.iter().map(|(_, s)| &s.db).collect::<Vec<_>>());
+    Ok(Map::Shards { catalog, shards: shards.into_iter().map(|(_, s)| s).collect() })
+}
+
+/// Where a matching run's query frames come from.
+pub enum Feed<'a> {
+    /// The pipeline's query traverse, streamed through the encoder.
+    Log,
+    /// Frames encoded elsewhere (a Python encoder, a Ray actor), in frame order:
+    /// `descriptors` holds one row per frame, already projected when the pipeline has a
+    /// projection. No images: heatmaps only as the frames bring them, no Rerun
+    /// recording.
+    Encoded { frames: &'a [EncodedFrame], descriptors: &'a [f32] },
+}
+
+/// A query frame encoded elsewhere: what the outputs say of it.
+#[derive(Debug, Clone, Default)]
+pub struct EncodedFrame {
+    /// Position in the traverse.
+    pub index: usize,
+    pub stamp_ns: i64,
+    /// Topic or file name.
+    pub name: String,
+    /// The encoder's stage times (decode, cnn, regions, vlad).
+    pub times: FrameTimes,
+    /// Its attention heatmap as `results.mcap` carries it (JPEG; empty: none).
+    pub attention: Vec<u8>,
+}
+
+/// Matches the query frames against an opened map and writes every output.
+pub fn match_map(
+    job: &Job,
+    map: Map,
+    cb: &Arc<Codebook>,
+    projection: Option<Arc<Projection>>,
+    feed: Feed<'_>,
+) -> Result<Outcome> {
+    let params = job.pipeline.index.as_ref().map(search_params);
+    // Encoded frames come projected already.
+    let projection = if matches!(feed, Feed::Log) { projection } else { None };
+    let matcher = BlockMatcher::new(job.pipeline.top_k, matcher::BLOCK).with_projection(projection);
+    match map {
+        Map::One { db, index } => stream_and_report(job, &db, &db, cb, matcher.with_index(index.zip(params)), feed),
+        Map::Shards { catalog, shards } => {
+            let first = shards[0].db.clone();
+            stream_and_report(job, &catalog, &first, cb, matcher.with_shards(shards, params), feed)
+        }
+    }
+}
+
+/// `camal match` on frames encoded elsewhere ([`Feed::Encoded`]): the map's files
+/// `paths`, the outputs in `results` (matches.csv, results.mcap, summary.json), the
+/// same answers and files as `camal match` on the pipeline's query traverse. `job`'s
+/// codebook and projection are read from its output directory (the map's).
+pub fn match_encoded(
+    job: Job,
+    paths: &[PathBuf],
+    results: &Path,
+    frames: &[EncodedFrame],
+    descriptors: &[f32],
+) -> Result<Outcome> {
+    let cb = Arc::new(job.codebook()?);
+    let projection = job.projection(&cb)?;
+    let mut job = job.with_output(results.to_path_buf());
+    let map = open_map(&mut job, paths, &cb, projection.as_deref())?;
+    let dim = match &map {
+        Map::One { db, .. } | Map::Shards { catalog: db, .. } => db.dim,
     };
-    print_summary(&outcome.summary, args.json);
-    outcome.result()
+    if descriptors.len() != frames.len() * dim {
+        return Err(Error::Usage(format!(
+            "{} frames but {} descriptor floats: the map takes {dim} per frame",
+            frames.len(),
+            descriptors.len()
+        )));
+    }
+    match_map(&job, map, &cb, projection, Feed::Encoded { frames, descriptors })
 }
 
 /// The search settings of a pipeline's `[index]`.
@@ -117,22 +211,7 @@ pub fn match_and_report(
     index: Option<(Arc<Index>, SearchParams)>,
 ) -> Result<Outcome> {
     let matcher = BlockMatcher::new(job.pipeline.top_k, matcher::BLOCK).with_projection(projection).with_index(index);
-    stream_and_report(job, db, db, cb, matcher)
-}
-
-/// [`match_and_report`] against a map held as shards; `catalog` names its references.
-fn match_shards(
-    job: &Job,
-    catalog: &Database,
-    cb: &Arc<Codebook>,
-    projection: Option<Arc<Projection>>,
-    shards: Vec<Shard>,
-    params: Option<SearchParams>,
-) -> Result<Outcome> {
-    let first = shards[0].db.clone();
-    let matcher =
-        BlockMatcher::new(job.pipeline.top_k, matcher::BLOCK).with_projection(projection).with_shards(shards, params);
-    stream_and_report(job, catalog, &first, cb, matcher)
+    stream_and_report(job, db, db, cb, matcher, Feed::Log)
 }
 
 /// The run itself: `db` names the references (its rows are read only when `matcher`
@@ -143,12 +222,17 @@ fn stream_and_report(
     probe: &Database,
     cb: &Arc<Codebook>,
     mut matcher: BlockMatcher<QueryResult>,
+    feed: Feed<'_>,
 ) -> Result<Outcome> {
     if db.is_empty() {
         return Err(Error::Database { path: "the reference database".into(), reason: "it is empty".into() });
     }
     let query_path = job.query_path()?.to_path_buf();
-    let query = job.query()?;
+    // Encoded frames come with no source to open (their log may be remote).
+    let query = match feed {
+        Feed::Log => Some(job.query()?),
+        Feed::Encoded { .. } => None,
+    };
     let gt = match &job.pipeline.ground_truth {
         Some(g) => {
             let gt = g.load()?;
@@ -173,7 +257,7 @@ fn stream_and_report(
         }
     }
     let layer_names: Vec<String> = job.spec.layers.iter().map(|l| l.name.clone()).collect();
-    let review = if job.pipeline.rerun.is_empty() {
+    let review = if job.pipeline.rerun.is_empty() || query.is_none() {
         Review::default()
     } else {
         let clock = if query_path.is_dir() {
@@ -189,7 +273,7 @@ fn stream_and_report(
             ReviewSetup {
                 layer_names: &layer_names,
                 shapes: job.spec.layer_shapes(),
-                expected_queries: query.len_hint().unwrap_or(1),
+                expected_queries: query.as_ref().and_then(|q| q.len_hint()).unwrap_or(1),
                 clock,
                 has_truth: gt.is_some(),
             },
@@ -210,26 +294,60 @@ fn stream_and_report(
     });
     let mut down = Downstream { db, sequence, outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
     let started = Instant::now();
-    let (res, skipped) = job.stream(&*query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
-        down.outputs.query(item)?;
-        let f = &item.frame;
-        let tag = QueryResult {
-            seq: item.seq,
-            query_index: f.index,
-            query_stamp_ns: f.stamp_ns,
-            source: f.name.clone(),
-            times: item.times,
-            ..Default::default()
-        };
-        matcher.push(db, &item.descriptor, tag, &mut |m| down.matched(m))
-    });
+    let (res, skipped) = match (&query, feed) {
+        (Some(query), Feed::Log) => job.stream(&**query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
+            down.outputs.query(item)?;
+            let f = &item.frame;
+            let tag = QueryResult {
+                seq: item.seq,
+                query_index: f.index,
+                query_stamp_ns: f.stamp_ns,
+                source: f.name.clone(),
+                times: item.times,
+                ..Default::default()
+            };
+            matcher.push(db, &item.descriptor, tag, &mut |m| down.matched(m))
+        }),
+        (_, Feed::Encoded { frames, descriptors }) => {
+            let mut pushed = Ok(());
+            let interrupt = &job.pipeline.runtime.interrupt;
+            for (seq, (f, d)) in frames.iter().zip(descriptors.chunks_exact(db.dim)).enumerate() {
+                if interrupt.load(std::sync::atomic::Ordering::Relaxed) {
+                    pushed = Err(Error::Interrupted { frames: seq });
+                    break;
+                }
+                if !f.attention.is_empty() {
+                    if let Err(e) = down.outputs.attention(&f.attention, f.stamp_ns) {
+                        pushed = Err(e);
+                        break;
+                    }
+                }
+                let tag = QueryResult {
+                    seq,
+                    query_index: f.index,
+                    query_stamp_ns: f.stamp_ns,
+                    source: f.name.clone(),
+                    times: f.times,
+                    ..Default::default()
+                };
+                if let Err(e) = matcher.push(db, d, tag, &mut |m| down.matched(m)) {
+                    pushed = Err(e);
+                    break;
+                }
+            }
+            let stats = crate::pipeline::Stats { frames: frames.len(), wall_s: started.elapsed().as_secs_f64() };
+            (pushed.map(|_| stats), 0)
+        }
+        // A log feed always opens its query above.
+        (None, Feed::Log) => (Ok(crate::pipeline::Stats::default()), 0),
+    };
     // Whatever happened, match what was encoded and finalise every output.
     let flushed = matcher.flush(db, &mut |m| down.matched(m)).and_then(|_| down.finish());
     let mut res = match (res, flushed) {
         (Err(e), _) | (Ok(_), Err(e)) => Err(e),
         (Ok(s), Ok(())) => Ok(s),
     };
-    let damage = query.damage();
+    let damage = query.as_ref().map(|q| q.damage()).unwrap_or_default();
     if let (Ok(stats), false) = (&res, damage.is_empty()) {
         res = Err(Error::Damaged {
             path: query_path.clone(),

@@ -164,6 +164,14 @@ impl Job {
         Ok(())
     }
 
+    /// The same job writing to `dir` (its lock taken when first written to). What was
+    /// read from the old output directory (a codebook, a projection) stays read.
+    pub fn with_output(mut self, dir: PathBuf) -> Job {
+        self.pipeline.output = dir;
+        self.lock = OnceLock::new();
+        self
+    }
+
     /// Creates the output directory and takes its lock (held while the job lives).
     pub fn output_dir(&self) -> Result<PathBuf> {
         let d = &self.pipeline.output;
@@ -280,11 +288,14 @@ impl Job {
             Some(path) => Codebook::load(path)?,
             None => {
                 let reference = self.reference()?;
-                let cache = self.output_file("codebook.safetensors")?;
                 let key = self.training_key(&*reference);
-                match Codebook::load(&cache) {
+                // A valid cache is read without the output directory's lock: jobs that
+                // only encode (Python encoders, Ray actors) share it. Caches are
+                // written atomically, so a reader never sees half of one.
+                match Codebook::load(&self.pipeline.output.join("codebook.safetensors")) {
                     Ok(cb) if cb.identity == key || self.reuse_trained => cb,
                     _ => {
+                        let cache = self.output_file("codebook.safetensors")?;
                         let cb = self.train_codebook(&*reference)?;
                         cb.save(&cache)?;
                         cb
@@ -422,11 +433,12 @@ impl Job {
             }
             None => {
                 let reference = self.reference()?;
-                let cache = self.output_file("projection.safetensors")?;
                 let key = self.projection_key(cb, &*reference, dims);
-                match Projection::load(&cache) {
+                // Read without the lock when valid, as the codebook is.
+                match Projection::load(&self.pipeline.output.join("projection.safetensors")) {
                     Ok(p) if p.trained_on == key || self.reuse_trained => p,
                     _ => {
+                        let cache = self.output_file("projection.safetensors")?;
                         let p = self.train_projection(cb, &*reference, dims)?;
                         p.save(&cache)?;
                         p
@@ -435,6 +447,13 @@ impl Job {
             }
         };
         Ok(Some(Arc::new(p)))
+    }
+
+    /// An empty database of this pipeline's descriptors (its identity: model, layers,
+    /// codebook, projection), which `camal match` accepts as its map.
+    pub fn new_database(&self, cb: &Codebook, projection: Option<&Projection>) -> Database {
+        let dim = projection.map_or(cb.descriptor_len(), Projection::dims);
+        Database::new(dim, self.database_identity(cb, projection), self.database_settings(cb, projection))
     }
 
     /// Encodes the reference traverse into a database. A damaged reference log is an
@@ -446,8 +465,7 @@ impl Job {
     ) -> Result<(Database, Times)> {
         let reference = self.reference()?;
         let proj = projection.map(|p| &**p);
-        let dim = proj.map_or(cb.descriptor_len(), Projection::dims);
-        let mut db = Database::new(dim, self.database_identity(cb, proj), self.database_settings(cb, proj));
+        let mut db = self.new_database(cb, proj);
         db.source = reference.fingerprint();
         let mut times = Times::default();
         let mut block = Projected::new(projection.cloned());

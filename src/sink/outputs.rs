@@ -139,6 +139,16 @@ impl<'a> Outputs<'a> {
         Ok(())
     }
 
+    /// A query frame's attention heatmap rendered elsewhere (JPEG, as
+    /// [`AttentionRenderer::render_jpeg`] makes it), for frames encoded outside the
+    /// pipeline. Written only when the run writes heatmaps.
+    pub fn attention(&mut self, jpeg: &[u8], stamp_ns: i64) -> Result<()> {
+        match (&self.attention, &mut self.mcap) {
+            (Some(_), Some(m)) => m.write_attention(jpeg, stamp_ns, "camera"),
+            _ => Ok(()),
+        }
+    }
+
     /// A query's scores against every reference, as the matcher computes them.
     pub fn scores(&mut self, seq: usize, row: &[f32]) {
         self.review.scores(seq, row);

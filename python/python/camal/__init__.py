@@ -10,10 +10,12 @@ descriptors):
     db = camal.Database.open("camal-out/sample/reference.camaldb")
     indices, scores = db.search(descriptors, k=5)
 
-`decode_image` turns an MCAP image message's bytes into pixels; `evaluate` computes the
+`decode_image` turns an MCAP image message's bytes into pixels (`decode_image_file` an
+image file's); `Pipeline.write_map` and `Pipeline.match_encoded` are `camal index` and
+`camal match` on frames encoded here; `evaluate` computes the
 metrics on any score source. Errors are `camal.CamalError`, with the CLI's messages.
 """
 
-from ._camal import CamalError, Database, Encoder, Pipeline, __version__, decode_image, evaluate
+from ._camal import CamalError, Database, Encoder, Pipeline, __version__, decode_image, decode_image_file, evaluate
 
-__all__ = ["CamalError", "Database", "Encoder", "Pipeline", "decode_image", "evaluate", "__version__"]
+__all__ = ["CamalError", "Database", "Encoder", "Pipeline", "decode_image", "decode_image_file", "evaluate", "__version__"]

@@ -1,7 +1,7 @@
 """Type stubs of camal's extension module (see camal/__init__.py)."""
 
 from os import PathLike
-from typing import Any, Optional, Sequence, Union
+from typing import Any, Literal, Optional, Sequence, Union, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -23,6 +23,32 @@ class Pipeline:
         """The pipeline's encoder: its codebook (the named file, or trained on the
         reference traverse and cached in the output directory, as the CLI does) and its
         projection, when the pipeline has one."""
+    def write_map(
+        self,
+        path: Union[str, PathLike[str]],
+        descriptors: npt.NDArray[np.float32],
+        stamps_ns: Sequence[int],
+        names: Optional[Sequence[str]] = None,
+        frame_indices: Optional[Sequence[int]] = None,
+        shards: int = 1,
+    ) -> list[str]:
+        """Writes a map of this pipeline (what `camal index` writes, `--shards N`
+        included) from an encoder's descriptors and frame metadata; returns the files."""
+    def match_encoded(
+        self,
+        query: Union[str, PathLike[str]],
+        descriptors: npt.NDArray[np.float32],
+        stamps_ns: Sequence[int],
+        results: Union[str, PathLike[str]],
+        databases: Optional[Sequence[Union[str, PathLike[str]]]] = None,
+        names: Optional[Sequence[str]] = None,
+        frame_indices: Optional[Sequence[int]] = None,
+        times: Optional[npt.NDArray[np.float64]] = None,
+        attention: Optional[Sequence[bytes]] = None,
+    ) -> dict[str, Any]:
+        """`camal match` on a query log encoded elsewhere (frames in order): matches
+        against the map (one database or its shards), runs the sequence stage, writes
+        matches.csv, results.mcap and summary.json into `results`; returns the summary."""
     @property
     def path(self) -> str: ...
     @property
@@ -33,9 +59,18 @@ class Pipeline:
 class Encoder:
     """Images in, descriptors out, with the CLI's stages and numerics."""
 
-    def encode(self, images: Union[npt.NDArray[np.uint8], Sequence[npt.NDArray[np.uint8]]]) -> npt.NDArray[np.float32]:
+    @overload
+    def encode(
+        self, images: Union[npt.NDArray[np.uint8], Sequence[npt.NDArray[np.uint8]]], details: Literal[False] = False
+    ) -> npt.NDArray[np.float32]: ...
+    @overload
+    def encode(
+        self, images: Union[npt.NDArray[np.uint8], Sequence[npt.NDArray[np.uint8]]], details: Literal[True]
+    ) -> dict[str, Any]:
         """Encodes a uint8 array (N, H, W, 3), or a list of (H, W, 3) arrays of any
-        sizes, to float32 descriptors (N, D). Releases the GIL while it works."""
+        sizes, to float32 descriptors (N, D); with `details`, a dict of `descriptors`,
+        `stage_times` (float64 (N, 3) ms: cnn, regions, vlad) and `attention` (each
+        frame's heatmap, JPEG bytes). Releases the GIL while it works."""
     @property
     def dim(self) -> int: ...
 
@@ -44,6 +79,10 @@ def decode_image(
 ) -> npt.NDArray[np.uint8]:
     """Decodes one image message's bytes (ROS 1/2 sensor_msgs Image and CompressedImage,
     Foxglove RawImage and CompressedImage in protobuf or JSON) to RGB8 (H, W, 3)."""
+
+def decode_image_file(data: bytes, name: str = "image") -> npt.NDArray[np.uint8]:
+    """Decodes an image file's bytes (PNG or JPEG, as in an image folder) to RGB8
+    (H, W, 3) with the CLI's decoder (EXIF orientation applied)."""
 
 class Database:
     """A reference database (map), memory-mapped when opened from a file."""

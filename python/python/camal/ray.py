@@ -1,22 +1,34 @@
 """Ray Data integration: camal's encoder over a cluster, on logs that Ray reads.
 
-Ray does the distribution; camal does the work. `encode_logs` reads MCAP logs with
-`ray.data.read_mcap` (topic pushdown) and encodes every image message in a
-`map_batches` actor pool, one pipeline (model, codebook) per actor, one frame per core.
-`match_logs` matches the encoded query logs against a map given as one database or as
-its shards (`camal index --shards N`), merging each query's top K across shards
-exactly, so the answers are those of `camal match --no-sequence` on the same log.
+Ray does the distribution; camal does the work.
 
-Needs Ray Data (`pip install "ray[data]"`). On a cluster, the pipeline file, its model
-and its codebook must be readable on every node (a shared file system, or a pipeline
-that names its codebook file): the codebook is trained once, on the driver, before any
-actor starts.
+- `encode_logs` reads MCAP logs with `ray.data.read_mcap` (topic pushdown) and image
+  folders with `ray.data.read_binary_files`, and encodes every image in a `map_batches`
+  actor pool: one pipeline (model, codebook) per actor, one frame per core.
+- `index` writes the encoded reference logs as a map, one database or shards, as
+  `camal index --shards N` does.
+- `match_logs` matches each encoded query log against a map (one database or its
+  shards), in a task per log: exact scores over every shard merged into each query's
+  top K, the sequence stage in frame order, and the log's `matches.csv`,
+  `results.mcap` and `summary.json`, as `camal match --query LOG` writes them.
+
+Folders are read as bytes and decoded by camal (`decode_image_file`), not by
+`ray.data.read_images`: Pillow's JPEG decoder does not give the CLI's pixels, and the
+descriptors must be the CLI's.
+
+Needs Ray Data (`pip install "ray[data]"`). Paths may be object-store URIs (`s3://...`,
+`gs://...`): logs are read in place, maps and results go through a local copy
+(`pyarrow.fs`). On a cluster, the pipeline file, its model and its codebook must be
+readable on every node (a shared file system, or a pipeline that names its codebook
+file): the codebook is trained once, on the driver, before any actor starts.
 """
 
 from __future__ import annotations
 
 import os
-from typing import Iterable, Optional, Sequence, Union
+import shutil
+import tempfile
+from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 
@@ -36,6 +48,12 @@ IMAGE_SCHEMAS = frozenset(
     }
 )
 
+#: The file types of an image folder (as the CLI lists them).
+IMAGE_EXTENSIONS = ["png", "jpg", "jpeg", "PNG", "JPG", "JPEG"]
+
+# A folder's rows carry this schema name, so the actors tell them from messages.
+_FILE = "camal/image-file"
+
 
 def _ray():
     try:
@@ -44,6 +62,37 @@ def _ray():
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError('camal.ray needs Ray Data: pip install "ray[data]"') from e
     return ray
+
+
+def _is_uri(p: str) -> bool:
+    return "://" in p
+
+
+def _norm(p: PathLike) -> str:
+    """A log's key: an absolute local path (as Ray's readers name it) or the URI."""
+    p = os.fspath(p)
+    return p if _is_uri(p) else os.path.abspath(p)
+
+
+def _listify(paths) -> List[str]:
+    return [_norm(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
+
+
+def _is_log(p: str) -> bool:
+    return p.lower().endswith(".mcap") or (not _is_uri(p) and os.path.isfile(p))
+
+
+class EncodedLog(NamedTuple):
+    """One log's frames as the CLI streams them: in log-time order (folders: file-name
+    order). `log_times` are ns (a folder's frames: their index, as the CLI stamps
+    them); `stage_times` are the encoder's ms per frame (cnn, regions, vlad);
+    `attention` each frame's heatmap (JPEG bytes) as results.mcap carries it."""
+
+    log_times: np.ndarray
+    descriptors: np.ndarray
+    topics: List[str]
+    stage_times: np.ndarray
+    attention: List[bytes]
 
 
 class _Encode:
@@ -64,16 +113,49 @@ class _Encode:
                 pass
             else:
                 os._exit(1)
-        images = [
-            camal.decode_image(s, m, bytes(d), e)
-            for s, m, d, e in zip(batch["schema_name"], batch["message_encoding"], batch["data"], batch["schema_encoding"])
-        ]
+        keep = [i for i, s in enumerate(batch["schema_name"]) if s in IMAGE_SCHEMAS or s == _FILE]
+        images = []
+        for i in keep:
+            data = batch["data"][i]
+            if batch["schema_name"][i] == _FILE:
+                images.append(camal.decode_image_file(data, str(batch["topic"][i])))
+            else:
+                images.append(
+                    camal.decode_image(
+                        batch["schema_name"][i], batch["message_encoding"][i], data, batch["schema_encoding"][i]
+                    )
+                )
+        if images:
+            out = self.encoder.encode(images, details=True)
+        else:
+            out = {"descriptors": np.zeros((0, self.encoder.dim), np.float32), "stage_times": np.zeros((0, 3)),
+                   "attention": []}
         return {
-            "path": batch["path"],
-            "topic": batch["topic"],
-            "log_time": batch["log_time"],
-            "descriptor": self.encoder.encode(images),
+            "path": batch["path"][keep],
+            "topic": batch["topic"][keep],
+            "log_time": batch["log_time"][keep],
+            "descriptor": out["descriptors"],
+            "stage_times": out["stage_times"],
+            "attention": np.array(out["attention"] + [b""], dtype=object)[:-1],
         }
+
+
+def _as_messages(batch: dict) -> dict:
+    """A folder's files as rows shaped like `read_mcap`'s (topic: the file name)."""
+    n = len(batch["path"])
+    return {
+        "path": np.array([os.path.dirname(p) for p in batch["path"]], dtype=object),
+        "topic": np.array([os.path.basename(p) for p in batch["path"]], dtype=object),
+        # No clock (a log time is never negative): stamped by position, as the CLI does.
+        "log_time": np.full(n, -1, np.int64),
+        "schema_name": np.array([_FILE] * n, dtype=object),
+        "schema_encoding": np.array([""] * n, dtype=object),
+        "message_encoding": np.array([""] * n, dtype=object),
+        "data": batch["bytes"],
+    }
+
+
+_COLUMNS = ["path", "topic", "log_time", "schema_name", "schema_encoding", "message_encoding", "data"]
 
 
 def encode_logs(
@@ -85,32 +167,47 @@ def encode_logs(
     batch_size: int = 16,
     **overrides,
 ):
-    """A Ray Dataset of the logs' image messages, encoded: columns `path`, `topic`,
-    `log_time` (ns) and `descriptor` (float32, the pipeline's dimensions).
+    """A Ray Dataset of the logs' images, encoded: columns `path` (the log or folder),
+    `topic` (a folder's: the file name), `log_time` (ns; a folder's: -1), `descriptor`
+    (float32, the pipeline's dimensions), `stage_times` (ms: cnn, regions, vlad) and
+    `attention` (the heatmap, JPEG bytes).
 
-    `topics` selects channels (pushed down to the reader; default: every image
-    channel). `actors`: the size of the encoding pool (default: the cluster's CPUs less
-    one).
-    Keyword arguments override the pipeline file as `camal.Pipeline.load` does. The
-    rows come in no particular order: `collect` sorts them into traverses.
+    `paths`: MCAP logs and image folders, local or object-store URIs. `topics` selects
+    channels (pushed down to the reader; default: every image channel). `actors`: the
+    size of the encoding pool (default: the cluster's CPUs less one). Keyword arguments
+    override the pipeline file as `camal.Pipeline.load` does. The rows come in no
+    particular order: `collect` sorts them into traverses.
     """
     ray = _ray()
-    paths = [str(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
+    paths = _listify(paths)
     # Train (or load) the codebook once, here, so the actors only read it.
     camal.Pipeline.load(pipeline, **overrides).encoder(threads=1)
+    logs = [p for p in paths if _is_log(p)]
+    folders = [p for p in paths if not _is_log(p)]
+    parts = []
     # Reading is I/O: a fifth of a CPU per read task, so that reads still run while the
     # encoding actors hold (nearly) every core.
-    ds = ray.data.read_mcap(
-        paths, topics=set(topics) if topics else None, include_paths=True, ray_remote_args={"num_cpus": 0.2}
-    )
-    ds = ds.filter(lambda row: row["schema_name"] in IMAGE_SCHEMAS)
+    read_args = {"num_cpus": 0.2}
+    if logs:
+        ds = ray.data.read_mcap(
+            logs, topics=set(topics) if topics else None, include_paths=True, ray_remote_args=read_args
+        )
+        parts.append(ds.select_columns(_COLUMNS))
+    if folders:
+        ds = ray.data.read_binary_files(
+            folders, include_paths=True, file_extensions=IMAGE_EXTENSIONS, ray_remote_args=read_args
+        )
+        parts.append(ds.map_batches(_as_messages, batch_format="numpy", num_cpus=0.2))
+    if not parts:
+        raise ValueError("no logs or folders given")
+    ds = parts[0] if len(parts) == 1 else parts[0].union(*parts[1:])
     if actors is None:
         # A core is left to the reads (Ray Data lists and reads files in tasks of its
         # own, which must find a CPU free while the actors run).
         actors = max(1, int(ray.cluster_resources().get("CPU", 1)) - 1)
     return ds.map_batches(
         _Encode,
-        fn_constructor_kwargs={"pipeline": str(pipeline), "overrides": overrides},
+        fn_constructor_kwargs={"pipeline": os.fspath(pipeline), "overrides": overrides},
         batch_size=batch_size,
         batch_format="numpy",
         concurrency=actors,
@@ -124,18 +221,120 @@ def encode_logs(
     )
 
 
-def collect(ds) -> dict:
-    """The encoded rows of `encode_logs`, per log (path) in log-time order, as the CLI
-    reads a log's frames: `{path: (log_times int64 (N,), descriptors float32 (N, D))}`."""
-    by_path: dict = {}
+def _sorted_log(rows: dict) -> EncodedLog:
+    """One log's rows in the CLI's frame order: log time (a folder: file name)."""
+    topics = [str(t) for t in rows["topic"]]
+    order = sorted(range(len(topics)), key=lambda i: (int(rows["log_time"][i]), topics[i]))
+    folder = len(order) > 0 and int(np.min(rows["log_time"])) < 0
+    times = np.arange(len(order), dtype=np.int64) if folder else np.asarray(rows["log_time"], np.int64)[order]
+    return EncodedLog(
+        times,
+        np.ascontiguousarray(np.asarray(rows["descriptor"], np.float32)[order]),
+        [topics[i] for i in order],
+        np.asarray(rows["stage_times"], np.float64)[order],
+        [bytes(rows["attention"][i]) for i in order],
+    )
+
+
+def collect(ds) -> Dict[str, EncodedLog]:
+    """The encoded rows of `encode_logs` on the driver, per log (path) in frame order,
+    as the CLI reads a log's frames."""
+    keys = ("topic", "log_time", "descriptor", "stage_times", "attention")
+    parts: dict = {}
     for batch in ds.iter_batches(batch_format="numpy", batch_size=None):
-        for p, t, d in zip(batch["path"], batch["log_time"], batch["descriptor"]):
-            by_path.setdefault(str(p), []).append((int(t), d))
-    out = {}
-    for p, rows in by_path.items():
-        rows.sort(key=lambda r: r[0])
-        out[p] = (np.array([t for t, _ in rows], np.int64), np.stack([d for _, d in rows]).astype(np.float32))
+        paths = batch["path"].astype(str)
+        for p in np.unique(paths):
+            m = paths == p
+            parts.setdefault(str(p), []).append({k: batch[k][m] for k in keys})
+    return {p: _sorted_log({k: np.concatenate([c[k] for c in chunks]) for k in keys}) for p, chunks in parts.items()}
+
+
+def _staged(uri: str):
+    """A local directory standing for `uri` (itself when local), and a function that
+    uploads what was written there (a no-op when local)."""
+    if not _is_uri(uri):
+        os.makedirs(uri, exist_ok=True)
+        return uri, lambda: None
+    import pyarrow.fs as pafs
+
+    local = tempfile.mkdtemp(prefix="camal-")
+
+    def upload():
+        pafs.copy_files(local, uri)
+        shutil.rmtree(local, ignore_errors=True)
+
+    return local, upload
+
+
+def _fetched(paths: Sequence[str]) -> List[str]:
+    """Local copies of the object-store files among `paths` (local ones as they are),
+    downloaded once per process."""
+    out = []
+    for p in paths:
+        if not _is_uri(p):
+            out.append(p)
+            continue
+        import pyarrow.fs as pafs
+
+        local = os.path.join(tempfile.gettempdir(), "camal-maps", str(abs(hash(p))), os.path.basename(p))
+        if not os.path.exists(local):
+            os.makedirs(os.path.dirname(local), exist_ok=True)
+            fs, path = pafs.FileSystem.from_uri(p)
+            part = local + ".part"
+            with fs.open_input_stream(path) as src, open(part, "wb") as dst:
+                shutil.copyfileobj(src, dst, 1 << 20)
+            idx = p.rsplit(".", 1)[0] + ".camalidx"
+            try:
+                ifs, ipath = pafs.FileSystem.from_uri(idx)
+                with ifs.open_input_stream(ipath) as src, open(local.rsplit(".", 1)[0] + ".camalidx", "wb") as dst:
+                    shutil.copyfileobj(src, dst, 1 << 20)
+            except (FileNotFoundError, OSError):
+                pass
+            os.replace(part, local)
+        out.append(local)
     return out
+
+
+def index(
+    paths: Union[PathLike, Sequence[PathLike]],
+    pipeline: PathLike,
+    map_path: PathLike,
+    shards: int = 1,
+    topics: Optional[Iterable[str]] = None,
+    **kwargs,
+) -> List[str]:
+    """Encodes reference logs on the cluster and writes them as a map at `map_path`
+    (a `.camaldb` path, local or an object-store URI): one database, or `shards` files
+    beside it (`NAME-00-of-04.camaldb`, ...) with their indexes when the pipeline has
+    `[index]`; what `camal index --shards N` writes for the same log. Several logs make
+    one map, in the order given, as `camal index --append` would. Returns the files."""
+    overrides = {k: v for k, v in kwargs.items() if k not in ("actors", "batch_size")}
+    logs = _listify(paths)
+    encoded = collect(encode_logs(logs, pipeline, topics, **kwargs))
+    missing = [p for p in logs if p not in encoded]
+    if missing:
+        raise camal.CamalError(f"{missing[0]}: no image frames (topics {sorted(topics) if topics else 'all'})")
+    desc, stamps, names, indices, offset = [], [], [], [], 0
+    for p in logs:
+        e = encoded[p]
+        desc.append(e.descriptors)
+        stamps.extend(e.log_times.tolist())
+        names.extend(e.topics)
+        indices.extend(range(offset, offset + len(e.topics)))
+        offset += len(e.topics)
+    target = os.fspath(map_path)
+    local_dir, upload = _staged(os.path.dirname(target) if not _is_uri(target) else target.rsplit("/", 1)[0])
+    written = camal.Pipeline.load(pipeline, **overrides).write_map(
+        os.path.join(local_dir, os.path.basename(target)),
+        np.concatenate(desc),
+        stamps,
+        names=names,
+        frame_indices=indices,
+        shards=shards,
+    )
+    upload()
+    base = os.path.dirname(target) if not _is_uri(target) else target.rsplit("/", 1)[0]
+    return [base + "/" + os.path.basename(w) if _is_uri(target) else os.fspath(w) for w in written]
 
 
 def search_shards(shards: Sequence["camal.Database"], queries: np.ndarray, k: int = 10):
@@ -150,18 +349,72 @@ def search_shards(shards: Sequence["camal.Database"], queries: np.ndarray, k: in
     return np.take_along_axis(idx, order, axis=1), np.take_along_axis(sc, order, axis=1)
 
 
+def _results_dirs(logs: Sequence[str], output: str) -> Dict[str, str]:
+    """`results/NAME` per log (NAME: the file or folder name less `.mcap`; `NAME-2`, ...
+    when two logs share one)."""
+    seen: Dict[str, int] = {}
+    out = {}
+    for p in logs:
+        name = os.path.basename(p.rstrip("/"))
+        name = name[: -len(".mcap")] if name.lower().endswith(".mcap") else name
+        seen[name] = seen.get(name, 0) + 1
+        out[p] = f"{output.rstrip('/')}/{name}" + (f"-{seen[name]}" if seen[name] > 1 else "")
+    return out
+
+
+def _match_log(group: dict, pipeline: str, overrides: dict, databases: List[str], results: Dict[str, str]) -> dict:
+    """A `map_groups` task: one query log's frames, matched and written."""
+    log = _sorted_log(group)
+    path = str(group["path"][0])
+    local, upload = _staged(results[path])
+    summary = camal.Pipeline.load(pipeline, **overrides).match_encoded(
+        path,
+        log.descriptors,
+        log.log_times.tolist(),
+        local,
+        databases=_fetched(databases),
+        names=log.topics,
+        times=log.stage_times,
+        attention=log.attention,
+    )
+    upload()
+    import json
+
+    return {"path": np.array([path], dtype=object), "summary": np.array([json.dumps(summary)], dtype=object)}
+
+
 def match_logs(
     query_paths: Union[PathLike, Sequence[PathLike]],
     databases: Union[PathLike, Sequence[PathLike]],
     pipeline: PathLike,
-    k: int = 10,
+    results: PathLike,
     topics: Optional[Iterable[str]] = None,
     **kwargs,
-) -> dict:
-    """Encodes the query logs on the cluster (`encode_logs`) and matches each against
-    the map (`databases`: one database file or its shards), merging the shards' top K
-    exactly. Returns `{path: (indices (N, k), scores (N, k))}`, queries in log-time
-    order: `camal match --no-sequence`'s `top_references` and `top_scores`."""
-    shards = [camal.Database.open(p) for p in ([databases] if isinstance(databases, (str, os.PathLike)) else databases)]
-    encoded = collect(encode_logs(query_paths, pipeline, topics, **kwargs))
-    return {p: search_shards(shards, d, k) for p, (_, d) in encoded.items()}
+) -> Dict[str, dict]:
+    """Encodes the query logs on the cluster (`encode_logs`) and matches each, in a task
+    of its own, against the map (`databases`: one database file or its shards, local or
+    URIs): exact scores on every shard merged, the sequence stage (when the pipeline has
+    one) in frame order, and `matches.csv`, `results.mcap` and `summary.json` written to
+    `results/NAME/` (NAME: the log's file name less `.mcap`), equal to what
+    `camal match --query LOG` writes (its timing figures aside). Returns each log's
+    summary. Keyword arguments: `actors`, `batch_size`, and the pipeline overrides."""
+    import json
+
+    overrides = {k: v for k, v in kwargs.items() if k not in ("actors", "batch_size")}
+    logs = _listify(query_paths)
+    dbs = _listify(databases)
+    dirs = _results_dirs(logs, _norm(results))
+    ds = encode_logs(logs, pipeline, topics, **kwargs)
+    done = ds.groupby("path").map_groups(
+        _match_log,
+        batch_format="numpy",
+        fn_kwargs={"pipeline": os.fspath(pipeline), "overrides": overrides, "databases": dbs, "results": dirs},
+        num_cpus=1,
+    )
+    out = {}
+    for row in done.take_all():
+        out[str(row["path"])] = json.loads(row["summary"])
+    for p in logs:
+        if p not in out:
+            raise camal.CamalError(f"{p}: no image frames (topics {sorted(topics) if topics else 'all'})")
+    return out
