@@ -61,7 +61,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--logs", type=int, default=6)
     ap.add_argument("--repeat", type=int, default=2, help="times each log repeats its stretch of the drive")
-    ap.add_argument("--actors", type=int, default=None, help="encoding actors (default: CPUs less one)")
+    ap.add_argument("--actors", type=int, default=None, help="encoding actors (default: one per CPU)")
     ap.add_argument("--cpus", type=int, default=None, help="logical CPUs of the local cluster")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="camal-fleet-"))
@@ -87,7 +87,7 @@ def main():
     cli_s = time.perf_counter() - t
 
     ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False)
-    actors = args.actors or max(1, int(ray.cluster_resources()["CPU"]) - 1)
+    actors = args.actors or max(1, int(ray.cluster_resources()["CPU"]))  # camal.ray's default
     t = time.perf_counter()
     summaries = camal.ray.match_logs(logs, shards, PIPELINE, work / "ray", actors=actors, output=work / "map")
     ray_s = time.perf_counter() - t

@@ -11,7 +11,7 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use camal::commands::match_::{match_encoded, EncodedFrame};
+use camal::commands::match_::{match_encoded, match_log, EncodedFrame};
 use camal::commands::Job;
 use camal::config::Overrides;
 use camal::database::{Database as Db, Storage};
@@ -92,6 +92,16 @@ impl Pipeline {
     }
 }
 
+/// A run's summary as a dict (summary.json's contents), or the error that stopped it
+/// (its outputs then hold what was done before).
+fn summary_of(py: Python<'_>, outcome: camal::sink::Outcome) -> PyResult<Bound<'_, PyAny>> {
+    let json = serde_json::to_string(&outcome.summary).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    if let Some(e) = outcome.stopped {
+        return Err(err(e));
+    }
+    py.import("json")?.call_method1("loads", (json,))
+}
+
 /// `(N, D)` float32 rows as one flat vector, refused unless `D == dim`.
 fn rows_of(a: &PyReadonlyArray2<'_, f32>, dim: usize, what: &str) -> PyResult<Vec<f32>> {
     let a = a.as_array();
@@ -169,6 +179,31 @@ impl Pipeline {
         .map_err(err)
     }
 
+    /// `camal match --query QUERY` in this process: the CLI's streaming pipeline on the
+    /// log (or folder), matched against the map (`databases`: one database or its
+    /// shards; default: the output directory's `reference.camaldb`), with matches.csv,
+    /// results.mcap and summary.json written into `results`. `cores`: the cores the run
+    /// may use (default: all; a Ray actor running one log gives 1). Returns the summary.
+    #[pyo3(signature = (query, results, databases=None, cores=None))]
+    fn match_log<'py>(
+        &self,
+        py: Python<'py>,
+        query: PathBuf,
+        results: PathBuf,
+        databases: Option<Vec<PathBuf>>,
+        cores: Option<usize>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let mut job = py.allow_threads(|| self.job(|ov| ov.query = Some(query.clone()))).map_err(err)?;
+        if let Some(c) = cores {
+            // One CNN worker with `c` threads; the light stages get one worker each.
+            let rt = &mut job.pipeline.runtime;
+            (rt.cnn, rt.cnn_threads, rt.decoders, rt.regions, rt.vlad) = (1, c.max(1), 1, 1, 1);
+        }
+        let paths = databases.unwrap_or_else(|| vec![job.pipeline.output.join("reference.camaldb")]);
+        let outcome = py.allow_threads(|| match_log(job, &paths, &results)).map_err(err)?;
+        summary_of(py, outcome)
+    }
+
     /// `camal match` on a query log whose frames were encoded elsewhere (an encoder, a
     /// Ray actor): `descriptors` `(N, D)` in frame order with each frame's stamp (ns),
     /// name and position (default: 0..N) and, optionally, the encoder's stage times
@@ -224,11 +259,7 @@ impl Pipeline {
         let job = py.allow_threads(|| self.job(|ov| ov.query = Some(query.clone()))).map_err(err)?;
         let paths = databases.unwrap_or_else(|| vec![job.pipeline.output.join("reference.camaldb")]);
         let outcome = py.allow_threads(|| match_encoded(job, &paths, &results, &frames, &flat)).map_err(err)?;
-        let json = serde_json::to_string(&outcome.summary).map_err(|e| PyValueError::new_err(e.to_string()))?;
-        if let Some(e) = outcome.stopped {
-            return Err(err(e));
-        }
-        py.import("json")?.call_method1("loads", (json,))
+        summary_of(py, outcome)
     }
 
     /// The encoder of this pipeline: its codebook (the named file, or trained on the

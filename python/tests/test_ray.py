@@ -96,11 +96,12 @@ def test_index_equals_camal_index(sharded, ray_map):
         assert a.stamps_ns == b.stamps_ns and a.names == b.names and a.frame_indices == b.frame_indices
 
 
-def test_matches_of_two_logs_on_two_shards_equal_camal_match(cluster, sharded, ray_map, tmp_path):
+@pytest.mark.parametrize("split", ["frames", "logs"])
+def test_matches_of_two_logs_on_two_shards_equal_camal_match(cluster, sharded, ray_map, tmp_path, split):
     out, shards = sharded
     # A worker dies during this run: Ray restarts it and retries its batch.
     cluster.write_text("crash")
-    summaries = cray.match_logs(LOGS, ray_map, PIPELINE, tmp_path / "ray", actors=2, output=out)
+    summaries = cray.match_logs(LOGS, ray_map, PIPELINE, tmp_path / "ray", actors=2, split=split, output=out)
     assert not cluster.exists(), "the fault was injected"
     assert sorted(summaries) == sorted(str(p) for p in LOGS)
     for log in LOGS:
@@ -162,7 +163,12 @@ def test_shard_merge_equals_one_database(sharded):
 
 
 def test_a_log_without_images_is_an_error(cluster, sharded):
-    out, _ = sharded
+    out, shards = sharded
     with pytest.raises(camal.CamalError, match="no image frames"):
-        cray.match_logs(SAMPLE / "query.mcap", sharded[1], PIPELINE, out / "none", topics=["/no/such/topic"],
-                        actors=1, output=out)
+        cray.match_logs(SAMPLE / "query.mcap", shards, PIPELINE, out / "none", topics=["/no/such/topic"],
+                        actors=1, split="frames", output=out)
+    with pytest.raises(Exception, match="/no/such/topic"):
+        cray.match_logs(SAMPLE / "query.mcap", shards, PIPELINE, out / "none", topics=["/no/such/topic"],
+                        actors=1, split="logs", output=out)
+    with pytest.raises(ValueError, match="every: only with split"):
+        cray.match_logs(LOGS, shards, PIPELINE, out / "none", actors=2, split="frames", every=2, output=out)

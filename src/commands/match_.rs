@@ -158,6 +158,21 @@ pub fn match_map(
     }
 }
 
+/// `camal match --query` with the outputs in `results` (matches.csv, results.mcap,
+/// summary.json) and the map's files `paths`: the whole streaming pipeline on the job's
+/// query traverse, with `job`'s codebook and projection read from its output directory
+/// (the map's). What a Ray worker runs for one log.
+pub fn match_log(job: Job, paths: &[PathBuf], results: &Path) -> Result<Outcome> {
+    let cb = Arc::new(job.codebook()?);
+    let projection = job.projection(&cb)?;
+    // Checked and locked is the results directory: runs of other logs read the map's
+    // directory at the same time.
+    let mut job = job.with_output(results.to_path_buf());
+    job.preflight(true)?;
+    let map = open_map(&mut job, paths, &cb, projection.as_deref())?;
+    match_map(&job, map, &cb, projection, Feed::Log)
+}
+
 /// `camal match` on frames encoded elsewhere ([`Feed::Encoded`]): the map's files
 /// `paths`, the outputs in `results` (matches.csv, results.mcap, summary.json), the
 /// same answers and files as `camal match` on the pipeline's query traverse. `job`'s

@@ -158,6 +158,10 @@ def _as_messages(batch: dict) -> dict:
 _COLUMNS = ["path", "topic", "log_time", "schema_name", "schema_encoding", "message_encoding", "data"]
 
 
+def _select(table):
+    return table.select(_COLUMNS)
+
+
 def encode_logs(
     paths: Union[PathLike, Sequence[PathLike]],
     pipeline: PathLike,
@@ -174,7 +178,7 @@ def encode_logs(
 
     `paths`: MCAP logs and image folders, local or object-store URIs. `topics` selects
     channels (pushed down to the reader; default: every image channel). `actors`: the
-    size of the encoding pool (default: the cluster's CPUs less one). Keyword arguments
+    size of the encoding pool (default: one actor per CPU of the cluster). Keyword arguments
     override the pipeline file as `camal.Pipeline.load` does. The rows come in no
     particular order: `collect` sorts them into traverses.
     """
@@ -190,30 +194,35 @@ def encode_logs(
     read_args = {"num_cpus": 0.2}
     if logs:
         ds = ray.data.read_mcap(
-            logs, topics=set(topics) if topics else None, include_paths=True, ray_remote_args=read_args
+            logs, topics=set(topics) if topics else None, include_paths=True, **read_args
         )
-        parts.append(ds.select_columns(_COLUMNS))
+        # The columns the actors read (a map of its own would need a whole CPU: this
+        # one takes the read's share and is fused into the read tasks).
+        parts.append(ds.map_batches(_select, batch_format="pyarrow", **read_args))
     if folders:
         ds = ray.data.read_binary_files(
-            folders, include_paths=True, file_extensions=IMAGE_EXTENSIONS, ray_remote_args=read_args
+            folders, include_paths=True, file_extensions=IMAGE_EXTENSIONS, **read_args
         )
-        parts.append(ds.map_batches(_as_messages, batch_format="numpy", num_cpus=0.2))
+        parts.append(ds.map_batches(_as_messages, batch_format="numpy", **read_args))
     if not parts:
         raise ValueError("no logs or folders given")
     ds = parts[0] if len(parts) == 1 else parts[0].union(*parts[1:])
+    cpus = ray.cluster_resources().get("CPU", 1)
     if actors is None:
-        # A core is left to the reads (Ray Data lists and reads files in tasks of its
-        # own, which must find a CPU free while the actors run).
-        actors = max(1, int(ray.cluster_resources().get("CPU", 1)) - 1)
+        # One actor per CPU: each encodes one frame at a time on one core.
+        actors = max(1, int(cpus))
+    # The actors are started first and hold their CPUs for the whole run; Ray Data's
+    # file listing needs a whole CPU of its own and the reads a fifth each. The actors
+    # ask for what is left (logical CPUs: each still keeps a core busy), or the
+    # listing would wait for them forever.
+    per_actor = min(0.9, max(0.05, (cpus - 1.2) / actors))
     return ds.map_batches(
         _Encode,
         fn_constructor_kwargs={"pipeline": os.fspath(pipeline), "overrides": overrides},
         batch_size=batch_size,
         batch_format="numpy",
         concurrency=actors,
-        # One frame per core; 0.9 of a CPU each leaves room for the read tasks (with
-        # whole CPUs the actors would take every core and the reads never run).
-        num_cpus=0.9,
+        num_cpus=per_actor,
         # An actor that dies (a node lost, a worker killed) is restarted and its batch
         # retried: the dataset still comes out complete.
         max_restarts=-1,
@@ -383,37 +392,145 @@ def _match_log(group: dict, pipeline: str, overrides: dict, databases: List[str]
     return {"path": np.array([path], dtype=object), "summary": np.array([json.dumps(summary)], dtype=object)}
 
 
+def _local_log(p: str) -> str:
+    """A local path of a log (an object-store log downloaded into a temporary file)."""
+    if not _is_uri(p):
+        return p
+    import pyarrow.fs as pafs
+
+    fs, path = pafs.FileSystem.from_uri(p)
+    local = os.path.join(tempfile.mkdtemp(prefix="camal-log-"), os.path.basename(path))
+    if fs.get_file_info(path).type == pafs.FileType.Directory:
+        pafs.copy_files(p, local)
+    else:
+        with fs.open_input_stream(path) as src, open(local, "wb") as dst:
+            shutil.copyfileobj(src, dst, 1 << 20)
+    return local
+
+
+class _MatchLogs:
+    """A `map_batches` actor for whole logs: each row a log, run through the CLI's own
+    streaming pipeline (`Pipeline.match_log`) on one core."""
+
+    def __init__(self, pipeline: str, overrides: dict, databases: List[str], results: Dict[str, str]):
+        self.pipeline = camal.Pipeline.load(pipeline, **overrides)
+        self.databases = _fetched(databases)
+        self.results = results
+
+    def __call__(self, batch: dict) -> dict:
+        crash = os.environ.get("CAMAL_RAY_CRASH_ONCE")
+        if crash:
+            try:
+                os.remove(crash)
+            except FileNotFoundError:
+                pass
+            else:
+                os._exit(1)
+        import json
+
+        out = []
+        for path in batch["path"]:
+            path = str(path)
+            local, upload = _staged(self.results[path])
+            log = _local_log(path)
+            summary = self.pipeline.match_log(log, local, databases=self.databases, cores=1)
+            upload()
+            if log != path:
+                shutil.rmtree(os.path.dirname(log), ignore_errors=True)
+            out.append(json.dumps(summary))
+        return {"path": batch["path"], "summary": np.array(out, dtype=object)}
+
+
+def _size(p: str) -> int:
+    if _is_uri(p):
+        return 0
+    if os.path.isdir(p):
+        return sum(e.stat().st_size for e in os.scandir(p) if e.is_file())
+    return os.path.getsize(p)
+
+
 def match_logs(
     query_paths: Union[PathLike, Sequence[PathLike]],
     databases: Union[PathLike, Sequence[PathLike]],
     pipeline: PathLike,
     results: PathLike,
     topics: Optional[Iterable[str]] = None,
-    **kwargs,
+    *,
+    split: Optional[str] = None,
+    actors: Optional[int] = None,
+    batch_size: int = 16,
+    **overrides,
 ) -> Dict[str, dict]:
-    """Encodes the query logs on the cluster (`encode_logs`) and matches each, in a task
-    of its own, against the map (`databases`: one database file or its shards, local or
-    URIs): exact scores on every shard merged, the sequence stage (when the pipeline has
-    one) in frame order, and `matches.csv`, `results.mcap` and `summary.json` written to
-    `results/NAME/` (NAME: the log's file name less `.mcap`), equal to what
-    `camal match --query LOG` writes (its timing figures aside). Returns each log's
-    summary. Keyword arguments: `actors`, `batch_size`, and the pipeline overrides."""
+    """Matches query logs (MCAP logs or image folders, local or URIs) against a map
+    (`databases`: one database file or its shards, local or URIs) on the cluster, and
+    writes each log's `matches.csv`, `results.mcap` and `summary.json` to
+    `results/NAME/` (NAME: the log's file name less `.mcap`): what
+    `camal match --query LOG` writes, its timing figures aside. Returns each log's
+    summary (summary.json's contents).
+
+    `split` says how the work is spread:
+
+    - `"logs"`: a log per task, in a pool of actors, each running camal's own streaming
+      pipeline on one core. No frame leaves its actor: the least overhead, when there
+      are at least as many logs as actors.
+    - `"frames"`: every log's frames spread over the actors (`encode_logs`, batches
+      of `batch_size`), then a task per log (grouped by log) matches its frames in order:
+      exact scores on every shard merged into each query's top K, the sequence stage,
+      the outputs. For a few long logs on many cores.
+
+    The default is `"logs"` when there are at least as many logs as actors, else
+    `"frames"`. `actors`: the pool's size (default: one per CPU). Other keyword
+    arguments override the pipeline file. With `topics`, only those channels are read."""
     import json
 
-    overrides = {k: v for k, v in kwargs.items() if k not in ("actors", "batch_size")}
     logs = _listify(query_paths)
     dbs = _listify(databases)
     dirs = _results_dirs(logs, _norm(results))
-    ds = encode_logs(logs, pipeline, topics, **kwargs)
-    done = ds.groupby("path").map_groups(
+    ray = _ray()
+    cpus = ray.cluster_resources().get("CPU", 1)
+    if actors is None:
+        actors = max(1, int(cpus))
+    if split is None:
+        split = "logs" if len(logs) >= actors else "frames"
+    if split == "logs":
+        if topics:
+            overrides = {**overrides, "topics": list(topics)}
+        # Train (or load) the codebook once, here, so the actors only read it.
+        camal.Pipeline.load(pipeline, **overrides).encoder(threads=1)
+        # The longest logs first, so that the last one to finish is a short one.
+        order = sorted(logs, key=_size, reverse=True)
+        done = ray.data.from_items([{"path": p} for p in order], override_num_blocks=len(order)).map_batches(
+            _MatchLogs,
+            fn_constructor_kwargs={"pipeline": os.fspath(pipeline), "overrides": overrides, "databases": dbs,
+                                   "results": dirs},
+            batch_size=1,
+            batch_format="numpy",
+            concurrency=min(actors, len(logs)),
+            num_cpus=min(0.9, max(0.05, (cpus - 1.2) / actors)),
+            max_restarts=-1,
+            max_task_retries=-1,
+        )
+        return _summaries(done, logs, topics)
+    if split != "frames":
+        raise ValueError(f'split must be "logs" or "frames", not {split!r}')
+    selecting = sorted(k for k in ("every", "start", "end", "stamp") if k in overrides)
+    if selecting:
+        # Ray's reader gives every message by log time; the CLI's selections are its own.
+        raise ValueError(f"{', '.join(selecting)}: only with split=\"logs\" (the CLI's reader selects the frames)")
+    ds = encode_logs(logs, pipeline, topics, actors=actors, batch_size=batch_size, **overrides)
+    done = ds.groupby("path", num_partitions=len(logs)).map_groups(
         _match_log,
         batch_format="numpy",
         fn_kwargs={"pipeline": os.fspath(pipeline), "overrides": overrides, "databases": dbs, "results": dirs},
         num_cpus=1,
     )
-    out = {}
-    for row in done.take_all():
-        out[str(row["path"])] = json.loads(row["summary"])
+    return _summaries(done, logs, topics)
+
+
+def _summaries(done, logs: Sequence[str], topics) -> Dict[str, dict]:
+    import json
+
+    out = {str(row["path"]): json.loads(row["summary"]) for row in done.take_all()}
     for p in logs:
         if p not in out:
             raise camal.CamalError(f"{p}: no image frames (topics {sorted(topics) if topics else 'all'})")
