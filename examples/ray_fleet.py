@@ -4,7 +4,10 @@ the same logs through `camal match`, for the distribution's overhead.
 
     pip install ./python "ray[data]" aiohttp mcap
     cargo build --release
-    python examples/ray_fleet.py [--logs 6] [--actors 2]
+    python examples/ray_fleet.py [--logs 12 --repeat 3] [--actors 2] [--split logs|frames]
+
+It prints both runs' frames per second (in all and per actor) and whether every log's
+matches.csv is the same.
 
 On a real cluster, start Ray there (KubeRay, or `ray up cluster.yaml`), pass the logs'
 URIs (s3://bucket/drive-*.mcap: read_mcap reads them in place) and a pipeline, model
@@ -63,6 +66,8 @@ def main():
     ap.add_argument("--repeat", type=int, default=2, help="times each log repeats its stretch of the drive")
     ap.add_argument("--actors", type=int, default=None, help="encoding actors (default: one per CPU)")
     ap.add_argument("--cpus", type=int, default=None, help="logical CPUs of the local cluster")
+    ap.add_argument("--split", choices=["logs", "frames"], default=None,
+                    help="how camal.ray spreads the work (default: its own choice)")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="camal-fleet-"))
     logs = make_logs(work, args.logs, repeat=args.repeat)
@@ -89,7 +94,8 @@ def main():
     ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False)
     actors = args.actors or max(1, int(ray.cluster_resources()["CPU"]))  # camal.ray's default
     t = time.perf_counter()
-    summaries = camal.ray.match_logs(logs, shards, PIPELINE, work / "ray", actors=actors, output=work / "map")
+    summaries = camal.ray.match_logs(logs, shards, PIPELINE, work / "ray", actors=actors, split=args.split,
+                                     output=work / "map")
     ray_s = time.perf_counter() - t
     assert sum(s["queries"] for s in summaries.values()) == frames
     same = all((work / "ray" / p.stem / "matches.csv").read_bytes() == (work / "cli" / p.stem / "matches.csv").read_bytes()
@@ -97,7 +103,7 @@ def main():
     print(f"{len(logs)} logs, {frames} frames, map of {sum(len(camal.Database.open(s)) for s in shards)} references "
           f"in 2 shards; outputs in {work}")
     print(f"camal match, one log after the other: {frames / cli_s:7.1f} frames/s ({cli_s:.1f} s)")
-    print(f"camal.ray, {actors} actors:            {frames / ray_s:7.1f} frames/s ({ray_s:.1f} s), "
+    print(f"camal.ray, {actors} actors, split {args.split or 'default'}: {frames / ray_s:7.1f} frames/s ({ray_s:.1f} s), "
           f"{frames / ray_s / actors:.1f} per actor")
     print(f"ray / cli throughput: {cli_s / ray_s:.2f}; every matches.csv equal: {same}")
 

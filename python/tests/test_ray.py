@@ -172,3 +172,25 @@ def test_a_log_without_images_is_an_error(cluster, sharded):
                         actors=1, split="logs", output=out)
     with pytest.raises(ValueError, match="every: only with split"):
         cray.match_logs(LOGS, shards, PIPELINE, out / "none", actors=2, split="frames", every=2, output=out)
+
+
+def test_object_store_uris(cluster, sharded, tmp_path):
+    """Maps, logs and results as URIs (file:// here; s3:// goes through the same
+    pyarrow file systems): the same results as local paths."""
+    out, _ = sharded
+    store = tmp_path / "store"
+    (store / "logs").mkdir(parents=True)
+    (store / "logs" / "query.mcap").write_bytes((SAMPLE / "query.mcap").read_bytes())
+    uri = store.as_uri()
+    shards = cray.index(SAMPLE / "reference.mcap", PIPELINE, f"{uri}/map/reference.camaldb", shards=2, actors=1,
+                        output=out)
+    assert shards == [f"{uri}/map/reference-0{i}-of-02.camaldb" for i in range(2)]
+    assert all((store / "map" / f"reference-0{i}-of-02.camaldb").is_file() for i in range(2))
+    got = cray.match_logs([f"{uri}/logs/query.mcap"], shards, PIPELINE, f"{uri}/results", actors=1, split="logs",
+                          output=out)
+    local = cray.match_logs([SAMPLE / "query.mcap"], [store / "map" / Path(s).name for s in shards], PIPELINE,
+                            tmp_path / "local", actors=1, split="logs", output=out)
+    assert list(got) == [f"{uri}/logs/query.mcap"]
+    assert (store / "results" / "query" / "matches.csv").read_bytes() == \
+        (tmp_path / "local" / "query" / "matches.csv").read_bytes()
+    assert got[f"{uri}/logs/query.mcap"]["recall_at"] == local[str(SAMPLE / "query.mcap")]["recall_at"]

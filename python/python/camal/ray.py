@@ -269,7 +269,14 @@ def _staged(uri: str):
     local = tempfile.mkdtemp(prefix="camal-")
 
     def upload():
-        pafs.copy_files(local, uri)
+        fs, root = pafs.FileSystem.from_uri(uri)
+        fs.create_dir(root, recursive=True)
+        for name in sorted(os.listdir(local)):
+            # Not the output directory's lock file: it means nothing elsewhere.
+            if name.startswith(".") or not os.path.isfile(os.path.join(local, name)):
+                continue
+            with open(os.path.join(local, name), "rb") as src, fs.open_output_stream(f"{root}/{name}") as dst:
+                shutil.copyfileobj(src, dst, 1 << 20)
         shutil.rmtree(local, ignore_errors=True)
 
     return local, upload
@@ -277,7 +284,9 @@ def _staged(uri: str):
 
 def _fetched(paths: Sequence[str]) -> List[str]:
     """Local copies of the object-store files among `paths` (local ones as they are),
-    downloaded once per process."""
+    downloaded once per version (URI, size, modification time) on each node."""
+    import hashlib
+
     out = []
     for p in paths:
         if not _is_uri(p):
@@ -285,20 +294,26 @@ def _fetched(paths: Sequence[str]) -> List[str]:
             continue
         import pyarrow.fs as pafs
 
-        local = os.path.join(tempfile.gettempdir(), "camal-maps", str(abs(hash(p))), os.path.basename(p))
+        fs, path = pafs.FileSystem.from_uri(p)
+        info = fs.get_file_info(path)
+        if info.type != pafs.FileType.File:
+            raise camal.CamalError(f"{p}: no such map file")
+        key = hashlib.sha256(f"{p}|{info.size}|{info.mtime_ns}".encode()).hexdigest()[:16]
+        local = os.path.join(tempfile.gettempdir(), "camal-maps", key, os.path.basename(path))
         if not os.path.exists(local):
             os.makedirs(os.path.dirname(local), exist_ok=True)
-            fs, path = pafs.FileSystem.from_uri(p)
-            part = local + ".part"
+            part = f"{local}.{os.getpid()}.part"
             with fs.open_input_stream(path) as src, open(part, "wb") as dst:
                 shutil.copyfileobj(src, dst, 1 << 20)
-            idx = p.rsplit(".", 1)[0] + ".camalidx"
-            try:
-                ifs, ipath = pafs.FileSystem.from_uri(idx)
-                with ifs.open_input_stream(ipath) as src, open(local.rsplit(".", 1)[0] + ".camalidx", "wb") as dst:
+            # The index beside it, when there is one (a map with [index]); each file is
+            # renamed into place whole, so concurrent workers never read half of one.
+            ipath = path.rsplit(".", 1)[0] + ".camalidx"
+            if fs.get_file_info(ipath).type == pafs.FileType.File:
+                ilocal = local.rsplit(".", 1)[0] + ".camalidx"
+                ipart = f"{ilocal}.{os.getpid()}.part"
+                with fs.open_input_stream(ipath) as src, open(ipart, "wb") as dst:
                     shutil.copyfileobj(src, dst, 1 << 20)
-            except (FileNotFoundError, OSError):
-                pass
+                os.replace(ipart, ilocal)
             os.replace(part, local)
         out.append(local)
     return out
@@ -332,9 +347,13 @@ def index(
         indices.extend(range(offset, offset + len(e.topics)))
         offset += len(e.topics)
     target = os.fspath(map_path)
-    local_dir, upload = _staged(os.path.dirname(target) if not _is_uri(target) else target.rsplit("/", 1)[0])
+    if _is_uri(target):
+        parent, name = target.rsplit("/", 1)
+    else:
+        parent, name = os.path.dirname(os.path.abspath(target)), os.path.basename(target)
+    local_dir, upload = _staged(parent)
     written = camal.Pipeline.load(pipeline, **overrides).write_map(
-        os.path.join(local_dir, os.path.basename(target)),
+        os.path.join(local_dir, name),
         np.concatenate(desc),
         stamps,
         names=names,
@@ -342,8 +361,7 @@ def index(
         shards=shards,
     )
     upload()
-    base = os.path.dirname(target) if not _is_uri(target) else target.rsplit("/", 1)[0]
-    return [base + "/" + os.path.basename(w) if _is_uri(target) else os.fspath(w) for w in written]
+    return [f"{parent}/{os.path.basename(w)}" if _is_uri(target) else os.fspath(w) for w in written]
 
 
 def search_shards(shards: Sequence["camal.Database"], queries: np.ndarray, k: int = 10):
