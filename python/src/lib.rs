@@ -111,8 +111,8 @@ fn rows_of(a: &PyReadonlyArray2<'_, f32>, dim: usize, what: &str) -> PyResult<Ve
     Ok(a.iter().copied().collect())
 }
 
-fn check_len<T>(what: &str, v: &Option<Vec<T>>, n: usize) -> PyResult<()> {
-    match v.as_ref().map(Vec::len).filter(|&l| l != n) {
+fn check_len(what: &str, len: Option<usize>, n: usize) -> PyResult<()> {
+    match len.filter(|&l| l != n) {
         Some(len) => Err(PyValueError::new_err(format!("{what} has {len} entries for {n} descriptors"))),
         None => Ok(()),
     }
@@ -150,17 +150,11 @@ impl Pipeline {
         shards: usize,
     ) -> PyResult<Vec<PathBuf>> {
         let n = descriptors.as_array().nrows();
-        check_len("stamps_ns", &Some(stamps_ns.clone()), n)?;
-        check_len("names", &names, n)?;
-        check_len("frame_indices", &frame_indices, n)?;
+        check_len("stamps_ns", Some(stamps_ns.len()), n)?;
+        check_len("names", names.as_ref().map(Vec::len), n)?;
+        check_len("frame_indices", frame_indices.as_ref().map(Vec::len), n)?;
         let job = py.allow_threads(|| self.job(|_| {})).map_err(err)?;
-        let (cb, projection) = py
-            .allow_threads(|| -> camal::Result<_> {
-                let cb = Arc::new(job.codebook()?);
-                let projection = job.projection(&cb)?;
-                Ok((cb, projection))
-            })
-            .map_err(err)?;
+        let (cb, projection) = py.allow_threads(|| job.trained()).map_err(err)?;
         let mut db = job.new_database(&cb, projection.as_deref());
         let flat = rows_of(&descriptors, db.dim, "descriptors")?;
         for (i, row) in flat.chunks_exact(db.dim.max(1)).enumerate() {
@@ -232,9 +226,9 @@ impl Pipeline {
         if let Some(a) = attention.as_ref().filter(|a| a.len() != n) {
             return Err(PyValueError::new_err(format!("attention has {} entries for {n} descriptors", a.len())));
         }
-        check_len("stamps_ns", &Some(stamps_ns.clone()), n)?;
-        check_len("names", &names, n)?;
-        check_len("frame_indices", &frame_indices, n)?;
+        check_len("stamps_ns", Some(stamps_ns.len()), n)?;
+        check_len("names", names.as_ref().map(Vec::len), n)?;
+        check_len("frame_indices", frame_indices.as_ref().map(Vec::len), n)?;
         let times = times.map(|t| t.as_array().to_owned());
         if let Some(t) = &times {
             if t.dim() != (n, 3) {
@@ -268,13 +262,7 @@ impl Pipeline {
     #[pyo3(signature = (threads=None))]
     fn encoder(&self, py: Python<'_>, threads: Option<usize>) -> PyResult<Encoder> {
         let job = self.job.clone();
-        let (codebook, projection) = py
-            .allow_threads(|| -> camal::Result<_> {
-                let cb = Arc::new(job.codebook()?);
-                let projection = job.projection(&cb)?;
-                Ok((cb, projection))
-            })
-            .map_err(err)?;
+        let (codebook, projection) = py.allow_threads(|| job.trained()).map_err(err)?;
         let mut stages = StageEncoder::new(job.spec.clone());
         if let Some(t) = threads {
             stages.set_threads(t);

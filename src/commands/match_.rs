@@ -33,8 +33,7 @@ pub fn run(args: &MatchArgs) -> Result<()> {
     job.preflight(true)?;
     let out = job.output_dir()?;
     let paths = if args.database.is_empty() { vec![out.join("reference.camaldb")] } else { args.database.clone() };
-    let cb = Arc::new(job.codebook()?);
-    let projection = job.projection(&cb)?;
+    let (cb, projection) = job.trained()?;
     let map = open_map(&mut job, &paths, &cb, projection.as_deref())?;
     let outcome = match_map(&job, map, &cb, projection, Feed::Log)?;
     print_summary(&outcome.summary, args.json);
@@ -163,8 +162,7 @@ pub fn match_map(
 /// query traverse, with `job`'s codebook and projection read from its output directory
 /// (the map's). What a Ray worker runs for one log.
 pub fn match_log(job: Job, paths: &[PathBuf], results: &Path) -> Result<Outcome> {
-    let cb = Arc::new(job.codebook()?);
-    let projection = job.projection(&cb)?;
+    let (cb, projection) = job.trained()?;
     // Checked and locked is the results directory: runs of other logs read the map's
     // directory at the same time.
     let mut job = job.with_output(results.to_path_buf());
@@ -184,8 +182,7 @@ pub fn match_encoded(
     frames: &[EncodedFrame],
     descriptors: &[f32],
 ) -> Result<Outcome> {
-    let cb = Arc::new(job.codebook()?);
-    let projection = job.projection(&cb)?;
+    let (cb, projection) = job.trained()?;
     let mut job = job.with_output(results.to_path_buf());
     let map = open_map(&mut job, paths, &cb, projection.as_deref())?;
     let dim = match &map {

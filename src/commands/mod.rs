@@ -412,6 +412,14 @@ impl Job {
         Ok(p)
     }
 
+    /// The codebook and the projection (when the pipeline has one), as
+    /// [`Job::codebook`] and [`Job::projection`] give them.
+    pub fn trained(&self) -> Result<(Arc<Codebook>, Option<Arc<Projection>>)> {
+        let cb = Arc::new(self.codebook()?);
+        let projection = self.projection(&cb)?;
+        Ok((cb, projection))
+    }
+
     /// The pipeline's projection (None: full descriptors): the named file, or one
     /// trained on the reference traverse and cached in the output directory.
     pub fn projection(&self, cb: &Arc<Codebook>) -> Result<Option<Arc<Projection>>> {

@@ -95,6 +95,19 @@ class EncodedLog(NamedTuple):
     attention: List[bytes]
 
 
+def _fault_injection():
+    """For the tests: the first actor to find the file `CAMAL_RAY_CRASH_ONCE` names
+    removes it and dies mid-batch, as a killed worker would."""
+    crash = os.environ.get("CAMAL_RAY_CRASH_ONCE")
+    if crash:
+        try:
+            os.remove(crash)
+        except FileNotFoundError:
+            pass
+        else:
+            os._exit(1)
+
+
 class _Encode:
     """A `map_batches` actor: one pipeline, loaded once, encoding one frame at a time on
     one core (the pool gives the parallelism)."""
@@ -103,16 +116,7 @@ class _Encode:
         self.encoder = camal.Pipeline.load(pipeline, **overrides).encoder(threads=1)
 
     def __call__(self, batch: dict) -> dict:
-        # Fault injection for the tests: the first actor to find this file removes it
-        # and dies mid-batch, as a killed worker would.
-        crash = os.environ.get("CAMAL_RAY_CRASH_ONCE")
-        if crash:
-            try:
-                os.remove(crash)
-            except FileNotFoundError:
-                pass
-            else:
-                os._exit(1)
+        _fault_injection()
         keep = [i for i, s in enumerate(batch["schema_name"]) if s in IMAGE_SCHEMAS or s == _FILE]
         images = []
         for i in keep:
@@ -136,7 +140,7 @@ class _Encode:
             "log_time": batch["log_time"][keep],
             "descriptor": out["descriptors"],
             "stage_times": out["stage_times"],
-            "attention": np.array(out["attention"] + [b""], dtype=object)[:-1],
+            "attention": np.array(out["attention"], dtype=object),
         }
 
 
@@ -436,14 +440,7 @@ class _MatchLogs:
         self.results = results
 
     def __call__(self, batch: dict) -> dict:
-        crash = os.environ.get("CAMAL_RAY_CRASH_ONCE")
-        if crash:
-            try:
-                os.remove(crash)
-            except FileNotFoundError:
-                pass
-            else:
-                os._exit(1)
+        _fault_injection()
         import json
 
         out = []
