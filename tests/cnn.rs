@@ -412,3 +412,48 @@ fn strided_grouped_convolutions_match_the_naive_implementation() {
         }
     }
 }
+
+#[test]
+fn max_pooling_matches_a_naive_window_maximum() {
+    use camal::cnn::ops::{Pool, Shape};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut cases = 0;
+    for (h, w) in [(5, 5), (7, 11), (13, 6), (27, 27), (55, 55), (1, 9), (9, 2)] {
+        for k in 1..=4 {
+            for s in 1..=3 {
+                for p in 0..k.min(3) {
+                    for ceil in [false, true] {
+                        let pool = Pool { kh: k, kw: k + (s % 2), sh: s, sw: s + (k % 2), ph: p, pw: p, ceil };
+                        if pool.kh > h + 2 * p || pool.kw > w + 2 * p || pool.pw >= pool.kw {
+                            continue;
+                        }
+                        let xs = Shape { c: 3, h, w };
+                        let x = rand_vec(&mut rng, xs.len(), -3.0, 3.0);
+                        let os = pool.out_shape(xs);
+                        let mut out = vec![0f32; os.len()];
+                        let mut scratch = vec![0f32; pool.max_scratch(xs)];
+                        pool.max(&x, xs, &mut out, &mut scratch, 1 + cases % 3);
+                        for c in 0..xs.c {
+                            for oy in 0..os.h {
+                                for ox in 0..os.w {
+                                    let (y0, x0) =
+                                        ((oy * pool.sh) as isize - p as isize, (ox * pool.sw) as isize - p as isize);
+                                    let mut m = f32::NEG_INFINITY;
+                                    for y in y0.max(0)..(y0 + pool.kh as isize).min(h as isize) {
+                                        for xx in x0.max(0)..(x0 + pool.kw as isize).min(w as isize) {
+                                            m = m.max(x[c * h * w + y as usize * w + xx as usize]);
+                                        }
+                                    }
+                                    let got = out[(c * os.h + oy) * os.w + ox];
+                                    assert_eq!(got, m, "{pool:?} on {xs} at {c},{oy},{ox}");
+                                }
+                            }
+                        }
+                        cases += 1;
+                    }
+                }
+            }
+        }
+    }
+    assert!(cases > 100, "{cases} cases");
+}

@@ -280,9 +280,9 @@ impl Network {
             let xs = self.shape_of(node.inputs[0]);
             match &node.kernel {
                 Kernel::Conv(c) => c.forward(x, xs, out, &mut ws.col, threads),
-                Kernel::MaxPool(p) => p.max(x, xs, out, &mut ws.col),
-                Kernel::AvgPool(p) => p.avg(x, xs, out),
-                Kernel::Lrn(l) => l.forward(x, xs, out),
+                Kernel::MaxPool(p) => p.max(x, xs, out, &mut ws.col, threads),
+                Kernel::AvgPool(p) => p.avg(x, xs, out, threads),
+                Kernel::Lrn(l) => l.forward(x, xs, out, threads),
                 Kernel::Act(a) => {
                     out.copy_from_slice(x);
                     ops::apply(out, 0.0, *a);

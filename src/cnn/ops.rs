@@ -261,6 +261,16 @@ impl Conv {
         let (pt, pl) = (self.pad[0], self.pad[1]);
         let kk = self.kh * self.kw;
         let span = os.h * qw;
+        // Where each tap's run starts in the phase planes: the same for every channel.
+        let mut starts = [0usize; MAX_TAPS];
+        for ky in 0..self.kh {
+            for kx in 0..self.kw {
+                starts[ky * self.kw + kx] = ((ky % sh) * sw + kx % sw) * phase + (ky / sh) * qw + kx / sw;
+            }
+        }
+        // Where column 0 and column 1 of a row start within its row of phases, for
+        // stride 2: column ix lands in column phase (ix + pl) % 2 at (ix + pl) / 2.
+        let (even_at, odd_at) = ((pl % 2) * phase + pl / 2, ((1 + pl) % 2) * phase + pl.div_ceil(2));
         // `fresh`: the first channel in this buffer zeroes the padding; later
         // channels overwrite exactly the same interior positions.
         let compute = |c: usize, o: &mut [f32], buf: &mut [f32], fresh: bool| {
@@ -269,18 +279,27 @@ impl Conv {
                 planes.fill(0.0);
             }
             let src = &x[c * xs.plane()..(c + 1) * xs.plane()];
+            // Padded row py lies in row phase py % sh, at phase row py / sh: both kept
+            // as counters (an integer division per row costs as much as a small
+            // channel's arithmetic).
+            let (mut ry, mut qy) = (pt % sh, pt / sh);
             for y in 0..xs.h {
-                let py = y + pt;
                 let row = &src[y * xs.w..(y + 1) * xs.w];
-                let base = |cp: usize, first: usize| ((py % sh) * sw + cp) * phase + (py / sh) * qw + (first + pl) / sw;
+                let row_base = ry * sw * phase + qy * qw;
+                if ry + 1 == sh {
+                    ry = 0;
+                    qy += 1;
+                } else {
+                    ry += 1;
+                }
                 if sw == 1 {
-                    let b = base(0, 0);
+                    let b = row_base + pl;
                     planes[b..b + xs.w].copy_from_slice(row);
                 } else if sw == 2 && xs.w >= 2 {
                     // Columns 2j and 2j + 1 go to the two column phases: de-interleave
                     // as a plain loop over pairs, which the compiler turns into
                     // shuffles. The two runs lie in different phases, so are disjoint.
-                    let (s0, s1) = (base(pl % 2, 0), base((1 + pl) % 2, 1));
+                    let (s0, s1) = (row_base + even_at, row_base + odd_at);
                     let (a, b) = planes.split_at_mut(s0.max(s1));
                     let (lo, hi) = (&mut a[s0.min(s1)..], b);
                     let (d0, d1) = if s0 < s1 { (lo, hi) } else { (hi, lo) };
@@ -300,7 +319,7 @@ impl Conv {
                         if first >= xs.w {
                             continue;
                         }
-                        let dst = &mut planes[base(cp, first)..];
+                        let dst = &mut planes[row_base + cp * phase + (first + pl) / sw..];
                         for (d, v) in dst.iter_mut().zip(row[first..].iter().step_by(sw)) {
                             *d = *v;
                         }
@@ -310,13 +329,9 @@ impl Conv {
             let blocks = span.div_ceil(DW_BLOCK);
             let acc = &mut acc[..blocks * DW_BLOCK];
             let w = &self.weight[c * kk..(c + 1) * kk];
-            // Where each tap's run starts in the phase planes.
             let mut taps = [(0f32, 0usize); MAX_TAPS];
-            for ky in 0..self.kh {
-                for kx in 0..self.kw {
-                    let start = ((ky % sh) * sw + kx % sw) * phase + (ky / sh) * qw + kx / sw;
-                    taps[ky * self.kw + kx] = (w[ky * self.kw + kx], start);
-                }
+            for ((t, &wv), &start) in taps.iter_mut().zip(w).zip(&starts[..kk]) {
+                *t = (wv, start);
             }
             let taps = &taps[..kk];
             // Blocks of outputs held in registers while every tap is added, so the
@@ -456,40 +471,112 @@ impl Pool {
     }
 
     /// Max over each window, ignoring padding (Caffe). Separable: the window's rows
-    /// are first reduced at full width (vectorised), then each output takes the max
-    /// of its columns in that row.
-    pub fn max(&self, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut [f32]) {
+    /// are first reduced at full width, then the row maximum is split into its `sw`
+    /// column phases, so that every column tap of the interior outputs is one
+    /// contiguous, vectorised run; only the outputs whose window crosses an edge take
+    /// the max of their columns one by one.
+    pub fn max(&self, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut [f32], threads: usize) {
         let os = self.out_shape(xs);
-        let w = xs.w;
-        out.par_chunks_mut(os.plane()).zip(scratch.par_chunks_mut(w)).enumerate().for_each(|(c, (o, rowmax))| {
+        let (w, sw, pw) = (xs.w, self.sw, self.pw);
+        let qw = w.div_ceil(sw);
+        // Interior outputs: ox * sw >= pw and ox * sw + kw - pw <= w.
+        let lo = pw.div_ceil(sw).min(os.w);
+        let hi = if w + pw >= self.kw { ((w + pw - self.kw) / sw + 1).min(os.w) } else { 0 }.max(lo);
+        let per = self.max_scratch(Shape { c: 1, ..xs });
+        // f32::max, not `if v > m`: the compiler turns a conditional assignment into
+        // masked stores, which are microcoded (slow) on AMD CPUs.
+        let pmax = f32::max;
+        let first_tap = ((-(pw as isize)).rem_euclid(sw as isize) as usize, (-(pw as isize)).div_euclid(sw as isize));
+        let channel = |(c, (o, buf)): (usize, (&mut [f32], &mut [f32]))| {
+            let (rowmax, phases) = buf.split_at_mut(w);
             let plane = &x[c * xs.plane()..(c + 1) * xs.plane()];
             for oy in 0..os.h {
                 let y0 = (oy * self.sh).saturating_sub(self.ph);
                 let y1 = (oy * self.sh + self.kh - self.ph).min(xs.h);
-                rowmax.fill(f32::NEG_INFINITY);
-                for y in y0..y1 {
+                if y1 <= y0 {
+                    rowmax.fill(f32::NEG_INFINITY);
+                } else {
+                    rowmax.copy_from_slice(&plane[y0 * w..(y0 + 1) * w]);
+                }
+                for y in y0 + 1..y1 {
                     for (m, &v) in rowmax.iter_mut().zip(&plane[y * w..(y + 1) * w]) {
-                        *m = if v > *m { v } else { *m };
+                        *m = pmax(*m, v);
                     }
                 }
-                for (ox, ov) in o[oy * os.w..(oy + 1) * os.w].iter_mut().enumerate() {
-                    let x0 = (ox * self.sw).saturating_sub(self.pw);
-                    let x1 = (ox * self.sw + self.kw - self.pw).min(w);
-                    *ov = rowmax[x0..x1].iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+                let orow = &mut o[oy * os.w..(oy + 1) * os.w];
+                let edge = |ox: usize| {
+                    // A window past the last column (stride above the kernel, ceil
+                    // mode) is empty.
+                    let x1 = (ox * sw + self.kw - pw).min(w);
+                    let x0 = (ox * sw).saturating_sub(pw).min(x1);
+                    rowmax[x0..x1].iter().fold(f32::NEG_INFINITY, |m, &v| pmax(m, v))
+                };
+                for ox in (0..lo).chain(hi..os.w) {
+                    orow[ox] = edge(ox);
+                }
+                if lo == hi {
+                    continue;
+                }
+                let rows: &[f32] = if sw == 1 {
+                    rowmax
+                } else {
+                    let (even, odd) = phases.split_at_mut(qw);
+                    if sw == 2 {
+                        // A plain loop over pairs, which the compiler turns into shuffles.
+                        for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(rowmax.chunks_exact(2)) {
+                            *e = pair[0];
+                            *o = pair[1];
+                        }
+                        if w % 2 == 1 {
+                            even[w / 2] = rowmax[w - 1];
+                        }
+                    } else {
+                        for (cp, d) in phases.chunks_exact_mut(qw).enumerate() {
+                            for (v, s) in d.iter_mut().zip(rowmax[cp.min(w)..].iter().step_by(sw)) {
+                                *v = *s;
+                            }
+                        }
+                    }
+                    phases
+                };
+                let stride = if sw == 1 { 0 } else { qw };
+                let dst = &mut orow[lo..hi];
+                // Tap k of output ox reads column ox * sw + k - pw: phase (k - pw) mod
+                // sw, element ox + (k - pw) div sw, stepped from tap 0's.
+                let (mut cp, mut shift) = first_tap;
+                for k in 0..self.kw {
+                    let start = (cp * stride) as isize + lo as isize + shift;
+                    let src = &rows[start as usize..start as usize + (hi - lo)];
+                    if k == 0 {
+                        dst.copy_from_slice(src);
+                    } else {
+                        dst.iter_mut().zip(src).for_each(|(m, &v)| *m = pmax(*m, v));
+                    }
+                    cp += 1;
+                    if cp == sw {
+                        cp = 0;
+                        shift += 1;
+                    }
                 }
             }
-        });
+        };
+        let scratch = &mut scratch[..per * xs.c];
+        if threads > 1 {
+            out.par_chunks_mut(os.plane()).zip(scratch.par_chunks_mut(per)).enumerate().for_each(channel);
+        } else {
+            out.chunks_mut(os.plane()).zip(scratch.chunks_mut(per)).enumerate().for_each(channel);
+        }
     }
 
-    /// Scratch floats [`Pool::max`] needs: one row per channel.
+    /// Scratch floats [`Pool::max`] needs: a row and its column phases per channel.
     pub fn max_scratch(&self, x: Shape) -> usize {
-        x.c * x.w
+        x.c * (x.w + self.sw * x.w.div_ceil(self.sw))
     }
 
     /// Mean over each window, dividing by the window clipped to the padded input (Caffe).
-    pub fn avg(&self, x: &[f32], xs: Shape, out: &mut [f32]) {
+    pub fn avg(&self, x: &[f32], xs: Shape, out: &mut [f32], threads: usize) {
         let os = self.out_shape(xs);
-        out.par_chunks_mut(os.plane()).enumerate().for_each(|(c, o)| {
+        let channel = |(c, o): (usize, &mut [f32])| {
             let plane = &x[c * xs.plane()..(c + 1) * xs.plane()];
             for oy in 0..os.h {
                 let ys = (oy * self.sh) as isize - self.ph as isize;
@@ -507,7 +594,12 @@ impl Pool {
                     o[oy * os.w + ox] = s / size;
                 }
             }
-        });
+        };
+        if threads > 1 {
+            out.par_chunks_mut(os.plane()).enumerate().for_each(channel);
+        } else {
+            out.chunks_mut(os.plane()).enumerate().for_each(channel);
+        }
     }
 }
 
@@ -524,11 +616,11 @@ impl Lrn {
     /// Per output channel: the window's sum of squares accumulated plane-wise (so it
     /// vectorises), then the scale; beta 0.75 (every CaffeNet) as square roots
     /// instead of `powf`.
-    pub fn forward(&self, x: &[f32], xs: Shape, out: &mut [f32]) {
+    pub fn forward(&self, x: &[f32], xs: Shape, out: &mut [f32], threads: usize) {
         let pre = (self.size - 1) / 2;
         let n = xs.plane();
         let a = self.alpha / self.size as f32;
-        out.par_chunks_mut(n).enumerate().for_each(|(c, o)| {
+        let channel = |(c, o): (usize, &mut [f32])| {
             let lo = c.saturating_sub(pre);
             let hi = (c + self.size - pre).min(xs.c);
             o.fill(0.0);
@@ -548,6 +640,11 @@ impl Lrn {
                     *s = v * (self.k + a * *s).powf(-self.beta);
                 }
             }
-        });
+        };
+        if threads > 1 {
+            out.par_chunks_mut(n).enumerate().for_each(channel);
+        } else {
+            out.chunks_mut(n).enumerate().for_each(channel);
+        }
     }
 }
