@@ -133,8 +133,14 @@ impl Conv {
                 // Column blocks small enough that the block's output is still in cache
                 // when its bias and activation are applied: one pass over memory
                 // instead of two, which is most of the time of the large, shallow
-                // layers.
-                let nb = if ocg * n <= EPILOGUE_FLOATS { n } else { (EPILOGUE_FLOATS / ocg).max(256) / 16 * 16 };
+                // layers. As many blocks as a multiple of the threads, of even sizes:
+                // a short last block left one thread idle for most of the layer.
+                let nb = if ocg * n <= EPILOGUE_FLOATS {
+                    n
+                } else {
+                    let blocks = n.div_ceil((EPILOGUE_FLOATS / ocg).max(256)).next_multiple_of(threads.max(1));
+                    n.div_ceil(blocks).next_multiple_of(16)
+                };
                 let bias = &self.bias[g * ocg..(g + 1) * ocg];
                 if nb >= n {
                     crate::gemm::sgemm(ocg, n, k, w, rhs, dst, threads);
@@ -342,7 +348,7 @@ impl Conv {
                 for &(wv, start) in taps {
                     let p = &planes[start + i0..start + i0 + DW_BLOCK];
                     for (a, &v) in a.iter_mut().zip(p) {
-                        *a += wv * v;
+                        *a = fused_mul_add(v, wv, *a);
                     }
                 }
                 out.copy_from_slice(&a);
@@ -422,6 +428,19 @@ fn valid_range(ow: usize, stride: usize, off: isize, w: usize) -> (usize, usize)
     let lo = (lo as usize).min(ow);
     let hi = (hi.max(0) as usize).max(lo);
     (lo, hi)
+}
+
+/// `v * w + acc`, rounded once where the CPU has a fused multiply-add the build may
+/// use (x86-64-v3, every aarch64): half the arithmetic instructions of the depthwise
+/// inner loop. Elsewhere `mul_add` would be a library call, so it is a plain multiply
+/// and add.
+#[inline(always)]
+fn fused_mul_add(v: f32, w: f32, acc: f32) -> f32 {
+    if cfg!(any(target_feature = "fma", target_arch = "aarch64")) {
+        v.mul_add(w, acc)
+    } else {
+        acc + w * v
+    }
 }
 
 /// Adds a bias and applies an activation in place.
