@@ -348,7 +348,7 @@ impl Conv {
                 for &(wv, start) in taps {
                     let p = &planes[start + i0..start + i0 + DW_BLOCK];
                     for (a, &v) in a.iter_mut().zip(p) {
-                        *a = fused_mul_add(v, wv, *a);
+                        *a += wv * v;
                     }
                 }
                 out.copy_from_slice(&a);
@@ -428,19 +428,6 @@ fn valid_range(ow: usize, stride: usize, off: isize, w: usize) -> (usize, usize)
     let lo = (lo as usize).min(ow);
     let hi = (hi.max(0) as usize).max(lo);
     (lo, hi)
-}
-
-/// `v * w + acc`, rounded once where the CPU has a fused multiply-add the build may
-/// use (x86-64-v3, every aarch64): half the arithmetic instructions of the depthwise
-/// inner loop. Elsewhere `mul_add` would be a library call, so it is a plain multiply
-/// and add.
-#[inline(always)]
-fn fused_mul_add(v: f32, w: f32, acc: f32) -> f32 {
-    if cfg!(any(target_feature = "fma", target_arch = "aarch64")) {
-        v.mul_add(w, acc)
-    } else {
-        acc + w * v
-    }
 }
 
 /// Adds a bias and applies an activation in place.
