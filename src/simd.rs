@@ -75,7 +75,7 @@ pub fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
 /// Transposes the 8x8 tile at `src` (row stride `ss`) into `dst` (row stride `ds`).
 #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
 #[inline(always)]
-unsafe fn transpose_tile(src: *const f32, ss: usize, dst: *mut f32, ds: usize) {
+pub(crate) unsafe fn transpose_tile(src: *const f32, ss: usize, dst: *mut f32, ds: usize) {
     use std::arch::x86_64::*;
     // SAFETY (whole body): the caller guarantees 8 readable rows of 8 floats at `src`
     // and 8 writable rows at `dst`.

@@ -457,3 +457,62 @@ fn max_pooling_matches_a_naive_window_maximum() {
     }
     assert!(cases > 100, "{cases} cases");
 }
+
+#[test]
+fn depthwise_convolutions_match_the_naive_implementation() {
+    // The channel-block kernel: full and partial blocks of 8 channels, rows narrower
+    // than a transpose tile and not a multiple of it, the unrolled 3x3 and 5x5 taps
+    // and the general path (1x1, 7x7), strides 1 to 3, asymmetric padding, every
+    // activation, on 1, 2 and 3 threads (channel blocks split between them).
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
+    let cases = [
+        // (c, h, w, k, s, pad, activation)
+        (8, 14, 14, 3, 1, [1, 1, 1, 1], Activation::Relu6),
+        (24, 28, 28, 3, 2, [0, 0, 1, 1], Activation::Relu),
+        (13, 9, 6, 3, 1, [1, 1, 1, 1], Activation::None),
+        (19, 17, 29, 5, 2, [1, 2, 2, 1], Activation::Relu6),
+        (16, 12, 8, 5, 1, [2, 2, 2, 2], Activation::None),
+        (5, 11, 13, 7, 3, [3, 0, 2, 3], Activation::Relu),
+        (40, 7, 9, 1, 1, [0; 4], Activation::Relu6),
+        (12, 5, 3, 3, 2, [1, 1, 1, 1], Activation::None),
+    ];
+    for (case, &(c, h, w, k, s, pad, act)) in cases.iter().enumerate() {
+        let w0 = rand_vec(&mut rng, c * 3, -0.5, 0.5);
+        let wt = rand_vec(&mut rng, c * k * k, -0.5, 0.5);
+        let b = rand_vec(&mut rng, c, -0.2, 0.2);
+        let x = rand_vec(&mut rng, 3 * h * w, -1.0, 1.0);
+        let spec = NetworkSpec {
+            name: "depthwise".into(),
+            input: InputSpec { height: h, width: w, channel_order: ChannelOrder::Rgb, mean: [0.0; 3], std: [1.0; 3] },
+            layers: vec![
+                conv("p", "input", c, 1, 1, Padding::Explicit([0; 4]), 1, false, false, Activation::None),
+                conv("d", "p", c, k, s, Padding::Explicit(pad), c, true, false, act),
+            ],
+        };
+        let mut weights = MapWeights(HashMap::from([
+            ("p.weight".to_string(), (vec![c, 3, 1, 1], w0.clone())),
+            ("d.weight".to_string(), (vec![c, 1, k, k], wt.clone())),
+            ("d.bias".to_string(), (vec![c], b.clone())),
+        ]));
+        let (x1, _) = naive_conv(&x, (3, h, w), &w0, None, c, 1, 1, [0; 4], 1);
+        let (mut expect, _) = naive_conv(&x1, (c, h, w), &wt, Some(&b), c, k, s, pad, c);
+        for v in &mut expect {
+            *v = match act {
+                Activation::None => *v,
+                Activation::Relu => v.max(0.0),
+                Activation::Relu6 => v.clamp(0.0, 6.0),
+            };
+        }
+        let net = Network::build(&spec, &mut weights, h, w, &["d".to_string()]).unwrap_or_else(|e| panic!("{e}"));
+        let mut ws = net.workspace();
+        for threads in [1, 2, 3] {
+            ws.input_mut().copy_from_slice(&x);
+            net.forward(&mut ws, threads);
+            let got = ws.value(net.layer_id("d").unwrap());
+            assert_eq!(got.len(), expect.len(), "case {case}");
+            for (i, (a, e)) in got.iter().zip(&expect).enumerate() {
+                assert!((a - e).abs() <= 1e-5 * e.abs().max(1.0), "case {case} threads {threads} [{i}]: {a} vs {e}");
+            }
+        }
+    }
+}

@@ -6,6 +6,7 @@
 //! forward pass allocates nothing.
 
 pub mod caffe;
+mod depthwise;
 pub mod model;
 pub mod ops;
 pub mod preprocess;

@@ -1,4 +1,4 @@
-//! The numeric kernels: convolution (im2col + GEMM, or a direct depthwise loop),
+//! The numeric kernels: convolution (im2col + GEMM; depthwise ones in [`super::depthwise`]),
 //! pooling, LRN, activations. All work on one CHW image and write into buffers the
 //! caller owns, so a forward pass allocates nothing.
 
@@ -60,7 +60,7 @@ impl Conv {
         }
     }
 
-    fn is_depthwise(&self) -> bool {
+    pub(crate) fn is_depthwise(&self) -> bool {
         self.groups > 1 && self.groups == self.in_c && self.groups == self.out_c && self.kh * self.kw <= MAX_TAPS
     }
 
@@ -71,7 +71,7 @@ impl Conv {
     /// Scratch (im2col) floats this convolution needs for input shape `x`.
     pub fn scratch_len(&self, x: Shape) -> usize {
         if self.is_depthwise() {
-            self.depthwise_scratch(x) * x.c
+            super::depthwise::scratch_len(self, x)
         } else if self.is_pointwise() {
             0
         } else {
@@ -101,7 +101,7 @@ impl Conv {
     pub fn forward(&self, x: &[f32], xs: Shape, out: &mut [f32], col: &mut [f32], threads: usize) {
         let os = self.out_shape(xs);
         if self.is_depthwise() {
-            self.depthwise(x, xs, out, os, col, threads);
+            super::depthwise::forward(self, x, xs, out, col, threads);
         } else {
             let icg = self.in_c / self.groups;
             let ocg = self.out_c / self.groups;
@@ -236,149 +236,6 @@ impl Conv {
             col.chunks_mut(n).enumerate().for_each(fill);
         }
     }
-
-    /// Geometry of the padded, phase-split copy of one input channel that the
-    /// depthwise kernel reads: `(phase rows, phase cols)`; `sh * sw` phases.
-    fn depthwise_layout(&self, x: Shape) -> (usize, usize) {
-        let o = self.out_shape(x);
-        let rows = ((o.h - 1) * self.sh + self.kh).max(x.h + self.pad[0]);
-        let cols = ((o.w - 1) * self.sw + self.kw).max(x.w + self.pad[1]);
-        // One spare phase row: a tap's sweep runs over whole padded rows.
-        (rows.div_ceil(self.sh) + 1, cols.div_ceil(self.sw))
-    }
-
-    fn depthwise_scratch(&self, x: Shape) -> usize {
-        let (qh, qw) = self.depthwise_layout(x);
-        let o = self.out_shape(x);
-        // Slack of a block after the planes and the accumulator: the kernel runs
-        // whole blocks past the end (those outputs are discarded).
-        self.sh * self.sw * qh * qw + DW_BLOCK + o.h * qw + DW_BLOCK
-    }
-
-    /// Depthwise convolution. Each channel is copied into a zero-padded buffer split
-    /// into stride phases (`row % sh`, `col % sw`), so a kernel tap reads one
-    /// contiguous run for all outputs at once: the inner loop is a single long
-    /// vectorisable `acc += w * in` over `oh` padded rows, with no bounds checks.
-    fn depthwise(&self, x: &[f32], xs: Shape, out: &mut [f32], os: Shape, scratch: &mut [f32], threads: usize) {
-        let (qh, qw) = self.depthwise_layout(xs);
-        let (sh, sw) = (self.sh, self.sw);
-        let phase = qh * qw;
-        let per = self.depthwise_scratch(xs);
-        let (pt, pl) = (self.pad[0], self.pad[1]);
-        let kk = self.kh * self.kw;
-        let span = os.h * qw;
-        // Where each tap's run starts in the phase planes: the same for every channel.
-        let mut starts = [0usize; MAX_TAPS];
-        for ky in 0..self.kh {
-            for kx in 0..self.kw {
-                starts[ky * self.kw + kx] = ((ky % sh) * sw + kx % sw) * phase + (ky / sh) * qw + kx / sw;
-            }
-        }
-        // Where column 0 and column 1 of a row start within its row of phases, for
-        // stride 2: column ix lands in column phase (ix + pl) % 2 at (ix + pl) / 2.
-        let (even_at, odd_at) = ((pl % 2) * phase + pl / 2, ((1 + pl) % 2) * phase + pl.div_ceil(2));
-        // `fresh`: the first channel in this buffer zeroes the padding; later
-        // channels overwrite exactly the same interior positions.
-        let compute = |c: usize, o: &mut [f32], buf: &mut [f32], fresh: bool| {
-            let (planes, acc) = buf.split_at_mut(sh * sw * phase + DW_BLOCK);
-            if fresh {
-                planes.fill(0.0);
-            }
-            let src = &x[c * xs.plane()..(c + 1) * xs.plane()];
-            // Padded row py lies in row phase py % sh, at phase row py / sh: both kept
-            // as counters (an integer division per row costs as much as a small
-            // channel's arithmetic).
-            let (mut ry, mut qy) = (pt % sh, pt / sh);
-            for y in 0..xs.h {
-                let row = &src[y * xs.w..(y + 1) * xs.w];
-                let row_base = ry * sw * phase + qy * qw;
-                if ry + 1 == sh {
-                    ry = 0;
-                    qy += 1;
-                } else {
-                    ry += 1;
-                }
-                if sw == 1 {
-                    let b = row_base + pl;
-                    planes[b..b + xs.w].copy_from_slice(row);
-                } else if sw == 2 && xs.w >= 2 {
-                    // Columns 2j and 2j + 1 go to the two column phases: de-interleave
-                    // as a plain loop over pairs, which the compiler turns into
-                    // shuffles. The two runs lie in different phases, so are disjoint.
-                    let (s0, s1) = (row_base + even_at, row_base + odd_at);
-                    let (a, b) = planes.split_at_mut(s0.max(s1));
-                    let (lo, hi) = (&mut a[s0.min(s1)..], b);
-                    let (d0, d1) = if s0 < s1 { (lo, hi) } else { (hi, lo) };
-                    let pairs = xs.w / 2;
-                    let (d0, d1) = (&mut d0[..xs.w - pairs], &mut d1[..pairs]);
-                    for ((e, o), pair) in d0.iter_mut().zip(d1.iter_mut()).zip(row.chunks_exact(2)) {
-                        *e = pair[0];
-                        *o = pair[1];
-                    }
-                    if xs.w % 2 == 1 {
-                        d0[pairs] = row[xs.w - 1];
-                    }
-                } else {
-                    for cp in 0..sw {
-                        // Input columns landing in column phase cp: (ix + pl) % sw == cp.
-                        let first = (cp + sw - pl % sw) % sw;
-                        if first >= xs.w {
-                            continue;
-                        }
-                        let dst = &mut planes[row_base + cp * phase + (first + pl) / sw..];
-                        for (d, v) in dst.iter_mut().zip(row[first..].iter().step_by(sw)) {
-                            *d = *v;
-                        }
-                    }
-                }
-            }
-            let blocks = span.div_ceil(DW_BLOCK);
-            let acc = &mut acc[..blocks * DW_BLOCK];
-            let w = &self.weight[c * kk..(c + 1) * kk];
-            let mut taps = [(0f32, 0usize); MAX_TAPS];
-            for ((t, &wv), &start) in taps.iter_mut().zip(w).zip(&starts[..kk]) {
-                *t = (wv, start);
-            }
-            let taps = &taps[..kk];
-            // Blocks of outputs held in registers while every tap is added, so the
-            // accumulator is stored once instead of once per tap.
-            for (b, out) in acc.chunks_exact_mut(DW_BLOCK).enumerate() {
-                let i0 = b * DW_BLOCK;
-                let mut a = [0f32; DW_BLOCK];
-                for &(wv, start) in taps {
-                    let p = &planes[start + i0..start + i0 + DW_BLOCK];
-                    for (a, &v) in a.iter_mut().zip(p) {
-                        *a += wv * v;
-                    }
-                }
-                out.copy_from_slice(&a);
-            }
-            // Out of the padded rows with bias and activation in one pass.
-            let (b, act) = (self.bias[c], self.act);
-            for (orow, arow) in o.chunks_exact_mut(os.w).zip(acc.chunks(qw)) {
-                match act {
-                    Activation::None => orow.iter_mut().zip(arow).for_each(|(o, &a)| *o = a + b),
-                    Activation::Relu => orow.iter_mut().zip(arow).for_each(|(o, &a)| *o = (a + b).max(0.0)),
-                    Activation::Relu6 => orow.iter_mut().zip(arow).for_each(|(o, &a)| *o = (a + b).clamp(0.0, 6.0)),
-                }
-            }
-        };
-        // One scratch buffer per group of channels, reused channel after channel so it
-        // stays in cache.
-        let groups = threads.clamp(1, xs.c);
-        let per_group = xs.c.div_ceil(groups);
-        let run = |(g, (o, buf)): (usize, (&mut [f32], &mut [f32]))| {
-            for (i, o) in o.chunks_mut(os.plane()).enumerate() {
-                compute(g * per_group + i, o, &mut *buf, i == 0);
-            }
-        };
-        let scratch = &mut scratch[..per * groups];
-        if groups > 1 {
-            out.par_chunks_mut(os.plane() * per_group).zip(scratch.par_chunks_mut(per)).enumerate().for_each(run);
-        } else {
-            out.chunks_mut(os.plane() * per_group).zip(scratch.chunks_mut(per)).enumerate().for_each(run);
-        }
-    }
 }
 
 /// Splits each row of `x` into its `sw` column phases: `phases[c][y][cp][j]` is
@@ -413,11 +270,8 @@ unsafe impl Sync for SendPtr {}
 /// it is in cache (256 KiB).
 const EPILOGUE_FLOATS: usize = 1 << 16;
 
-/// Outputs the depthwise kernel keeps in registers at a time.
-const DW_BLOCK: usize = 32;
-
-/// The largest depthwise kernel (taps) the direct kernel handles; larger ones go
-/// through im2col and GEMM.
+/// The largest depthwise kernel (taps) the direct kernel ([`super::depthwise`])
+/// handles; larger ones go through im2col and GEMM.
 pub const MAX_TAPS: usize = 49;
 
 /// The output columns `lo..hi` whose input column `ox * stride + off` lies in `0..w`.

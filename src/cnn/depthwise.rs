@@ -1,0 +1,262 @@
+//! Depthwise convolution over blocks of eight channels (NCHW8c inside the kernel).
+//!
+//! Each block of eight channels is transposed into a zero-padded, channel-innermost
+//! buffer (`[row][col][8]`), so one vector holds one position of all eight channels:
+//! a tap is a multiply and an add of whole vectors at any stride, with no per-channel
+//! padding, copies or loop overhead (which dominated the small, late layers when the
+//! kernel vectorised along a channel's rows), and the result is transposed back.
+//!
+//! Every output is `((0 + w0 x0) + w1 x1) + ...` over the taps in row-major order,
+//! padding taps included, then `+ bias` and the activation: exactly the sums of the
+//! previous, per-channel kernel, so recognition results do not move.
+
+use rayon::prelude::*;
+
+use super::ops::{Conv, Shape};
+use super::spec::Activation;
+
+/// Channels per block: one AVX register of f32.
+pub const LANES: usize = 8;
+
+/// The most threads a depthwise layer uses (each needs its own buffer).
+const MAX_THREADS: usize = 16;
+
+/// The padded buffer's geometry for input `x`: `(rows, cols)`.
+fn padded(conv: &Conv, x: Shape, o: Shape) -> (usize, usize) {
+    let rows = ((o.h - 1) * conv.sh + conv.kh).max(x.h + conv.pad[0]);
+    let cols = ((o.w - 1) * conv.sw + conv.kw).max(x.w + conv.pad[1]);
+    (rows, cols)
+}
+
+/// Floats of one thread's buffers: the padded input block and an output row.
+fn per_thread(conv: &Conv, x: Shape) -> usize {
+    let o = conv.out_shape(x);
+    let (rows, cols) = padded(conv, x, o);
+    (rows * cols + o.w) * LANES
+}
+
+/// Scratch floats a depthwise layer needs.
+pub fn scratch_len(conv: &Conv, x: Shape) -> usize {
+    per_thread(conv, x) * x.c.div_ceil(LANES).min(MAX_THREADS)
+}
+
+/// Runs depthwise `conv` on CHW `x` into CHW `out`, channel blocks spread over up to
+/// `threads` threads.
+pub fn forward(conv: &Conv, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut [f32], threads: usize) {
+    let os = conv.out_shape(xs);
+    let blocks = xs.c.div_ceil(LANES);
+    let per = per_thread(conv, xs);
+    let workers = threads.clamp(1, blocks.min(MAX_THREADS));
+    let per_worker = blocks.div_ceil(workers);
+    let chunk = per_worker * LANES * os.plane();
+    let run = |(w, (o, buf)): (usize, (&mut [f32], &mut [f32]))| {
+        let (inp, acc) = buf.split_at_mut(per - os.w * LANES);
+        // The padding stays zero from block to block: only the interior is rewritten.
+        inp.fill(0.0);
+        for (i, o) in o.chunks_mut(LANES * os.plane()).enumerate() {
+            let c0 = (w * per_worker + i) * LANES;
+            block(conv, x, xs, c0, o, os, inp, acc);
+        }
+    };
+    let scratch = &mut scratch[..per * workers];
+    let out = &mut out[..xs.c * os.plane()];
+    if workers > 1 {
+        out.par_chunks_mut(chunk).zip(scratch.par_chunks_mut(per)).enumerate().for_each(run);
+    } else {
+        out.chunks_mut(chunk).zip(scratch.chunks_mut(per)).enumerate().for_each(run);
+    }
+}
+
+/// Channels `c0 .. c0 + 8` (fewer at the end; `out` holds theirs). Input rows are
+/// interleaved as the output rows come to need them and each output row goes back to
+/// CHW as soon as it is done, so both are still in L1 when read again, whatever the
+/// size of the plane.
+#[allow(clippy::too_many_arguments)]
+fn block(conv: &Conv, x: &[f32], xs: Shape, c0: usize, out: &mut [f32], os: Shape, inp: &mut [f32], acc: &mut [f32]) {
+    let nc = LANES.min(xs.c - c0);
+    let (_, cols) = padded(conv, xs, os);
+    let (pt, pl) = (conv.pad[0], conv.pad[1]);
+    let src = &x[c0 * xs.plane()..(c0 + nc) * xs.plane()];
+    // Weights and bias as vectors over the block's channels (missing lanes zero).
+    let kk = conv.kh * conv.kw;
+    let mut w = [[0f32; LANES]; super::ops::MAX_TAPS];
+    let mut bias = [0f32; LANES];
+    for c in 0..nc {
+        for (t, w) in w[..kk].iter_mut().enumerate() {
+            w[c] = conv.weight[(c0 + c) * kk + t];
+        }
+        bias[c] = conv.bias[c0 + c];
+    }
+    let w = &w[..kk];
+    let row = &mut acc[..os.w * LANES];
+    let mut filled = 0;
+    for oy in 0..os.h {
+        // Output row oy reads padded rows oy * sh .. oy * sh + kh: input rows below
+        // oy * sh + kh - pt.
+        let need = (oy * conv.sh + conv.kh).saturating_sub(pt).min(xs.h);
+        while filled < need {
+            let dst = &mut inp[((filled + pt) * cols + pl) * LANES..][..xs.w * LANES];
+            interleave(src, xs.plane(), filled * xs.w, xs.w, nc, dst);
+            filled += 1;
+        }
+        // Square 3x3 and 5x5 kernels (every depthwise layer of MobileNets and
+        // EfficientNets) with their taps unrolled at compile time.
+        match (conv.kh, conv.kw) {
+            (3, 3) => output_row::<3>(conv, inp, cols, oy, os.w, w, &bias, row),
+            (5, 5) => output_row::<5>(conv, inp, cols, oy, os.w, w, &bias, row),
+            _ => output_row::<0>(conv, inp, cols, oy, os.w, w, &bias, row),
+        }
+        deinterleave(row, os.w, nc, &mut out[oy * os.w..], os.plane());
+    }
+}
+
+/// Output row `oy` (`ow` positions) into `row`; `K` > 0: the kernel is K x K.
+#[allow(clippy::too_many_arguments)]
+fn output_row<const K: usize>(
+    conv: &Conv,
+    inp: &[f32],
+    cols: usize,
+    oy: usize,
+    ow: usize,
+    w: &[[f32; LANES]],
+    bias: &[f32; LANES],
+    row: &mut [f32],
+) {
+    let mut ox = 0;
+    // Eight positions at a time: eight independent add chains, enough to hide the
+    // adds' latency; then four and one for the rest of the row.
+    while ox + 8 <= ow {
+        taps::<8, K>(conv, inp, cols, oy, ox, w, bias, row);
+        ox += 8;
+    }
+    while ox + 4 <= ow {
+        taps::<4, K>(conv, inp, cols, oy, ox, w, bias, row);
+        ox += 4;
+    }
+    while ox < ow {
+        taps::<1, K>(conv, inp, cols, oy, ox, w, bias, row);
+        ox += 1;
+    }
+}
+
+/// `P` outputs of row `oy` from column `ox`, written (with bias and activation) into
+/// `row` at `ox`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn taps<const P: usize, const K: usize>(
+    conv: &Conv,
+    inp: &[f32],
+    cols: usize,
+    oy: usize,
+    ox: usize,
+    w: &[[f32; LANES]],
+    bias: &[f32; LANES],
+    row: &mut [f32],
+) {
+    let (kh, kw) = if K > 0 { (K, K) } else { (conv.kh, conv.kw) };
+    let sw = conv.sw;
+    let last = ((oy * conv.sh + kh - 1) * cols + (ox + P - 1) * sw + kw - 1) * LANES + LANES;
+    assert!(last <= inp.len() && w.len() >= kh * kw && (ox + P) * LANES <= row.len());
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
+    // SAFETY: the furthest position any tap reads ends at `last` <= inp.len(), and
+    // the stores end at (ox + P) * 8 <= row.len() (asserted); AVX is enabled at
+    // compile time.
+    unsafe {
+        use std::arch::x86_64::*;
+        // Explicit vectors: left to itself the compiler vectorises across the P
+        // positions (gathers and shuffles) instead of across the channels.
+        let inp = inp.as_ptr();
+        let mut a = [_mm256_setzero_ps(); P];
+        for ky in 0..kh {
+            let base = (oy * conv.sh + ky) * cols + ox * sw;
+            for kx in 0..kw {
+                let wv = _mm256_loadu_ps(w[ky * kw + kx].as_ptr());
+                for (p, a) in a.iter_mut().enumerate() {
+                    let v = _mm256_loadu_ps(inp.add((base + p * sw + kx) * LANES));
+                    *a = _mm256_add_ps(*a, _mm256_mul_ps(wv, v));
+                }
+            }
+        }
+        let (b, zero, six) = (_mm256_loadu_ps(bias.as_ptr()), _mm256_setzero_ps(), _mm256_set1_ps(6.0));
+        for (p, a) in a.iter().enumerate() {
+            let v = _mm256_add_ps(*a, b);
+            let v = match conv.act {
+                Activation::None => v,
+                Activation::Relu => _mm256_max_ps(v, zero),
+                Activation::Relu6 => _mm256_min_ps(_mm256_max_ps(v, zero), six),
+            };
+            _mm256_storeu_ps(row.as_mut_ptr().add((ox + p) * LANES), v);
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx")))]
+    {
+        let mut a = [[0f32; LANES]; P];
+        for ky in 0..kh {
+            let base = (oy * conv.sh + ky) * cols + ox * sw;
+            for kx in 0..kw {
+                let wv = &w[ky * kw + kx];
+                for (p, a) in a.iter_mut().enumerate() {
+                    let at = (base + p * sw + kx) * LANES;
+                    for (c, (a, &v)) in a.iter_mut().zip(&inp[at..at + LANES]).enumerate() {
+                        *a += wv[c] * v;
+                    }
+                }
+            }
+        }
+        let dst = &mut row[ox * LANES..(ox + P) * LANES];
+        for (d, a) in dst.chunks_exact_mut(LANES).zip(&a) {
+            for c in 0..LANES {
+                let v = a[c] + bias[c];
+                d[c] = match conv.act {
+                    Activation::None => v,
+                    Activation::Relu => v.max(0.0),
+                    Activation::Relu6 => v.clamp(0.0, 6.0),
+                };
+            }
+        }
+    }
+}
+
+/// Positions `at .. at + n` of `nc` channel planes (`plane` apart in `src`) into
+/// `dst` as `[position][8]`.
+fn interleave(src: &[f32], plane: usize, at: usize, n: usize, nc: usize, dst: &mut [f32]) {
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
+    if nc == LANES && n >= 8 {
+        assert!(7 * plane + at + n <= src.len() && n * LANES <= dst.len());
+        // Tiles of eight positions; the last one ends at n, overlapping the one before
+        // (it writes the same values again).
+        for i in (0..n - 7).step_by(8).chain(std::iter::once(n - 8)) {
+            // SAFETY: eight rows of eight floats at src[at + i + c * plane], an 8 x 8
+            // block of dst from i * 8: inside both (asserted, i + 8 <= n).
+            unsafe {
+                crate::simd::transpose_tile(src.as_ptr().add(at + i), plane, dst.as_mut_ptr().add(i * LANES), LANES)
+            };
+        }
+        return;
+    }
+    for p in 0..n {
+        for c in 0..nc {
+            dst[p * LANES + c] = src[c * plane + at + p];
+        }
+    }
+}
+
+/// The inverse of [`interleave`]: `n` positions of `src` into `nc` rows of `dst`,
+/// `plane` apart.
+fn deinterleave(src: &[f32], n: usize, nc: usize, dst: &mut [f32], plane: usize) {
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
+    if nc == LANES && n >= 8 {
+        assert!(n * LANES <= src.len() && 7 * plane + n <= dst.len());
+        for i in (0..n - 7).step_by(8).chain(std::iter::once(n - 8)) {
+            // SAFETY: an 8 x 8 block of src from i * 8; eight rows of eight floats at
+            // dst[i + c * plane]: inside both (asserted, i + 8 <= n).
+            unsafe { crate::simd::transpose_tile(src.as_ptr().add(i * LANES), LANES, dst.as_mut_ptr().add(i), plane) };
+        }
+        return;
+    }
+    for p in 0..n {
+        for c in 0..nc {
+            dst[c * plane + p] = src[p * LANES + c];
+        }
+    }
+}
