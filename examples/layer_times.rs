@@ -1,5 +1,5 @@
 //! Per-layer forward times of a model (a profiling aid):
-//! `cargo run --release --example layer_times [MODEL] [THREADS] [--json]`.
+//! `cargo run --release --example layer_times [MODEL] [THREADS] [--json] [--unfused]`.
 //!
 //! Two figures per layer: `in_forward` times each layer inside whole forward passes
 //! (what a run pays: its inputs arrive from the layer before, as onnxruntime's profiler
@@ -19,7 +19,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let model =
         camal::cnn::Model::open(pos.next().map(String::as_str).unwrap_or("default"), std::path::Path::new("."))?;
     let threads: usize = pos.next().and_then(|s| s.parse().ok()).unwrap_or(2);
-    let net = model.network(model.spec.input.height, model.spec.input.width, &[])?;
+    // The network as a pipeline builds it, for its last layers (so with its fusions:
+    // a fused expansion shows 0 ms, its depthwise layer the time of both), or every
+    // layer's value kept with `--unfused`.
+    let leaves: Vec<String> = if args.iter().any(|a| a == "--unfused") {
+        Vec::new()
+    } else {
+        let read: std::collections::HashSet<&str> =
+            model.spec.layers.iter().flat_map(|l| l.inputs.iter().map(String::as_str)).collect();
+        model.spec.layers.iter().filter(|l| !read.contains(l.name.as_str())).map(|l| l.name.clone()).collect()
+    };
+    let net = model.network(model.spec.input.height, model.spec.input.width, &leaves)?;
+    if args.iter().any(|a| a == "--ab") {
+        return fused_against_unfused(&model, &net, threads);
+    }
     let layers = net.layers();
     let mut ws = net.workspace();
     for _ in 0..5 {
@@ -77,6 +90,61 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             in_forward[i],
             alone[i],
             l.flops as f64 / in_forward[i] / 1e6
+        );
+    }
+    Ok(())
+}
+
+/// `--ab`: the fused network against the same network with every value kept, forward
+/// pass after forward pass in one process (on a shared machine, speed drifts by
+/// seconds and by process; this compares like with like).
+fn fused_against_unfused(
+    model: &camal::cnn::Model,
+    fused: &camal::cnn::Network,
+    threads: usize,
+) -> Result<(), Box<dyn std::error::Error>> {
+    let unfused = model.network(model.spec.input.height, model.spec.input.width, &[])?;
+    let (mut wf, mut wu) = (fused.workspace(), unfused.workspace());
+    let (mut tf, mut tu) = (Vec::new(), Vec::new());
+    for i in 0..400 {
+        let t = Instant::now();
+        fused.forward(&mut wf, threads);
+        let a = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        unfused.forward(&mut wu, threads);
+        let b = t.elapsed().as_secs_f64() * 1e3;
+        if i >= 10 {
+            tf.push(a);
+            tu.push(b);
+        }
+    }
+    let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let (mf, mu) = (min(&tf), min(&tu));
+    let (df, du) = (median(&mut tf), median(&mut tu));
+    println!("{threads} threads, 390 alternated passes: fused min {mf:.2} median {df:.2} ms, unfused min {mu:.2} median {du:.2} ms");
+    println!("unfused / fused: {:.2}x (min), {:.2}x (median)", mu / mf, du / df);
+    // Each expansion + depthwise pair alone, the two networks in turn.
+    let layers = fused.layers();
+    for i in 1..layers.len() {
+        if !(layers[i - 1].name.ends_with(".expand") && layers[i].kind == "depthwise conv") {
+            continue;
+        }
+        let (mut a, mut b) = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..200 {
+            let t = Instant::now();
+            fused.forward_layer(&mut wf, i - 1, threads);
+            fused.forward_layer(&mut wf, i, threads);
+            a = a.min(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            unfused.forward_layer(&mut wu, i - 1, threads);
+            unfused.forward_layer(&mut wu, i, threads);
+            b = b.min(t.elapsed().as_secs_f64() * 1e3);
+        }
+        println!(
+            "{:<12} {:>12}  fused {a:.3} ms  unfused {b:.3} ms  {:.2}x",
+            layers[i].name,
+            layers[i].shape.to_string(),
+            b / a
         );
     }
     Ok(())

@@ -463,7 +463,9 @@ fn depthwise_convolutions_match_the_naive_implementation() {
     // The channel-block kernel: full and partial blocks of 8 channels, rows narrower
     // than a transpose tile and not a multiple of it, the unrolled 3x3 and 5x5 taps
     // and the general path (1x1, 7x7), strides 1 to 3, asymmetric padding, every
-    // activation, on 1, 2 and 3 threads (channel blocks split between them).
+    // activation, on 1, 2 and 3 threads (channel blocks split between them). The 1x1
+    // layer before it is fused into it (only "d" is asked for): group by group for
+    // small planes, strip by strip for large ones.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
     let cases = [
         // (c, h, w, k, s, pad, activation)
@@ -475,6 +477,10 @@ fn depthwise_convolutions_match_the_naive_implementation() {
         (5, 11, 13, 7, 3, [3, 0, 2, 3], Activation::Relu),
         (40, 7, 9, 1, 1, [0; 4], Activation::Relu6),
         (12, 5, 3, 3, 2, [1, 1, 1, 1], Activation::None),
+        // Planes too large to fuse whole: strips of rows through rings that reuse
+        // their slots (bottom padding rows included).
+        (64, 100, 90, 3, 2, [0, 0, 1, 1], Activation::Relu6),
+        (40, 120, 61, 5, 1, [2, 2, 2, 2], Activation::None),
     ];
     for (case, &(c, h, w, k, s, pad, act)) in cases.iter().enumerate() {
         let w0 = rand_vec(&mut rng, c * 3, -0.5, 0.5);

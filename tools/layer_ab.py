@@ -23,7 +23,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("builds", nargs="+", help="layer_times executables")
+    ap.add_argument("builds", nargs="+",
+                    help="layer_times executables, each with its own flags if quoted (\"EXE --portable\")")
     ap.add_argument("--model", default="default")
     ap.add_argument("--threads", default="2")
     ap.add_argument("--rounds", type=int, default=4)
@@ -33,7 +34,8 @@ def main():
     kinds = {}
     for _ in range(args.rounds):
         for i, exe in enumerate(args.builds):
-            out = subprocess.run([exe, args.model, args.threads, "--json"], cwd=ROOT, check=True,
+            exe, *flags = exe.split()
+            out = subprocess.run([exe, args.model, args.threads, "--json", *flags], cwd=ROOT, check=True,
                                  capture_output=True, text=True).stdout
             d = json.loads(out)
             forward[i] = min(forward[i], d["forward_ms"])
@@ -42,7 +44,7 @@ def main():
                 kinds[name] = layer["kind"]
                 best[i][name] = min(best[i].get(name, float("inf")), layer["in_forward_ms"])
     names = list(kinds)
-    labels = [os.path.basename(b) for b in args.builds]
+    labels = [" ".join([os.path.basename(b.split()[0])] + b.split()[1:]) for b in args.builds]
     print(f"{args.model}, {args.threads} threads, minimum over {args.rounds} rounds (ms)")
     print("\t".join(["layer"] + labels))
     for n in names:

@@ -22,7 +22,7 @@ pub const LANES: usize = 8;
 const MAX_THREADS: usize = 16;
 
 /// The padded buffer's geometry for input `x`: `(rows, cols)`.
-fn padded(conv: &Conv, x: Shape, o: Shape) -> (usize, usize) {
+pub(super) fn padded(conv: &Conv, x: Shape, o: Shape) -> (usize, usize) {
     let rows = ((o.h - 1) * conv.sh + conv.kh).max(x.h + conv.pad[0]);
     let cols = ((o.w - 1) * conv.sw + conv.kw).max(x.w + conv.pad[1]);
     (rows, cols)
@@ -77,19 +77,11 @@ fn block(conv: &Conv, x: &[f32], xs: Shape, c0: usize, out: &mut [f32], os: Shap
     let (_, cols) = padded(conv, xs, os);
     let (pt, pl) = (conv.pad[0], conv.pad[1]);
     let src = &x[c0 * xs.plane()..(c0 + nc) * xs.plane()];
-    // Weights and bias as vectors over the block's channels (missing lanes zero).
-    let kk = conv.kh * conv.kw;
-    let mut w = [[0f32; LANES]; super::ops::MAX_TAPS];
-    let mut bias = [0f32; LANES];
-    for c in 0..nc {
-        for (t, w) in w[..kk].iter_mut().enumerate() {
-            w[c] = conv.weight[(c0 + c) * kk + t];
-        }
-        bias[c] = conv.bias[c0 + c];
-    }
-    let w = &w[..kk];
+    let (w, bias) = block_weights(conv, c0, nc);
+    let w = w[..conv.kh * conv.kw].as_flattened();
     let row = &mut acc[..os.w * LANES];
     let mut filled = 0;
+    let mut rows = [0usize; MAX_K];
     for oy in 0..os.h {
         // Output row oy reads padded rows oy * sh .. oy * sh + kh: input rows below
         // oy * sh + kh - pt.
@@ -99,78 +91,129 @@ fn block(conv: &Conv, x: &[f32], xs: Shape, c0: usize, out: &mut [f32], os: Shap
             interleave(src, xs.plane(), filled * xs.w, xs.w, nc, dst);
             filled += 1;
         }
-        // Square 3x3 and 5x5 kernels (every depthwise layer of MobileNets and
-        // EfficientNets) with their taps unrolled at compile time.
-        match (conv.kh, conv.kw) {
-            (3, 3) => output_row::<3>(conv, inp, cols, oy, os.w, w, &bias, row),
-            (5, 5) => output_row::<5>(conv, inp, cols, oy, os.w, w, &bias, row),
-            _ => output_row::<0>(conv, inp, cols, oy, os.w, w, &bias, row),
+        for (ky, r) in rows[..conv.kh].iter_mut().enumerate() {
+            *r = (oy * conv.sh + ky) * cols;
         }
+        output_row(conv, inp, &rows, os.w, w, &bias, row);
         deinterleave(row, os.w, nc, &mut out[oy * os.w..], os.plane());
     }
 }
 
-/// Output row `oy` (`ow` positions) into `row`; `K` > 0: the kernel is K x K.
-#[allow(clippy::too_many_arguments)]
-fn output_row<const K: usize>(
+/// The tallest kernel (rows) of the direct kernel.
+pub(super) const MAX_K: usize = super::ops::MAX_TAPS;
+
+/// The weights (per tap) and bias of channels `c0 .. c0 + nc` as vectors over the
+/// block's lanes (missing lanes zero).
+pub(super) fn block_weights(conv: &Conv, c0: usize, nc: usize) -> ([[f32; LANES]; MAX_K], [f32; LANES]) {
+    let kk = conv.kh * conv.kw;
+    let mut w = [[0f32; LANES]; MAX_K];
+    let mut bias = [0f32; LANES];
+    for c in 0..nc {
+        for (t, w) in w[..kk].iter_mut().enumerate() {
+            w[c] = conv.weight[(c0 + c) * kk + t];
+        }
+        bias[c] = conv.bias[c0 + c];
+    }
+    (w, bias)
+}
+
+/// One output row (`ow` positions, with bias and activation) into `row`, as
+/// `[position][8]`; `w` holds the taps' weights as vectors of 8, one after another;
+/// `rows[ky]` is where (in positions of `inp`) the padded input row
+/// of tap row `ky` starts (for `ky < kh`).
+pub(super) fn output_row(
     conv: &Conv,
     inp: &[f32],
-    cols: usize,
-    oy: usize,
+    rows: &[usize; MAX_K],
     ow: usize,
-    w: &[[f32; LANES]],
+    w: &[f32],
+    bias: &[f32; LANES],
+    row: &mut [f32],
+) {
+    let furthest = rows[..conv.kh].iter().copied().max().unwrap_or(0) + (ow - 1) * conv.sw + conv.kw;
+    assert!(
+        conv.kh <= MAX_K
+            && w.len() >= conv.kh * conv.kw * LANES
+            && furthest * LANES <= inp.len()
+            && ow * LANES <= row.len()
+    );
+    // SAFETY: every position a tap of this row reads lies below `furthest` (asserted
+    // against inp), every store below ow (asserted against row).
+    unsafe {
+        // Square 3x3 and 5x5 kernels (every depthwise layer of MobileNets and
+        // EfficientNets) with their taps unrolled at compile time.
+        match (conv.kh, conv.kw) {
+            (3, 3) => row_of::<3>(conv, inp, rows, ow, w, bias, row),
+            (5, 5) => row_of::<5>(conv, inp, rows, ow, w, bias, row),
+            _ => row_of::<0>(conv, inp, rows, ow, w, bias, row),
+        }
+    }
+}
+
+/// [`output_row`] for a K x K kernel (K > 0) or any (K = 0).
+///
+/// # Safety
+/// As checked by [`output_row`].
+#[inline(always)]
+unsafe fn row_of<const K: usize>(
+    conv: &Conv,
+    inp: &[f32],
+    rows: &[usize; MAX_K],
+    ow: usize,
+    w: &[f32],
     bias: &[f32; LANES],
     row: &mut [f32],
 ) {
     let mut ox = 0;
-    // Eight positions at a time: eight independent add chains, enough to hide the
-    // adds' latency; then four and one for the rest of the row.
-    while ox + 8 <= ow {
-        taps::<8, K>(conv, inp, cols, oy, ox, w, bias, row);
-        ox += 8;
-    }
-    while ox + 4 <= ow {
-        taps::<4, K>(conv, inp, cols, oy, ox, w, bias, row);
-        ox += 4;
-    }
-    while ox < ow {
-        taps::<1, K>(conv, inp, cols, oy, ox, w, bias, row);
-        ox += 1;
+    // SAFETY (the calls): the caller's bounds cover every position of the row.
+    unsafe {
+        // Eight positions at a time: eight independent add chains, enough to hide the
+        // adds' latency; then four and one for the rest of the row.
+        while ox + 8 <= ow {
+            taps::<8, K>(conv, inp, rows, ox, w, bias, row);
+            ox += 8;
+        }
+        while ox + 4 <= ow {
+            taps::<4, K>(conv, inp, rows, ox, w, bias, row);
+            ox += 4;
+        }
+        while ox < ow {
+            taps::<1, K>(conv, inp, rows, ox, w, bias, row);
+            ox += 1;
+        }
     }
 }
 
-/// `P` outputs of row `oy` from column `ox`, written (with bias and activation) into
-/// `row` at `ox`.
+/// `P` outputs from column `ox`, written (with bias and activation) into `row` at `ox`.
+///
+/// # Safety
+/// Positions `rows[ky] + (ox + P - 1) * sw + kw` must lie inside `inp` (in vectors of
+/// 8), and `ox + P` inside `row`.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn taps<const P: usize, const K: usize>(
+unsafe fn taps<const P: usize, const K: usize>(
     conv: &Conv,
     inp: &[f32],
-    cols: usize,
-    oy: usize,
+    rows: &[usize; MAX_K],
     ox: usize,
-    w: &[[f32; LANES]],
+    w: &[f32],
     bias: &[f32; LANES],
     row: &mut [f32],
 ) {
     let (kh, kw) = if K > 0 { (K, K) } else { (conv.kh, conv.kw) };
     let sw = conv.sw;
-    let last = ((oy * conv.sh + kh - 1) * cols + (ox + P - 1) * sw + kw - 1) * LANES + LANES;
-    assert!(last <= inp.len() && w.len() >= kh * kw && (ox + P) * LANES <= row.len());
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
-    // SAFETY: the furthest position any tap reads ends at `last` <= inp.len(), and
-    // the stores end at (ox + P) * 8 <= row.len() (asserted); AVX is enabled at
-    // compile time.
+    // SAFETY: the caller guarantees the reads and stores; AVX is enabled at compile
+    // time.
     unsafe {
         use std::arch::x86_64::*;
         // Explicit vectors: left to itself the compiler vectorises across the P
         // positions (gathers and shuffles) instead of across the channels.
         let inp = inp.as_ptr();
         let mut a = [_mm256_setzero_ps(); P];
-        for ky in 0..kh {
-            let base = (oy * conv.sh + ky) * cols + ox * sw;
+        for (ky, &r) in rows[..kh].iter().enumerate() {
+            let base = r + ox * sw;
             for kx in 0..kw {
-                let wv = _mm256_loadu_ps(w[ky * kw + kx].as_ptr());
+                let wv = _mm256_loadu_ps(w.as_ptr().add((ky * kw + kx) * LANES));
                 for (p, a) in a.iter_mut().enumerate() {
                     let v = _mm256_loadu_ps(inp.add((base + p * sw + kx) * LANES));
                     *a = _mm256_add_ps(*a, _mm256_mul_ps(wv, v));
@@ -191,10 +234,10 @@ fn taps<const P: usize, const K: usize>(
     #[cfg(not(all(target_arch = "x86_64", target_feature = "avx")))]
     {
         let mut a = [[0f32; LANES]; P];
-        for ky in 0..kh {
-            let base = (oy * conv.sh + ky) * cols + ox * sw;
+        for (ky, &r) in rows[..kh].iter().enumerate() {
+            let base = r + ox * sw;
             for kx in 0..kw {
-                let wv = &w[ky * kw + kx];
+                let wv = &w[(ky * kw + kx) * LANES..][..LANES];
                 for (p, a) in a.iter_mut().enumerate() {
                     let at = (base + p * sw + kx) * LANES;
                     for (c, (a, &v)) in a.iter_mut().zip(&inp[at..at + LANES]).enumerate() {
@@ -243,7 +286,7 @@ fn interleave(src: &[f32], plane: usize, at: usize, n: usize, nc: usize, dst: &m
 
 /// The inverse of [`interleave`]: `n` positions of `src` into `nc` rows of `dst`,
 /// `plane` apart.
-fn deinterleave(src: &[f32], n: usize, nc: usize, dst: &mut [f32], plane: usize) {
+pub(super) fn deinterleave(src: &[f32], n: usize, nc: usize, dst: &mut [f32], plane: usize) {
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
     if nc == LANES && n >= 8 {
         assert!(n * LANES <= src.len() && 7 * plane + n <= dst.len());

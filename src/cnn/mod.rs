@@ -7,6 +7,7 @@
 
 pub mod caffe;
 mod depthwise;
+mod fused;
 pub mod model;
 pub mod ops;
 pub mod preprocess;
@@ -44,6 +45,19 @@ struct Node {
     inputs: Vec<ValueId>,
     kernel: Kernel,
     shape: Shape,
+    fused: Fused,
+}
+
+/// A pointwise expansion and the depthwise convolution that alone reads it run as one
+/// ([`fused`]): the expansion's output is never written.
+#[derive(Debug, Clone)]
+enum Fused {
+    No,
+    /// This node's work is done by the next one; its value is not computed.
+    IntoNext,
+    /// This depthwise node also computes the expansion (the node before it), with its
+    /// weights packed for the fused kernel.
+    WithExpansion(Box<fused::Expansion>),
 }
 
 /// Weights for a layer, looked up by the checkpoint's names (`NAME.weight`, `NAME.bias`,
@@ -204,7 +218,33 @@ impl Network {
             }
             shapes.push(shape);
             by_name.insert(l.name.clone(), shapes.len() - 1);
-            nodes.push(Node { name: l.name.clone(), kind: l.kind(), inputs, kernel, shape });
+            nodes.push(Node { name: l.name.clone(), kind: l.kind(), inputs, kernel, shape, fused: Fused::No });
+        }
+        // Fuse each pointwise expansion into the depthwise convolution right after it,
+        // where nothing else reads the expansion and it was not asked for. With no
+        // outputs named, every value is kept.
+        let mut readers = vec![0usize; nodes.len() + 1];
+        for n in &nodes {
+            for &i in &n.inputs {
+                readers[i] += 1;
+            }
+        }
+        let wanted: Vec<ValueId> = outputs.iter().filter_map(|o| by_name.get(o).copied()).collect();
+        for j in 1..nodes.len() {
+            let (e, value) = (j - 1, j);
+            let free = !outputs.is_empty() && readers[value] == 1 && !wanted.contains(&value);
+            if !free || !matches!(nodes[e].fused, Fused::No) || nodes[j].inputs != [value] {
+                continue;
+            }
+            let (Kernel::Conv(pw), Kernel::Conv(dw)) = (&nodes[e].kernel, &nodes[j].kernel) else { continue };
+            if !dw.is_depthwise() {
+                continue;
+            }
+            if let Some(expansion) = fused::Expansion::new(pw) {
+                scratch = scratch.max(fused::scratch_len(&expansion, dw, nodes[e].shape));
+                nodes[e].fused = Fused::IntoNext;
+                nodes[j].fused = Fused::WithExpansion(Box::new(expansion));
+            }
         }
         Ok(Network { name: spec.name.clone(), input, nodes, by_name, scratch })
     }
@@ -259,7 +299,14 @@ impl Network {
     /// A workspace sized for this network.
     pub fn workspace(&self) -> Workspace {
         let mut values = vec![vec![0.0; self.input.len()]];
-        values.extend(self.nodes.iter().map(|n| vec![0.0; n.shape.len()]));
+        // A fused expansion's value is never written: no buffer for it.
+        values.extend(self.nodes.iter().map(|n| {
+            if matches!(n.fused, Fused::IntoNext) {
+                Vec::new()
+            } else {
+                vec![0.0; n.shape.len()]
+            }
+        }));
         Workspace { values, col: vec![0.0; self.scratch] }
     }
 
@@ -274,6 +321,17 @@ impl Network {
     /// Runs only layer `i` (its inputs must be computed): for profiling.
     pub fn forward_layer(&self, ws: &mut Workspace, i: usize, threads: usize) {
         let node = &self.nodes[i];
+        match (&node.fused, &node.kernel) {
+            (Fused::IntoNext, _) => return,
+            (Fused::WithExpansion(expansion), Kernel::Conv(dw)) => {
+                let e = &self.nodes[i - 1];
+                let (before, after) = ws.values.split_at_mut(i + 1);
+                let x = &before[e.inputs[0]];
+                fused::forward(expansion, dw, x, self.shape_of(e.inputs[0]), &mut after[0], &mut ws.col, threads);
+                return;
+            }
+            _ => {}
+        }
         {
             let (before, after) = ws.values.split_at_mut(i + 1);
             let out = &mut after[0];

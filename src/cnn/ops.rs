@@ -64,7 +64,7 @@ impl Conv {
         self.groups > 1 && self.groups == self.in_c && self.groups == self.out_c && self.kh * self.kw <= MAX_TAPS
     }
 
-    fn is_pointwise(&self) -> bool {
+    pub(crate) fn is_pointwise(&self) -> bool {
         self.kh == 1 && self.kw == 1 && self.sh == 1 && self.sw == 1 && self.pad == [0; 4]
     }
 
