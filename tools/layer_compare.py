@@ -8,7 +8,9 @@ activations, NCHWc layouts); camal's figures come from
 `target/release/examples/layer_times MODEL THREADS --json`, each layer timed inside
 whole forward passes. Both get the same threads, one after the other. Medians over the
 runs; onnxruntime's nodes are attributed to the camal layer whose name they start with
-(its layout reorders, which have no camal layer, get a row of their own).
+(its layout reorders, which have no camal layer, get a row of their own). Where camal
+fuses a pointwise expansion into the depthwise layer after it, that layer's time is set
+beside onnxruntime's two layers.
 
     target/peer-venv/bin/pip install -r tools/peer-requirements.txt
     cargo build --release --examples
@@ -101,17 +103,29 @@ def main():
         print(f"\n{net['title']}, {args.threads} threads, medians of {args.runs} runs\n")
         print("| layer | kind | output | camal ms | onnxruntime ms | camal / onnxruntime |")
         print("|---|---|---|---:|---:|---:|")
+        # camal fuses an expansion into the depthwise layer after it (its time is in
+        # that layer's): the ratio is taken against onnxruntime's two layers.
+        fused_ort = {r["fused_into"]: r["onnxruntime_ms"] or 0 for r in rows if r.get("fused_into")}
         for r in rows:
             c, o = r["in_forward_ms"], r["onnxruntime_ms"]
-            ratio = f"{c / o:.1f}x" if c and o else ""
+            if r.get("fused_into"):
+                print(f"| {r['name']} | {r['kind']} | {r['shape']} | in {r['fused_into']} | "
+                      f"{'' if o is None else f'{o:.3f}'} | |")
+                continue
+            both = o + fused_ort[r["name"]] if r["name"] in fused_ort and o is not None else o
+            ratio = f"{c / both:.1f}x" if c and both else ""
+            if r["name"] in fused_ort:
+                ratio += " (of both)"
             print(f"| {r['name']} | {r['kind']} | {r['shape']} | {'' if c is None else f'{c:.3f}'} | "
                   f"{'' if o is None else f'{o:.3f}'} | {ratio} |")
         tc = sum(r["in_forward_ms"] or 0 for r in rows)
         to = sum(r["onnxruntime_ms"] or 0 for r in rows)
         print(f"| **sum** | | | {tc:.2f} | {to:.2f} | {tc / to:.1f}x |")
         kinds = {}
+        fused = set(fused_ort) | {r["name"] for r in rows if r.get("fused_into")}
         for r in rows:
-            k = kinds.setdefault(r["kind"] or "reorder", [0.0, 0.0])
+            kind = "expansion + depthwise (fused)" if r["name"] in fused else r["kind"] or "reorder"
+            k = kinds.setdefault(kind, [0.0, 0.0])
             k[0] += r["in_forward_ms"] or 0
             k[1] += r["onnxruntime_ms"] or 0
         print("\nBy kind: " + "; ".join(f"{k} {c:.2f} vs {o:.2f} ms" for k, (c, o) in kinds.items()))

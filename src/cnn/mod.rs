@@ -85,6 +85,10 @@ pub struct LayerInfo {
     pub shape: Shape,
     pub params: usize,
     pub flops: u64,
+    /// The layer that computes this one inside its own pass (this layer's value is then
+    /// not kept): a pointwise expansion fused into the depthwise layer after it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fused_into: Option<String>,
 }
 
 /// TensorFlow "same" padding for one dimension: `[before, after]`.
@@ -280,13 +284,15 @@ impl Network {
     pub fn layers(&self) -> Vec<LayerInfo> {
         self.nodes
             .iter()
-            .map(|n| {
+            .enumerate()
+            .map(|(i, n)| {
                 let x = self.shape_of(n.inputs[0]);
                 let (params, flops) = match &n.kernel {
                     Kernel::Conv(c) => (c.weight.len() + c.bias.len(), 2 * c.macs(x)),
                     _ => (0, n.shape.len() as u64),
                 };
-                LayerInfo { name: n.name.clone(), kind: n.kind, shape: n.shape, params, flops }
+                let fused_into = matches!(n.fused, Fused::IntoNext).then(|| self.nodes[i + 1].name.clone());
+                LayerInfo { name: n.name.clone(), kind: n.kind, shape: n.shape, params, flops, fused_into }
             })
             .collect()
     }
