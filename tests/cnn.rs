@@ -509,15 +509,30 @@ fn depthwise_convolutions_match_the_naive_implementation() {
                 Activation::Relu6 => v.clamp(0.0, 6.0),
             };
         }
-        let net = Network::build(&spec, &mut weights, h, w, &["d".to_string()]).unwrap_or_else(|e| panic!("{e}"));
-        let mut ws = net.workspace();
-        for threads in [1, 2, 3] {
-            ws.input_mut().copy_from_slice(&x);
-            net.forward(&mut ws, threads);
-            let got = ws.value(net.layer_id("d").unwrap());
-            assert_eq!(got.len(), expect.len(), "case {case}");
-            for (i, (a, e)) in got.iter().zip(&expect).enumerate() {
-                assert!((a - e).abs() <= 1e-5 * e.abs().max(1.0), "case {case} threads {threads} [{i}]: {a} vs {e}");
+        // Only "d" asked for: fused where the CPU has the kernel. Every layer kept (no
+        // outputs named): the unfused path, which every CPU runs.
+        let fused = Network::build(&spec, &mut weights, h, w, &["d".to_string()]).unwrap_or_else(|e| panic!("{e}"));
+        let unfused = Network::build(&spec, &mut weights, h, w, &[]).unwrap_or_else(|e| panic!("{e}"));
+        let fusion = fused.layers()[0].fused_into.clone();
+        #[cfg(target_arch = "x86_64")]
+        let kernel = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        #[cfg(not(target_arch = "x86_64"))]
+        let kernel = false;
+        assert_eq!(fusion.as_deref(), kernel.then_some("d"), "case {case}: fused where the CPU runs the kernel");
+        assert_eq!(unfused.layers()[0].fused_into, None);
+        for (label, net) in [("fused", &fused), ("unfused", &unfused)] {
+            let mut ws = net.workspace();
+            for threads in [1, 2, 3] {
+                ws.input_mut().copy_from_slice(&x);
+                net.forward(&mut ws, threads);
+                let got = ws.value(net.layer_id("d").unwrap());
+                assert_eq!(got.len(), expect.len(), "case {case}");
+                for (i, (a, e)) in got.iter().zip(&expect).enumerate() {
+                    assert!(
+                        (a - e).abs() <= 1e-5 * e.abs().max(1.0),
+                        "case {case} {label} threads {threads} [{i}]: {a} vs {e}"
+                    );
+                }
             }
         }
     }
