@@ -77,8 +77,7 @@ fn block(conv: &Conv, x: &[f32], xs: Shape, c0: usize, out: &mut [f32], os: Shap
     let (_, cols) = padded(conv, xs, os);
     let (pt, pl) = (conv.pad[0], conv.pad[1]);
     let src = &x[c0 * xs.plane()..(c0 + nc) * xs.plane()];
-    let (w, bias) = block_weights(conv, c0, nc);
-    let w = w[..conv.kh * conv.kw].as_flattened();
+    let (w, bias) = block_taps(conv, c0 / LANES);
     let row = &mut acc[..os.w * LANES];
     let mut filled = 0;
     let mut rows = [0usize; MAX_K];
@@ -94,7 +93,7 @@ fn block(conv: &Conv, x: &[f32], xs: Shape, c0: usize, out: &mut [f32], os: Shap
         for (ky, r) in rows[..conv.kh].iter_mut().enumerate() {
             *r = (oy * conv.sh + ky) * cols;
         }
-        output_row(conv, inp, &rows, os.w, w, &bias, row);
+        output_row(conv, inp, &rows, os.w, w, bias, row);
         deinterleave(row, os.w, nc, &mut out[oy * os.w..], os.plane());
     }
 }
@@ -102,19 +101,27 @@ fn block(conv: &Conv, x: &[f32], xs: Shape, c0: usize, out: &mut [f32], os: Shap
 /// The tallest kernel (rows) of the direct kernel.
 pub(super) const MAX_K: usize = super::ops::MAX_TAPS;
 
-/// The weights (per tap) and bias of channels `c0 .. c0 + nc` as vectors over the
-/// block's lanes (missing lanes zero).
-pub(super) fn block_weights(conv: &Conv, c0: usize, nc: usize) -> ([[f32; LANES]; MAX_K], [f32; LANES]) {
+/// A depthwise convolution's weights and bias as vectors over blocks of 8 channels,
+/// packed once when the network is built: per block, one vector per tap, then the
+/// bias (missing lanes zero).
+pub(super) fn pack_taps(conv: &Conv) -> Vec<[f32; LANES]> {
     let kk = conv.kh * conv.kw;
-    let mut w = [[0f32; LANES]; MAX_K];
-    let mut bias = [0f32; LANES];
-    for c in 0..nc {
-        for (t, w) in w[..kk].iter_mut().enumerate() {
-            w[c] = conv.weight[(c0 + c) * kk + t];
+    let mut taps = vec![[0f32; LANES]; conv.out_c.div_ceil(LANES) * (kk + 1)];
+    for c in 0..conv.out_c {
+        let block = &mut taps[c / LANES * (kk + 1)..][..kk + 1];
+        for (t, v) in block[..kk].iter_mut().enumerate() {
+            v[c % LANES] = conv.weight[c * kk + t];
         }
-        bias[c] = conv.bias[c0 + c];
+        block[kk][c % LANES] = conv.bias[c];
     }
-    (w, bias)
+    taps
+}
+
+/// Block `b`'s tap weights (vectors of 8, one after another) and bias.
+pub(super) fn block_taps(conv: &Conv, b: usize) -> (&[f32], &[f32; LANES]) {
+    let kk = conv.kh * conv.kw;
+    let block = &conv.taps[b * (kk + 1)..(b + 1) * (kk + 1)];
+    (block[..kk].as_flattened(), &block[kk])
 }
 
 /// One output row (`ow` positions, with bias and activation) into `row`, as

@@ -102,11 +102,6 @@ fn rings(e: &Expansion, dw: &Conv, xs: Shape) -> (usize, usize, bool) {
     (strip, (strip + 2 * dw.kh).min(rows), false)
 }
 
-/// Floats of one block's depthwise weights and bias, as vectors.
-fn taps_len(dw: &Conv) -> usize {
-    (dw.kh * dw.kw + 1) * LANES
-}
-
 /// Floats of one thread's own buffers: an output row, and a strip of the block input
 /// packed for the microkernel (`[tile][k][6]`, zero past the strip).
 fn per_thread(e: &Expansion, dw: &Conv, es: Shape) -> usize {
@@ -115,12 +110,12 @@ fn per_thread(e: &Expansion, dw: &Conv, es: Shape) -> usize {
 }
 
 /// Scratch floats of the fused layer for expansion `e` of shape `es`: every block's
-/// ring and depthwise weights, and each thread's own buffers.
+/// ring, and each thread's own buffers.
 pub fn scratch_len(e: &Expansion, dw: &Conv, es: Shape) -> usize {
     let (_, ring, _) = rings(e, dw, es);
     let (_, cols) = depthwise::padded(dw, es, dw.out_shape(es));
     let groups = es.c.div_ceil(GROUP);
-    groups * 2 * (ring * cols * LANES + taps_len(dw)) + MAX_THREADS * per_thread(e, dw, es)
+    groups * 2 * ring * cols * LANES + MAX_THREADS * per_thread(e, dw, es)
 }
 
 /// Depthwise `dw` of the expansion `e` of CHW `x` (shape `xs`) into CHW `out`.
@@ -132,7 +127,7 @@ pub fn forward(e: &Expansion, dw: &Conv, x: &[f32], xs: Shape, out: &mut [f32], 
     let groups = e.channels.div_ceil(GROUP);
     let workers = threads.clamp(1, groups.min(MAX_THREADS));
     let per_worker = groups.div_ceil(workers);
-    let per_block = ring * cols * LANES + taps_len(dw);
+    let per_block = ring * cols * LANES;
     let (blocks_buf, rows_buf) = scratch.split_at_mut(groups * 2 * per_block);
     let run = |(w, ((o, bb), row)): (usize, Parts)| {
         let g0 = w * per_worker;
@@ -174,8 +169,7 @@ struct Geometry {
 }
 
 /// Channel groups `groups` of the layer, start to end: `out` holds their output
-/// channels, `buf` their blocks' rings and then their depthwise weights, `own` this
-/// thread's buffers.
+/// channels, `rings` their blocks' rings, `own` this thread's buffers.
 #[allow(clippy::too_many_arguments)]
 fn worker(
     e: &Expansion,
@@ -184,7 +178,7 @@ fn worker(
     g: Geometry,
     groups: std::ops::Range<usize>,
     out: &mut [f32],
-    buf: &mut [f32],
+    rings: &mut [f32],
     own: &mut [f32],
 ) {
     let (row, pack) = own.split_at_mut(g.os.w * LANES);
@@ -192,17 +186,6 @@ fn worker(
     let ring_len = g.ring * g.cols * LANES;
     let c_lo = groups.start * GROUP;
     let c_hi = (groups.end * GROUP).min(e.channels);
-    let blocks = (c_hi - c_lo).div_ceil(LANES);
-    let (rings, taps) = buf.split_at_mut(2 * groups.len() * ring_len);
-    let kk = dw.kh * dw.kw;
-    let per = taps_len(dw);
-    for (b, t) in taps[..blocks * per].chunks_exact_mut(per).enumerate() {
-        let c0 = c_lo + b * LANES;
-        let (w, bias) = depthwise::block_weights(dw, c0, LANES.min(c_hi - c0));
-        t[..kk * LANES].copy_from_slice(w[..kk].as_flattened());
-        t[kk * LANES..].copy_from_slice(&bias);
-    }
-    let taps = &*taps;
     let (padded_rows, _) = depthwise::padded(dw, g.es, g.os);
     let mut offsets = [0usize; MAX_K];
     let hw = g.xs.plane();
@@ -254,10 +237,9 @@ fn worker(
                     let gb = first + b;
                     let c0 = c_lo + gb * LANES;
                     let nc = LANES.min(c_hi - c0);
-                    let t = &taps[gb * per..(gb + 1) * per];
-                    let bias: &[f32; LANES] = t[kk * LANES..].try_into().expect("a vector of bias");
+                    let (w, bias) = depthwise::block_taps(dw, c0 / LANES);
                     let ring = &rings[b * ring_len..(b + 1) * ring_len];
-                    depthwise::output_row(dw, ring, &offsets, g.os.w, &t[..kk * LANES], bias, row);
+                    depthwise::output_row(dw, ring, &offsets, g.os.w, w, bias, row);
                     let o = &mut out[(gb * LANES) * g.os.plane()..];
                     depthwise::deinterleave(row, g.os.w, nc, &mut o[next * g.os.w..], g.os.plane());
                 }

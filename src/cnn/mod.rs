@@ -435,7 +435,11 @@ fn build_conv(
             b[o] = (b[o] - mean[o]) * s + beta[o];
         }
     }
-    Ok(Conv { in_c: x.c, out_c, kh, kw, sh, sw, pad, groups, weight, bias: b, act })
+    let mut conv = Conv { in_c: x.c, out_c, kh, kw, sh, sw, pad, groups, weight, bias: b, act, taps: Vec::new() };
+    if conv.is_depthwise() {
+        conv.taps = depthwise::pack_taps(&conv);
+    }
+    Ok(conv)
 }
 
 /// Every buffer one forward pass writes: the input, each layer's output, the im2col

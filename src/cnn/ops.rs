@@ -49,6 +49,9 @@ pub struct Conv {
     pub weight: Vec<f32>,
     pub bias: Vec<f32>,
     pub act: Activation,
+    /// Depthwise only: the weights and bias as vectors over blocks of 8 channels
+    /// (`depthwise::pack_taps`), packed once at build.
+    pub(crate) taps: Vec<[f32; super::depthwise::LANES]>,
 }
 
 impl Conv {
