@@ -27,7 +27,6 @@ pub struct Candidate {
 
 /// Dot product of an f16 row and an f32 query through a small buffer: the portable
 /// path (with F16C, [`dot2_f16`] widens in registers).
-#[cfg(not(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma")))]
 fn dot_f16(row: &[half::f16], query: &[f32]) -> f32 {
     let mut buf = [0f32; 512];
     let mut acc = 0f32;
@@ -99,7 +98,9 @@ fn quantise_i16(query: &[f32], q16: &mut Vec<i16>) -> f32 {
 fn dot2_i8(r0: &[i8], r1: &[i8], query: &[i16]) -> (f32, f32) {
     let n = r0.len().min(r1.len()).min(query.len());
     #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
-    let (whole, mut s0, mut s1) = {
+    let (whole, mut s0, mut s1) = if !crate::cpu::simd() {
+        (0, 0f32, 0f32)
+    } else {
         use std::arch::x86_64::*;
         // Each 32-bit lane gains at most 2 * 127 * 32767 per step, so flush to f32
         // every 128 steps, before 2^31.
@@ -142,7 +143,7 @@ fn dot2_i8(r0: &[i8], r1: &[i8], query: &[i16]) -> (f32, f32) {
 /// Two dot products against the same query.
 fn dot2_f16(r0: &[half::f16], r1: &[half::f16], query: &[f32]) -> (f32, f32) {
     #[cfg(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma"))]
-    {
+    if crate::cpu::simd() {
         use std::arch::x86_64::*;
         let n = r0.len().min(r1.len()).min(query.len());
         let whole = n / 16 * 16;
@@ -168,12 +169,9 @@ fn dot2_f16(r0: &[half::f16], r1: &[half::f16], query: &[f32]) -> (f32, f32) {
             s0 += r0[i].to_f32() * query[i];
             s1 += r1[i].to_f32() * query[i];
         }
-        (s0, s1)
+        return (s0, s1);
     }
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "f16c", target_feature = "fma")))]
-    {
-        (dot_f16(r0, query), dot_f16(r1, query))
-    }
+    (dot_f16(r0, query), dot_f16(r1, query))
 }
 
 /// Scores `queries` (`m x dim`) against the database: `m x references`, row-major,
@@ -584,8 +582,16 @@ mod tests {
         let mut one = Vec::new();
         for q in 0..m {
             score_one(db, &queries[q * dim..(q + 1) * dim], &mut one);
+            let query = &queries[q * dim..(q + 1) * dim];
             for (r, (a, b)) in many[q * refs..(q + 1) * refs].iter().zip(&one).enumerate() {
                 assert!((a - b).abs() <= 1e-3 * (dim as f32).sqrt(), "{refs}x{dim} q {q} r {r}: {a} vs {b}");
+                // And the single-query kernel (SIMD or portable) against the stored row
+                // in float64.
+                let exact: f64 = db.descriptor_f32(r).iter().zip(query).map(|(&x, &y)| x as f64 * y as f64).sum();
+                assert!(
+                    (*b as f64 - exact).abs() <= 1e-3 * (dim as f64).sqrt(),
+                    "{refs}x{dim} q {q} r {r}: {b} vs float64 {exact}"
+                );
             }
         }
     }

@@ -51,7 +51,7 @@ pub fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
 pub fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
     assert!(src.len() >= rows * cols && dst.len() >= rows * cols);
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
-    let (r8, c8) = (rows / 8 * 8, cols / 8 * 8);
+    let (r8, c8) = if crate::cpu::simd() { (rows / 8 * 8, cols / 8 * 8) } else { (0, 0) };
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
     for r0 in (0..r8).step_by(8) {
         for c0 in (0..c8).step_by(8) {

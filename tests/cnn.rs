@@ -509,13 +509,15 @@ fn depthwise_convolutions_match_the_naive_implementation() {
                 Activation::Relu6 => v.clamp(0.0, 6.0),
             };
         }
-        // Only "d" asked for: fused where the CPU has the kernel. Every layer kept (no
-        // outputs named): the unfused path, which every CPU runs.
+        // Only "d" asked for: fused where the CPU has the kernel (and CAMAL_KERNELS is
+        // not "portable"). Every layer kept (no outputs named): the unfused path, which
+        // every CPU runs.
         let fused = Network::build(&spec, &mut weights, h, w, &["d".to_string()]).unwrap_or_else(|e| panic!("{e}"));
         let unfused = Network::build(&spec, &mut weights, h, w, &[]).unwrap_or_else(|e| panic!("{e}"));
         let fusion = fused.layers()[0].fused_into.clone();
         #[cfg(target_arch = "x86_64")]
-        let kernel = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        let kernel =
+            camal::cpu::simd() && std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
         #[cfg(not(target_arch = "x86_64"))]
         let kernel = false;
         assert_eq!(fusion.as_deref(), kernel.then_some("d"), "case {case}: fused where the CPU runs the kernel");
@@ -536,4 +538,15 @@ fn depthwise_convolutions_match_the_naive_implementation() {
             }
         }
     }
+}
+
+#[test]
+fn every_cnn_test_passes_on_the_portable_kernels() {
+    // This file's tests again in a child process with the SIMD kernels off: the
+    // portable fallbacks, which builds without AVX (and other architectures) run.
+    if !camal::cpu::simd() {
+        return;
+    }
+    let passed = camal::cpu::rerun_tests_on_portable_kernels(&["--skip", "every_cnn_test_passes_on_the_portable"]);
+    assert!(passed >= 8, "only {passed} tests ran on the portable kernels");
 }

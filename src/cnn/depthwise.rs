@@ -149,20 +149,22 @@ pub(super) fn output_row(
     unsafe {
         // Square 3x3 and 5x5 kernels (every depthwise layer of MobileNets and
         // EfficientNets) with their taps unrolled at compile time.
-        match (conv.kh, conv.kw) {
-            (3, 3) => row_of::<3>(conv, inp, rows, ow, w, bias, row),
-            (5, 5) => row_of::<5>(conv, inp, rows, ow, w, bias, row),
-            _ => row_of::<0>(conv, inp, rows, ow, w, bias, row),
+        match (crate::cpu::simd(), conv.kh, conv.kw) {
+            (true, 3, 3) => row_of::<3, true>(conv, inp, rows, ow, w, bias, row),
+            (true, 5, 5) => row_of::<5, true>(conv, inp, rows, ow, w, bias, row),
+            (true, _, _) => row_of::<0, true>(conv, inp, rows, ow, w, bias, row),
+            (false, _, _) => row_of::<0, false>(conv, inp, rows, ow, w, bias, row),
         }
     }
 }
 
-/// [`output_row`] for a K x K kernel (K > 0) or any (K = 0).
+/// [`output_row`] for a K x K kernel (K > 0) or any (K = 0), on the SIMD kernel or
+/// the portable one.
 ///
 /// # Safety
 /// As checked by [`output_row`].
 #[inline(always)]
-unsafe fn row_of<const K: usize>(
+unsafe fn row_of<const K: usize, const SIMD: bool>(
     conv: &Conv,
     inp: &[f32],
     rows: &[usize; MAX_K],
@@ -177,15 +179,15 @@ unsafe fn row_of<const K: usize>(
         // Eight positions at a time: eight independent add chains, enough to hide the
         // adds' latency; then four and one for the rest of the row.
         while ox + 8 <= ow {
-            taps::<8, K>(conv, inp, rows, ox, w, bias, row);
+            taps::<8, K, SIMD>(conv, inp, rows, ox, w, bias, row);
             ox += 8;
         }
         while ox + 4 <= ow {
-            taps::<4, K>(conv, inp, rows, ox, w, bias, row);
+            taps::<4, K, SIMD>(conv, inp, rows, ox, w, bias, row);
             ox += 4;
         }
         while ox < ow {
-            taps::<1, K>(conv, inp, rows, ox, w, bias, row);
+            taps::<1, K, SIMD>(conv, inp, rows, ox, w, bias, row);
             ox += 1;
         }
     }
@@ -197,7 +199,7 @@ unsafe fn row_of<const K: usize>(
 /// Positions `rows[ky] + (ox + P - 1) * sw + kw` must lie inside `inp` (in vectors of
 /// 8), and `ox + P` inside `row`.
 #[inline(always)]
-unsafe fn taps<const P: usize, const K: usize>(
+unsafe fn taps<const P: usize, const K: usize, const SIMD: bool>(
     conv: &Conv,
     inp: &[f32],
     rows: &[usize; MAX_K],
@@ -211,34 +213,37 @@ unsafe fn taps<const P: usize, const K: usize>(
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
     // SAFETY: the caller guarantees the reads and stores; AVX is enabled at compile
     // time.
-    unsafe {
-        use std::arch::x86_64::*;
-        // Explicit vectors: left to itself the compiler vectorises across the P
-        // positions (gathers and shuffles) instead of across the channels.
-        let inp = inp.as_ptr();
-        let mut a = [_mm256_setzero_ps(); P];
-        for (ky, &r) in rows[..kh].iter().enumerate() {
-            let base = r + ox * sw;
-            for kx in 0..kw {
-                let wv = _mm256_loadu_ps(w.as_ptr().add((ky * kw + kx) * LANES));
-                for (p, a) in a.iter_mut().enumerate() {
-                    let v = _mm256_loadu_ps(inp.add((base + p * sw + kx) * LANES));
-                    *a = _mm256_add_ps(*a, _mm256_mul_ps(wv, v));
+    if SIMD {
+        unsafe {
+            use std::arch::x86_64::*;
+            // Explicit vectors: left to itself the compiler vectorises across the P
+            // positions (gathers and shuffles) instead of across the channels.
+            let inp = inp.as_ptr();
+            let mut a = [_mm256_setzero_ps(); P];
+            for (ky, &r) in rows[..kh].iter().enumerate() {
+                let base = r + ox * sw;
+                for kx in 0..kw {
+                    let wv = _mm256_loadu_ps(w.as_ptr().add((ky * kw + kx) * LANES));
+                    for (p, a) in a.iter_mut().enumerate() {
+                        let v = _mm256_loadu_ps(inp.add((base + p * sw + kx) * LANES));
+                        *a = _mm256_add_ps(*a, _mm256_mul_ps(wv, v));
+                    }
                 }
             }
+            let (b, zero, six) = (_mm256_loadu_ps(bias.as_ptr()), _mm256_setzero_ps(), _mm256_set1_ps(6.0));
+            for (p, a) in a.iter().enumerate() {
+                let v = _mm256_add_ps(*a, b);
+                let v = match conv.act {
+                    Activation::None => v,
+                    Activation::Relu => _mm256_max_ps(v, zero),
+                    Activation::Relu6 => _mm256_min_ps(_mm256_max_ps(v, zero), six),
+                };
+                _mm256_storeu_ps(row.as_mut_ptr().add((ox + p) * LANES), v);
+            }
         }
-        let (b, zero, six) = (_mm256_loadu_ps(bias.as_ptr()), _mm256_setzero_ps(), _mm256_set1_ps(6.0));
-        for (p, a) in a.iter().enumerate() {
-            let v = _mm256_add_ps(*a, b);
-            let v = match conv.act {
-                Activation::None => v,
-                Activation::Relu => _mm256_max_ps(v, zero),
-                Activation::Relu6 => _mm256_min_ps(_mm256_max_ps(v, zero), six),
-            };
-            _mm256_storeu_ps(row.as_mut_ptr().add((ox + p) * LANES), v);
-        }
+        return;
     }
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx")))]
+    // The portable kernel: the same sums in the same order, so the same bits.
     {
         let mut a = [[0f32; LANES]; P];
         for (ky, &r) in rows[..kh].iter().enumerate() {
@@ -271,7 +276,7 @@ unsafe fn taps<const P: usize, const K: usize>(
 /// `dst` as `[position][8]`.
 fn interleave(src: &[f32], plane: usize, at: usize, n: usize, nc: usize, dst: &mut [f32]) {
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
-    if nc == LANES && n >= 8 {
+    if nc == LANES && n >= 8 && crate::cpu::simd() {
         assert!(7 * plane + at + n <= src.len() && n * LANES <= dst.len());
         // Tiles of eight positions; the last one ends at n, overlapping the one before
         // (it writes the same values again).
@@ -295,7 +300,7 @@ fn interleave(src: &[f32], plane: usize, at: usize, n: usize, nc: usize, dst: &m
 /// `plane` apart.
 pub(super) fn deinterleave(src: &[f32], n: usize, nc: usize, dst: &mut [f32], plane: usize) {
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
-    if nc == LANES && n >= 8 {
+    if nc == LANES && n >= 8 && crate::cpu::simd() {
         assert!(n * LANES <= src.len() && 7 * plane + n <= dst.len());
         for i in (0..n - 7).step_by(8).chain(std::iter::once(n - 8)) {
             // SAFETY: an 8 x 8 block of src from i * 8; eight rows of eight floats at
