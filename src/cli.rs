@@ -132,6 +132,11 @@ pub struct PipelineOverrides {
     /// What to do with a frame that cannot be decoded.
     #[arg(long, value_enum, value_name = "ACTION")]
     pub bad_frames: Option<crate::config::BadFrames>,
+    /// How the CNN uses the cores: one frame per core (throughput, the most frames per
+    /// second) or every core on each frame (latency), instead of the pipeline's
+    /// `[runtime] cnn_mode`.
+    #[arg(long, value_enum, value_name = "MODE")]
+    pub cnn_mode: Option<crate::pipeline::CnnMode>,
     /// Copy the query log's channels and messages into results.mcap (an augmented drive log).
     #[arg(long)]
     pub copy_input: bool,
@@ -292,6 +297,7 @@ impl PipelineOverrides {
                 StampArg::Header => crate::source::StampSource::Header,
             }),
             bad_frames: self.bad_frames,
+            cnn_mode: self.cnn_mode,
             copy_input: self.copy_input,
             no_mcap: self.no_mcap,
             rerun_save: self.rerun_save.clone(),

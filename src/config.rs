@@ -12,7 +12,7 @@ use crate::cnn::model::ModelRef;
 use crate::encoder::LayerSetting;
 use crate::error::{Error, Result};
 use crate::eval::GroundTruth;
-use crate::pipeline::Options;
+use crate::pipeline::{CnnMode, Options};
 use crate::sequence::SequenceParams;
 use crate::sink::RerunTarget;
 use crate::source::{Selection, StampSource};
@@ -391,6 +391,10 @@ pub struct RuntimeSection {
     /// Threads inside each CNN worker (0: cores / CNN workers).
     #[serde(default)]
     pub cnn_threads: usize,
+    /// Frames per second (one frame per core) or one frame's latency (all cores on each
+    /// frame); `cnn` and `cnn_threads`, when set, override what the mode gives.
+    #[serde(default)]
+    pub cnn_mode: CnnMode,
     #[serde(default)]
     pub bad_frames: BadFrames,
 }
@@ -412,6 +416,7 @@ pub struct Overrides {
     pub every: Option<usize>,
     pub stamp: Option<StampSource>,
     pub bad_frames: Option<BadFrames>,
+    pub cnn_mode: Option<CnnMode>,
     pub copy_input: bool,
     pub no_mcap: bool,
     pub rerun_save: Option<PathBuf>,
@@ -573,8 +578,11 @@ impl Pipeline {
         }
         let (model, model_base) = file.model.resolve(base, ov).map_err(bad)?;
         let bad_frames = ov.bad_frames.unwrap_or(rt.bad_frames);
-        let runtime =
-            Options::new([rt.decoders, rt.cnn, rt.regions, rt.vlad, rt.cnn_threads], bad_frames == BadFrames::Skip);
+        let runtime = Options::new(
+            ov.cnn_mode.unwrap_or(rt.cnn_mode),
+            [rt.decoders, rt.cnn, rt.regions, rt.vlad, rt.cnn_threads],
+            bad_frames == BadFrames::Skip,
+        );
         let every = ov.every.or(file.input.every).unwrap_or(1);
         if every == 0 {
             return Err(bad("[input] every must be at least 1".into()));

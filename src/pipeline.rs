@@ -87,22 +87,39 @@ pub struct Options {
     pub interrupt: &'static AtomicBool,
 }
 
+/// How the CNN stage spends the cores.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum CnnMode {
+    /// One single-threaded CNN worker per core, each on its own frame: the most frames
+    /// per second over a log (`camal bench` measures both modes; on 2 cores this one
+    /// streams 1.2-1.4x the frames of `latency`, since small convolutions do not split
+    /// well over threads).
+    #[default]
+    Throughput,
+    /// One CNN worker whose convolutions use every core: each frame's features come
+    /// soonest (one frame's latency, as for a live robot), at fewer frames per second.
+    Latency,
+}
+
 impl Default for Options {
-    /// One worker per stage but the CNN: one single-threaded CNN worker per core.
-    /// Measured on 2 cores, two single-threaded CNN workers run 1.4x the frames of one
-    /// worker using both cores (small convolutions do not split well).
+    /// One worker per stage but the CNN, which runs in [`CnnMode::Throughput`].
     fn default() -> Self {
-        Options::new([0; 5], false)
+        Options::new(CnnMode::Throughput, [0; 5], false)
     }
 }
 
 impl Options {
-    /// Workers `[decoders, cnn, regions, vlad, cnn_threads]`, 0 meaning the default
-    /// ([`Options::default`]'s split for this machine).
-    pub fn new(workers: [usize; 5], skip_bad_frames: bool) -> Options {
+    /// Workers `[decoders, cnn, regions, vlad, cnn_threads]`, 0 meaning what `mode`
+    /// gives on this machine (the CNN's workers and threads) or 1 (the other stages).
+    pub fn new(mode: CnnMode, workers: [usize; 5], skip_bad_frames: bool) -> Options {
         let [decoders, cnn, regions, vlad, cnn_threads] = workers;
         let cores = cores();
-        let cnn = if cnn == 0 { cores } else { cnn };
+        let cnn = match (cnn, mode) {
+            (0, CnnMode::Throughput) => cores,
+            (0, CnnMode::Latency) => 1,
+            (n, _) => n,
+        };
         Options {
             decoders: decoders.max(1),
             cnn,
@@ -456,7 +473,7 @@ mod tests {
     }
 
     fn options(workers: usize, skip: bool, interrupt: &'static AtomicBool) -> Options {
-        let mut o = Options::new([workers, workers, workers, workers, 1], skip);
+        let mut o = Options::new(CnnMode::Throughput, [workers, workers, workers, workers, 1], skip);
         o.interrupt = interrupt;
         o
     }
@@ -487,6 +504,17 @@ mod tests {
     }
 
     static NEVER: AtomicBool = AtomicBool::new(false);
+
+    #[test]
+    fn cnn_modes_split_the_cores_and_explicit_counts_win() {
+        let cores = cores();
+        let t = Options::new(CnnMode::Throughput, [0; 5], false);
+        assert_eq!((t.cnn, t.cnn_threads, t.decoders), (cores, 1, 1));
+        let l = Options::new(CnnMode::Latency, [0; 5], false);
+        assert_eq!((l.cnn, l.cnn_threads), (1, cores));
+        let set = Options::new(CnnMode::Latency, [0, 3, 0, 0, 5], false);
+        assert_eq!((set.cnn, set.cnn_threads), (3, 5));
+    }
 
     #[test]
     fn frames_arrive_in_order_with_several_workers_per_stage() {

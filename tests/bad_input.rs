@@ -269,6 +269,7 @@ fn values_past_what_the_model_and_machine_allow_are_refused_up_front() {
         ("[model]\ninput_size = [64, 64]\n[regions]\nn = 99999\n", "can hold"),
         ("[vlad]\nwords = 1000000\n", "[vlad] words"),
         ("[runtime]\ncnn = 100000\n", "[runtime] cnn"),
+        ("[runtime]\ncnn_mode = \"fast\"\n", "cnn_mode"),
     ] {
         let text = format!(
             "[input]\nreference = \"ref\"\nquery = \"query\"\n[[layers]]\nname = \"b9.dw\"\nscale = 10.0\n{body}[output]\ndir = \"out\"\n"

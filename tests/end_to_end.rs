@@ -87,6 +87,18 @@ fn index_then_match_with_json() {
     assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
     let s: serde_json::Value = serde_json::from_slice(&m.stdout).unwrap();
     assert!(s["recall_at"]["1"].as_f64().unwrap() >= 0.95, "{s}");
+    // Every core on each frame instead of one frame per core: the same results, bit
+    // for bit (the CNN's sums do not depend on its threads).
+    let matches = std::fs::read_to_string(out.path().join("matches.csv")).unwrap();
+    let m = camal()
+        .arg("match")
+        .arg(&p)
+        .args(["--cnn-mode", "latency", "--no-rerun", "--no-mcap", "--output"])
+        .arg(out.path())
+        .output()
+        .unwrap();
+    assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
+    assert_eq!(std::fs::read_to_string(out.path().join("matches.csv")).unwrap(), matches);
     let db = camal::database::Database::load(&out.path().join("reference.camaldb")).unwrap();
     assert_eq!(db.len(), 200);
     assert_eq!(db.names[0], "/camera/image/compressed");

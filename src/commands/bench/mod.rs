@@ -26,7 +26,7 @@ use crate::database::Database;
 use crate::encoder::EncoderSpec;
 use crate::encoder::LayerSetting;
 use crate::error::Result;
-use crate::pipeline::Options;
+use crate::pipeline::{CnnMode, Options};
 use machine::{cpu_model, read_bandwidth, sgemm_gflops};
 use model::{bench_model, sample_frames, Setup};
 use stream::bench_stream;
@@ -107,7 +107,8 @@ pub struct Bench {
     /// Read bandwidth of one pass over a buffer larger than the caches, all cores.
     pub memory_read_gb_s: f64,
     pub models: Vec<ModelBench>,
-    pub stream: Option<StreamBench>,
+    /// The streaming pipeline in each CNN mode, throughput first.
+    pub stream: Vec<StreamBench>,
     /// The sequence stage (M_s) at R = 1622 and R = 100,000.
     pub sequence: Vec<SequenceBench>,
     /// Synthetic large maps (`--large-map`), one entry per size.
@@ -152,14 +153,15 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     )?);
     models.push(bench_model("camal HybridNet architecture (random weights) conv3 + conv4", hspec, &setup)?);
 
-    let stream = if args.no_stream {
-        None
-    } else {
-        eprintln!("streaming pipeline ...");
-        // The pipeline's default split: a single-threaded CNN worker per core.
-        let opts = Options::new([1, cores, 1, 1, 1], false);
-        Some(bench_stream(&input.path, spec, opts, 128)?)
-    };
+    let mut stream = Vec::new();
+    if !args.no_stream {
+        // Both CNN modes on the same log, one after the other: frames per second with
+        // one frame per core (the default) and with every core on each frame.
+        for mode in [CnnMode::Throughput, CnnMode::Latency] {
+            eprintln!("streaming pipeline ({mode:?}) ...");
+            stream.push(bench_stream(&input.path, spec.clone(), mode, Options::new(mode, [0; 5], false), 128)?);
+        }
+    }
     eprintln!("sequence stage ...");
     let (m_m, t_e) = (models[0].m_m_single.median, models[0].t_e.median);
     let sequence = [1622, 100_000].iter().map(|&r| sequence::bench_sequence(r, m_m, t_e, quick)).collect();

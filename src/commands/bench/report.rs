@@ -64,9 +64,17 @@ pub fn table(b: &Bench) -> String {
         let mq: Vec<String> = m.m_q.iter().map(|(r, t)| format!("R={r}: {t:.1}")).collect();
         s += &format!("  M_q ms: {}\n", mq.join(", "));
     }
-    if let Some(st) = &b.stream {
+    if let Some(m) = b.models.first() {
         s += &format!(
-            "\nstreaming {} frames of {}: {:.1} frames/s; bound by the slowest stage {:.1}/s ({:.0}%); no overlap would give {:.1}/s\n",
+            "\nlatency (one frame, all {} cores): t_e {:.2} ms ({:.2}..{:.2}), CNN {:.2} ms\n",
+            b.cores, m.t_e.median, m.t_e.min, m.t_e.max, m.m_f.median
+        );
+    }
+    for st in &b.stream {
+        let cnn = format!("{}x{} thread(s)", st.workers["cnn"], st.cnn_threads);
+        s += &format!(
+            "\nthroughput, cnn_mode = \"{}\" (CNN workers {cnn}): streaming {} frames of {}: {:.1} frames/s; bound by the slowest stage {:.1}/s ({:.0}%); no overlap would give {:.1}/s\n",
+            format!("{:?}", st.mode).to_lowercase(),
             st.frames,
             st.log,
             st.frames_per_second,

@@ -10,7 +10,7 @@ use super::random_database;
 use crate::encoder::EncoderSpec;
 use crate::error::{Error, Result};
 use crate::matcher::{self, BlockMatcher, Matched};
-use crate::pipeline::{self, Options, Pass, Product};
+use crate::pipeline::{self, CnnMode, Options, Pass, Product};
 use crate::source::{self, Selection};
 use crate::timing::{FrameTimes, Times};
 use crate::vlad::Codebook;
@@ -18,12 +18,15 @@ use crate::vlad::Codebook;
 /// The streaming pipeline's throughput.
 #[derive(Debug, Serialize)]
 pub struct StreamBench {
+    pub mode: CnnMode,
     pub log: String,
     pub frames: usize,
     pub frames_per_second: f64,
     /// Median per-stage times (ms) inside the pipeline.
     pub stage_ms: std::collections::BTreeMap<String, f64>,
     pub workers: std::collections::BTreeMap<String, usize>,
+    /// Threads inside each CNN worker.
+    pub cnn_threads: usize,
     /// 1 / max(stage time / workers): what perfect overlap would give.
     pub bound_frames_per_second: f64,
     pub share_of_bound: f64,
@@ -31,7 +34,13 @@ pub struct StreamBench {
     pub serial_frames_per_second: f64,
 }
 
-pub(super) fn bench_stream(path: &Path, spec: Arc<EncoderSpec>, opts: Options, words: usize) -> Result<StreamBench> {
+pub(super) fn bench_stream(
+    path: &Path,
+    spec: Arc<EncoderSpec>,
+    mode: CnnMode,
+    opts: Options,
+    words: usize,
+) -> Result<StreamBench> {
     let log = source::open(path, &Selection { every: 1, ..Default::default() })?;
     // A codebook from the first frames' features, then the whole log through the
     // pipeline, matched in blocks against a database of the reference log's size.
@@ -83,12 +92,14 @@ pub(super) fn bench_stream(path: &Path, spec: Arc<EncoderSpec>, opts: Options, w
     let fps = if stats.wall_s > 0.0 { stats.frames as f64 / stats.wall_s } else { 0.0 };
     let bound = if slowest > 0.0 { 1e3 / slowest } else { 0.0 };
     Ok(StreamBench {
+        mode,
         log: path.display().to_string(),
         frames: stats.frames,
         frames_per_second: fps,
         serial_frames_per_second: 1e3 / stage_ms.values().sum::<f64>().max(1e-9),
         stage_ms,
         workers,
+        cnn_threads: opts.cnn_threads,
         bound_frames_per_second: bound,
         share_of_bound: if bound > 0.0 { fps / bound } else { 0.0 },
     })
