@@ -139,7 +139,16 @@ impl Conv {
                 // layers. As many blocks as a multiple of the threads, of even sizes:
                 // a short last block left one thread idle for most of the layer.
                 let nb = if ocg * n <= EPILOGUE_FLOATS {
-                    n
+                    // Small planes (14 x 14 and below) in one column block per thread:
+                    // the gemm crate's own threading of such small products costs
+                    // more than it shares (the 14 x 14 projections 1.1-1.25x faster
+                    // at 2 threads, tools/layer_ab.py); larger ones split well inside
+                    // the crate.
+                    if threads > 1 && n < SMALL_PLANE {
+                        n.div_ceil(threads).next_multiple_of(8)
+                    } else {
+                        n
+                    }
                 } else {
                     let blocks = n.div_ceil((EPILOGUE_FLOATS / ocg).max(256)).next_multiple_of(threads.max(1));
                     n.div_ceil(blocks).next_multiple_of(16)
@@ -272,6 +281,8 @@ unsafe impl Sync for SendPtr {}
 /// Output floats of a convolution block whose bias and activation are applied while
 /// it is in cache (256 KiB).
 const EPILOGUE_FLOATS: usize = 1 << 16;
+/// Output planes below this many positions are split over the threads by columns.
+const SMALL_PLANE: usize = 512;
 
 /// The largest depthwise kernel (taps) the direct kernel ([`super::depthwise`])
 /// handles; larger ones go through im2col and GEMM.
