@@ -93,8 +93,8 @@ pub struct Options {
 pub enum CnnMode {
     /// One single-threaded CNN worker per core, each on its own frame: the most frames
     /// per second over a log (`camal bench` measures both modes; on 2 cores this one
-    /// streams 1.2-1.4x the frames of `latency`, since small convolutions do not split
-    /// well over threads).
+    /// streamed 1.07-1.32x the frames of `latency`, since small convolutions do not
+    /// split well over threads).
     #[default]
     Throughput,
     /// One CNN worker whose convolutions use every core: each frame's features come
