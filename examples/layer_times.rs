@@ -127,7 +127,7 @@ fn fused_against_unfused(
     // Each expansion + depthwise pair alone, the two networks in turn.
     let layers = fused.layers();
     for i in 1..layers.len() {
-        if !(layers[i - 1].name.ends_with(".expand") && layers[i].kind == "depthwise conv") {
+        if layers[i - 1].fused_into.is_none() {
             continue;
         }
         let (mut a, mut b) = (f64::INFINITY, f64::INFINITY);
