@@ -18,6 +18,10 @@ Setup and run (from the repository root):
     cargo build --release
     target/peer-venv/bin/python tools/peer_bench.py [--frames 40] [--json out.json] [--camal target/release/camal]
 
+After the peers, `camal bench` runs a second time, and the report gives camal's CNN
+before and after beside onnxruntime's (the tables use the first run): this machine's speed
+drifts by the minute, and the bracket shows by how much during the run.
+
 Options: --frames N frames timed per stage (after 3 warm-up frames; camal's bench gets the
 same N), --reference-frames M frames for the slow scikit-image reference regions (default 3),
 --json FILE writes every figure and check, --markdown also prints the tables as Markdown
@@ -797,6 +801,22 @@ def main():
                 "(informative: decoding and resize differ slightly)")
     sgemm = sgemm_gflops()
     print(f"numpy SGEMM 2048: best {sgemm['best']:.1f} GFLOP/s, median {sgemm['median']:.1f}", flush=True)
+    # camal again after the peers: on a shared machine whose speed drifts by the minute,
+    # the two camal runs bracket the peers' and show how far the machine moved meanwhile.
+    print(f"running camal bench again on {args.frames} frames (after the peers) ...", flush=True)
+    camal_after, _ = run_camal(args.camal, args.frames)
+    drift = []
+    for net in networks:
+        a, b = camal_model_entry(camal_bench, net["key"]), camal_model_entry(camal_after, net["key"])
+        ort_cnn = results[net["key"]]["cnn"].get(OrtPeer.name)
+        if a and b:
+            line = (f"{net['title']}: camal CNN before the peers {fmt(a['m_f']['median'])} ms, after "
+                    f"{fmt(b['m_f']['median'])} ms")
+            if ort_cnn:
+                line += (f"; {OrtPeer.name} {fmt(ort_cnn['median'])} ms in between "
+                         f"(peer/camal {fmt_ratio(ort_cnn['median'] / a['m_f']['median'])} and "
+                         f"{fmt_ratio(ort_cnn['median'] / b['m_f']['median'])})")
+            drift.append(line)
 
     tables = []
     for net in networks:
@@ -810,6 +830,11 @@ def main():
     print(header)
     print(note + "\n")
     print(render(tables, markdown=False))
+    if drift:
+        print("camal run twice, before and after the peers (the tables use the first):")
+        for line in drift:
+            print("  " + line)
+        print()
     if args.markdown:
         print(header + "\n")
         print(note + "\n")
@@ -820,6 +845,7 @@ def main():
             json.dump({"header": header, "versions": versions, "cpu": cpu_model(), "cores": cores(),
                        "threads": THREADS, "frames": len(frames), "checks": checks, "peers": results,
                        "numpy_sgemm": sgemm, "camal_command": camal_cmd, "camal": camal_bench,
+                       "camal_after_peers": camal_after, "drift": drift,
                        "tables": {t: r for t, r in tables}}, f, indent=2)
         print(f"wrote {args.json}")
     failed = [c for c in checks if c["ok"] is False]
