@@ -296,6 +296,32 @@ fn every_operation_matches_a_naive_implementation() {
 }
 
 #[test]
+fn shared_buffers_keep_every_output_asked_for() {
+    // Built for a residual sum deep inside and the last layer, the network passes its
+    // other values' buffers on; built for nothing, it keeps every value in its own.
+    // The outputs asked for are the same bits either way, frame after frame.
+    let model = Model::embedded().unwrap();
+    let asked = ["b2.add", "b6.add", "b9.dw", "b10.dw"].map(String::from);
+    let shared = model.network(224, 224, &asked).unwrap();
+    let own = model.network(224, 224, &[]).unwrap();
+    let (mut ws, mut wo) = (shared.workspace(), own.workspace());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    for frame in 0..3 {
+        let x = rand_vec(&mut rng, 3 * 224 * 224, -2.0, 2.0);
+        ws.input_mut().copy_from_slice(&x);
+        wo.input_mut().copy_from_slice(&x);
+        shared.forward(&mut ws, 1 + frame % 2);
+        own.forward(&mut wo, 1 + frame % 2);
+        for name in &asked {
+            let (a, b) = (ws.value(shared.layer_id(name).unwrap()), wo.value(own.layer_id(name).unwrap()));
+            assert_eq!(a.len(), b.len(), "{name}");
+            let differ = a.iter().zip(b).filter(|(p, q)| p.to_bits() != q.to_bits()).count();
+            assert_eq!(differ, 0, "frame {frame} {name}: {differ} values differ");
+        }
+    }
+}
+
+#[test]
 fn forward_allocates_nothing_new_and_is_repeatable() {
     let model = Model::embedded().unwrap();
     let net = model.network(224, 224, &["b10.dw".to_string()]).unwrap();

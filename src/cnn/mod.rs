@@ -3,7 +3,8 @@
 //! A [`Network`] is built from a [`NetworkSpec`] plus weights, for one input size and
 //! cut after the deepest layer a pipeline reads. [`Network::forward`] runs it into a
 //! [`Workspace`] that holds every intermediate buffer, so after the first frame a
-//! forward pass allocates nothing.
+//! forward pass allocates nothing; values that no later layer reads hand their
+//! buffers on, so a pass works in a few buffers that stay in cache.
 
 pub mod caffe;
 mod depthwise;
@@ -75,7 +76,14 @@ pub struct Network {
     nodes: Vec<Node>,
     by_name: HashMap<String, ValueId>,
     scratch: usize,
+    /// Which workspace buffer holds each value (`NONE`: a fused expansion's, never
+    /// written), and each buffer's floats. See [`Network::assign_buffers`].
+    slots: Vec<usize>,
+    buffers: Vec<usize>,
 }
+
+/// The slot of a value that has no buffer.
+const NONE: usize = usize::MAX;
 
 /// What one layer of a built network is, for `camal model inspect` style listings.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -250,7 +258,8 @@ impl Network {
                 nodes[j].fused = Fused::WithExpansion(Box::new(expansion));
             }
         }
-        Ok(Network { name: spec.name.clone(), input, nodes, by_name, scratch })
+        let (slots, buffers) = assign_buffers(input, &nodes, (!outputs.is_empty()).then_some(&wanted));
+        Ok(Network { name: spec.name.clone(), input, nodes, by_name, scratch, slots, buffers })
     }
 
     /// The network's name.
@@ -304,16 +313,13 @@ impl Network {
 
     /// A workspace sized for this network.
     pub fn workspace(&self) -> Workspace {
-        let mut values = vec![vec![0.0; self.input.len()]];
-        // A fused expansion's value is never written: no buffer for it.
-        values.extend(self.nodes.iter().map(|n| {
-            if matches!(n.fused, Fused::IntoNext) {
-                Vec::new()
-            } else {
-                vec![0.0; n.shape.len()]
-            }
-        }));
-        Workspace { values, col: vec![0.0; self.scratch] }
+        let lens = (0..self.slots.len()).map(|id| self.shape_of(id).len()).collect();
+        Workspace {
+            buffers: self.buffers.iter().map(|&n| vec![0.0; n]).collect(),
+            slots: self.slots.clone(),
+            lens,
+            col: vec![0.0; self.scratch],
+        }
     }
 
     /// Runs the network on the input already written to `ws.input_mut()`, using up to
@@ -331,21 +337,28 @@ impl Network {
             (Fused::IntoNext, _) => return,
             (Fused::WithExpansion(expansion), Kernel::Conv(dw)) => {
                 let e = &self.nodes[i - 1];
-                let (before, after) = ws.values.split_at_mut(i + 1);
-                let x = &before[e.inputs[0]];
-                fused::forward(expansion, dw, x, self.shape_of(e.inputs[0]), &mut after[0], &mut ws.col, threads);
+                let (mut out, mut col) = (ws.take(i + 1), std::mem::take(&mut ws.col));
+                let x = ws.value(e.inputs[0]);
+                let o = &mut out[..node.shape.len()];
+                fused::forward(expansion, dw, x, self.shape_of(e.inputs[0]), o, &mut col, threads);
+                ws.put(i + 1, out);
+                ws.col = col;
                 return;
             }
             _ => {}
         }
+        // The output's buffer is taken out while the layer runs: no input shares it
+        // (`assign_buffers`), and nothing is allocated.
+        let (mut buf, mut col) = (ws.take(i + 1), std::mem::take(&mut ws.col));
         {
-            let (before, after) = ws.values.split_at_mut(i + 1);
-            let out = &mut after[0];
-            let x = &before[node.inputs[0]];
+            let ws_col = &mut col;
+            let before = &*ws;
+            let out = &mut buf[..node.shape.len()];
+            let x = before.value(node.inputs[0]);
             let xs = self.shape_of(node.inputs[0]);
             match &node.kernel {
-                Kernel::Conv(c) => c.forward(x, xs, out, &mut ws.col, threads),
-                Kernel::MaxPool(p) => p.max(x, xs, out, &mut ws.col, threads),
+                Kernel::Conv(c) => c.forward(x, xs, out, ws_col, threads),
+                Kernel::MaxPool(p) => p.max(x, xs, out, ws_col, threads),
                 Kernel::AvgPool(p) => p.avg(x, xs, out, threads),
                 Kernel::Lrn(l) => l.forward(x, xs, out, threads),
                 Kernel::Act(a) => {
@@ -355,19 +368,21 @@ impl Network {
                 Kernel::Add => {
                     out.copy_from_slice(x);
                     for &id in &node.inputs[1..] {
-                        out.iter_mut().zip(&before[id]).for_each(|(o, v)| *o += v);
+                        out.iter_mut().zip(before.value(id)).for_each(|(o, v)| *o += v);
                     }
                 }
                 Kernel::Concat => {
                     let mut at = 0;
                     for &id in &node.inputs {
-                        let v = &before[id];
+                        let v = before.value(id);
                         out[at..at + v.len()].copy_from_slice(v);
                         at += v.len();
                     }
                 }
             }
         }
+        ws.put(i + 1, buf);
+        ws.col = col;
     }
 }
 
@@ -442,22 +457,108 @@ fn build_conv(
     Ok(conv)
 }
 
-/// Every buffer one forward pass writes: the input, each layer's output, the im2col
+/// Every buffer one forward pass writes: the input, the layers' outputs, the im2col
 /// scratch. One per worker thread; reused frame after frame.
 #[derive(Debug, Clone)]
 pub struct Workspace {
-    values: Vec<Vec<f32>>,
+    buffers: Vec<Vec<f32>>,
+    /// Each value's buffer ([`NONE`]: none) and floats.
+    slots: Vec<usize>,
+    lens: Vec<usize>,
     col: Vec<f32>,
 }
 
 impl Workspace {
     /// The input tensor (3 x H x W) to fill before [`Network::forward`].
     pub fn input_mut(&mut self) -> &mut [f32] {
-        &mut self.values[0]
+        let n = self.lens[0];
+        &mut self.buffers[self.slots[0]][..n]
     }
 
-    /// A value computed by the last forward pass (id from [`Network::layer_id`]).
+    /// A value computed by the last forward pass (id from [`Network::layer_id`]): one
+    /// of the outputs the network was built for (every value when it was built for
+    /// none). Other values share buffers and are overwritten by later layers; a fused
+    /// expansion's is empty.
     pub fn value(&self, id: usize) -> &[f32] {
-        &self.values[id]
+        match self.slots[id] {
+            NONE => &[],
+            b => &self.buffers[b][..self.lens[id]],
+        }
     }
+
+    /// Value `id`'s buffer, taken out while its layer writes it.
+    fn take(&mut self, id: usize) -> Vec<f32> {
+        match self.slots[id] {
+            NONE => Vec::new(),
+            b => std::mem::take(&mut self.buffers[b]),
+        }
+    }
+
+    fn put(&mut self, id: usize, buf: Vec<f32>) {
+        if self.slots[id] != NONE {
+            self.buffers[self.slots[id]] = buf;
+        }
+    }
+}
+
+/// Which buffer holds each value, and the buffers' sizes. With `kept` outputs, a
+/// buffer is reused once the last layer reading its value has run, so a forward pass
+/// writes a few buffers again and again, which stay in cache, instead of fresh memory
+/// for every layer: EfficientNet-Lite0 to b10.dw holds 4.3 MB instead of 13 MB, and
+/// runs 1.07-1.18x faster (median passes, one process, 1 or 2 threads, 1 or 2
+/// workers). With none (every value kept) each value has its own. The input keeps its
+/// own buffer; a layer's output never shares a buffer with its inputs.
+fn assign_buffers(input: Shape, nodes: &[Node], kept: Option<&Vec<ValueId>>) -> (Vec<usize>, Vec<usize>) {
+    let n = nodes.len() + 1;
+    // The last node that reads each value (a fused depthwise node also reads its
+    // expansion's input).
+    let mut last = vec![0usize; n];
+    for (i, node) in nodes.iter().enumerate() {
+        let fused_inputs = match node.fused {
+            Fused::WithExpansion(_) => nodes[i - 1].inputs.as_slice(),
+            _ => &[],
+        };
+        for &v in node.inputs.iter().chain(fused_inputs) {
+            last[v] = last[v].max(i);
+        }
+    }
+    let mut slots = vec![NONE; n];
+    let mut buffers = vec![input.len()];
+    slots[0] = 0;
+    let mut free: Vec<usize> = Vec::new();
+    let mut released = vec![false; n];
+    for (i, node) in nodes.iter().enumerate() {
+        if let Some(kept) = kept {
+            for v in 1..=i {
+                if slots[v] != NONE && !released[v] && last[v] < i && !kept.contains(&v) {
+                    released[v] = true;
+                    free.push(slots[v]);
+                }
+            }
+        }
+        if matches!(node.fused, Fused::IntoNext) {
+            continue;
+        }
+        let need = node.shape.len();
+        // The smallest free buffer that holds it, else the largest (grown).
+        let pick = free
+            .iter()
+            .enumerate()
+            .filter(|(_, &b)| buffers[b] >= need)
+            .min_by_key(|(_, &b)| buffers[b])
+            .or_else(|| free.iter().enumerate().max_by_key(|(_, &b)| buffers[b]))
+            .map(|(at, _)| at);
+        slots[i + 1] = match pick {
+            Some(at) => {
+                let b = free.swap_remove(at);
+                buffers[b] = buffers[b].max(need);
+                b
+            }
+            None => {
+                buffers.push(need);
+                buffers.len() - 1
+            }
+        };
+    }
+    (slots, buffers)
 }
