@@ -31,7 +31,7 @@ pub fn simd() -> bool {
     *SIMD.get_or_init(|| std::env::var(KERNELS_VAR).map_or(true, |v| v != "portable"))
 }
 
-/// The kernels in use, for `camal info` and reports.
+/// The kernels in use, as `camal bench` reports them.
 pub fn kernels() -> &'static str {
     if !simd() {
         "portable (CAMAL_KERNELS=portable)"

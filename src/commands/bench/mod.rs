@@ -102,6 +102,8 @@ fn random_database(r: usize, dim: usize, seed: u64) -> Database {
 pub struct Bench {
     pub cpu: String,
     pub cores: usize,
+    /// Which of camal's own kernels ran ([`crate::cpu::kernels`]).
+    pub kernels: String,
     pub sgemm_gflops: f64,
     pub sgemm_gflops_one_thread: f64,
     /// Read bandwidth of one pass over a buffer larger than the caches, all cores.
@@ -172,6 +174,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let bench = Bench {
         cpu: cpu_model(),
         cores,
+        kernels: crate::cpu::kernels().to_string(),
         sgemm_gflops: peak,
         sgemm_gflops_one_thread: peak1,
         memory_read_gb_s: bandwidth,
