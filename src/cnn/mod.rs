@@ -77,7 +77,7 @@ pub struct Network {
     by_name: HashMap<String, ValueId>,
     scratch: usize,
     /// Which workspace buffer holds each value (`NONE`: a fused expansion's, never
-    /// written), and each buffer's floats. See [`Network::assign_buffers`].
+    /// written), and each buffer's floats. See [`assign_buffers`].
     slots: Vec<usize>,
     buffers: Vec<usize>,
 }
