@@ -351,14 +351,13 @@ impl Network {
         // (`assign_buffers`), and nothing is allocated.
         let (mut buf, mut col) = (ws.take(i + 1), std::mem::take(&mut ws.col));
         {
-            let ws_col = &mut col;
             let before = &*ws;
             let out = &mut buf[..node.shape.len()];
             let x = before.value(node.inputs[0]);
             let xs = self.shape_of(node.inputs[0]);
             match &node.kernel {
-                Kernel::Conv(c) => c.forward(x, xs, out, ws_col, threads),
-                Kernel::MaxPool(p) => p.max(x, xs, out, ws_col, threads),
+                Kernel::Conv(c) => c.forward(x, xs, out, &mut col, threads),
+                Kernel::MaxPool(p) => p.max(x, xs, out, &mut col, threads),
                 Kernel::AvgPool(p) => p.avg(x, xs, out, threads),
                 Kernel::Lrn(l) => l.forward(x, xs, out, threads),
                 Kernel::Act(a) => {
