@@ -440,6 +440,78 @@ fn strided_grouped_convolutions_match_the_naive_implementation() {
 }
 
 #[test]
+fn direct_convolutions_match_the_naive_implementation() {
+    // The direct kernel's two layouts: blocked (stride 1, whole blocks of 8 input
+    // channels per group) and planar (CaffeNet's conv1 at stride 4, read in place; a
+    // stem at stride 2 with asymmetric padding; groups of 6 channels). Widths below,
+    // at and above a register tile (6), grouped tiles, more tiles than threads, taps
+    // over one chunk (256), every activation; 1, 2 and 3 threads.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+    let cases = [
+        // (c, h, w, out, k, s, pad, groups, activation)
+        (16, 9, 11, 32, 3, 1, [1, 1, 1, 1], 1, Activation::Relu),
+        (16, 13, 13, 32, 5, 1, [2, 2, 2, 2], 2, Activation::None),
+        (8, 7, 4, 48, 3, 1, [0, 1, 2, 0], 1, Activation::Relu6),
+        (32, 6, 7, 16, 3, 1, [1, 1, 1, 1], 1, Activation::Relu),
+        (16, 5, 1, 16, 3, 1, [1, 1, 1, 1], 1, Activation::None),
+        (3, 31, 29, 16, 11, 4, [0, 0, 0, 0], 1, Activation::Relu),
+        (3, 17, 20, 32, 3, 2, [0, 0, 1, 1], 1, Activation::Relu6),
+        (12, 10, 9, 32, 3, 1, [1, 1, 1, 1], 2, Activation::None),
+    ];
+    for (case, &(c, h, w, out, k, s, pad, g, act)) in cases.iter().enumerate() {
+        let wt = rand_vec(&mut rng, out * (c / g) * k * k, -0.5, 0.5);
+        let b = rand_vec(&mut rng, out, -0.2, 0.2);
+        let x = rand_vec(&mut rng, 3 * h * w, -1.0, 1.0);
+        let mut weights = MapWeights(HashMap::from([
+            ("c.weight".to_string(), (vec![out, c / g, k, k], wt.clone())),
+            ("c.bias".to_string(), (vec![out], b.clone())),
+        ]));
+        let layer = |input: &str| conv("c", input, out, k, s, Padding::Explicit(pad), g, true, false, act);
+        // Three channels: the convolution reads the network's input (as conv1 and a
+        // stem do, in place when unpadded); more: a 1x1 convolution widens it first.
+        let (layers, x1) = if c == 3 {
+            (vec![layer("input")], x.clone())
+        } else {
+            let w0 = rand_vec(&mut rng, c * 3, -0.5, 0.5);
+            weights.0.insert("p.weight".to_string(), (vec![c, 3, 1, 1], w0.clone()));
+            let p = conv("p", "input", c, 1, 1, Padding::Explicit([0; 4]), 1, false, false, Activation::None);
+            (vec![p, layer("p")], naive_conv(&x, (3, h, w), &w0, None, c, 1, 1, [0; 4], 1).0)
+        };
+        let spec = NetworkSpec {
+            name: "direct".into(),
+            input: InputSpec { height: h, width: w, channel_order: ChannelOrder::Rgb, mean: [0.0; 3], std: [1.0; 3] },
+            layers,
+        };
+        let (mut expect, _) = naive_conv(&x1, (c, h, w), &wt, Some(&b), out, k, s, pad, g);
+        for v in &mut expect {
+            *v = match act {
+                Activation::None => *v,
+                Activation::Relu => v.max(0.0),
+                Activation::Relu6 => v.clamp(0.0, 6.0),
+            };
+        }
+        let net = match Network::build(&spec, &mut weights, h, w, &["c".to_string()]) {
+            Ok(n) => n,
+            Err(e) => panic!("case {case}: {e}"),
+        };
+        let kernel = net.layers().iter().find(|l| l.name == "c").and_then(|l| l.kernel);
+        let direct =
+            camal::cpu::simd() && cfg!(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma"));
+        assert_eq!(kernel, Some(if direct { "direct" } else { "im2col + GEMM" }), "case {case}");
+        let mut ws = net.workspace();
+        for threads in [1, 2, 3] {
+            ws.input_mut().copy_from_slice(&x);
+            net.forward(&mut ws, threads);
+            let got = ws.value(net.layer_id("c").unwrap());
+            assert_eq!(got.len(), expect.len(), "case {case}");
+            for (i, (a, e)) in got.iter().zip(&expect).enumerate() {
+                assert!((a - e).abs() <= 1e-4 * e.abs().max(1.0), "case {case} threads {threads} [{i}]: {a} vs {e}");
+            }
+        }
+    }
+}
+
+#[test]
 fn max_pooling_matches_a_naive_window_maximum() {
     use camal::cnn::ops::{Pool, Shape};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);

@@ -274,7 +274,7 @@ unsafe fn taps<const P: usize, const K: usize, const SIMD: bool>(
 
 /// Positions `at .. at + n` of `nc` channel planes (`plane` apart in `src`) into
 /// `dst` as `[position][8]`.
-fn interleave(src: &[f32], plane: usize, at: usize, n: usize, nc: usize, dst: &mut [f32]) {
+pub(super) fn interleave(src: &[f32], plane: usize, at: usize, n: usize, nc: usize, dst: &mut [f32]) {
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
     if nc == LANES && n >= 8 && crate::cpu::simd() {
         assert!(7 * plane + at + n <= src.len() && n * LANES <= dst.len());

@@ -8,6 +8,7 @@
 
 pub mod caffe;
 mod depthwise;
+mod direct;
 mod fused;
 pub mod model;
 pub mod ops;
@@ -97,6 +98,9 @@ pub struct LayerInfo {
     /// not kept): a pointwise expansion fused into the depthwise layer after it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fused_into: Option<String>,
+    /// Which kernel runs a convolution (see [`ops::Conv::kernel`]), for profiles.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kernel: Option<&'static str>,
 }
 
 /// TensorFlow "same" padding for one dimension: `[before, after]`.
@@ -301,7 +305,13 @@ impl Network {
                     _ => (0, n.shape.len() as u64),
                 };
                 let fused_into = matches!(n.fused, Fused::IntoNext).then(|| self.nodes[i + 1].name.clone());
-                LayerInfo { name: n.name.clone(), kind: n.kind, shape: n.shape, params, flops, fused_into }
+                let kernel = match (&n.fused, &n.kernel) {
+                    (Fused::IntoNext, _) => None,
+                    (Fused::WithExpansion(_), _) => Some("expansion + depthwise, fused"),
+                    (Fused::No, Kernel::Conv(c)) => Some(c.kernel()),
+                    _ => None,
+                };
+                LayerInfo { name: n.name.clone(), kind: n.kind, shape: n.shape, params, flops, fused_into, kernel }
             })
             .collect()
     }
@@ -449,9 +459,12 @@ fn build_conv(
             b[o] = (b[o] - mean[o]) * s + beta[o];
         }
     }
-    let mut conv = Conv { in_c: x.c, out_c, kh, kw, sh, sw, pad, groups, weight, bias: b, act, taps: Vec::new() };
+    let mut conv =
+        Conv { in_c: x.c, out_c, kh, kw, sh, sw, pad, groups, weight, bias: b, act, taps: Vec::new(), direct: None };
     if conv.is_depthwise() {
         conv.taps = depthwise::pack_taps(&conv);
+    } else {
+        conv.direct = direct::prepare(&conv, x).map(Box::new);
     }
     Ok(conv)
 }

@@ -1,4 +1,5 @@
-//! The numeric kernels: convolution (im2col + GEMM; depthwise ones in [`super::depthwise`]),
+//! The numeric kernels: convolution (register tiles in [`super::direct`] where the CPU has
+//! them, im2col + GEMM otherwise and for the rest; depthwise ones in [`super::depthwise`]),
 //! pooling, LRN, activations. All work on one CHW image and write into buffers the
 //! caller owns, so a forward pass allocates nothing.
 
@@ -52,6 +53,9 @@ pub struct Conv {
     /// Depthwise only: the weights and bias as vectors over blocks of 8 channels
     /// (`depthwise::pack_taps`), packed once at build.
     pub(crate) taps: Vec<[f32; super::depthwise::LANES]>,
+    /// Where the direct kernel runs it: its taps and weights, packed once at build for
+    /// the input shape the network was built for.
+    pub(crate) direct: Option<Box<super::direct::Direct>>,
 }
 
 impl Conv {
@@ -71,10 +75,27 @@ impl Conv {
         self.kh == 1 && self.kw == 1 && self.sh == 1 && self.sw == 1 && self.pad == [0; 4]
     }
 
+    /// The kernel that runs this convolution: `depthwise` (channel blocks, direct),
+    /// `direct` (register tiles over a padded copy of the input), `GEMM` (1x1), or
+    /// `im2col + GEMM`.
+    pub fn kernel(&self) -> &'static str {
+        if self.is_depthwise() {
+            "depthwise"
+        } else if self.direct.is_some() {
+            "direct"
+        } else if self.is_pointwise() {
+            "GEMM"
+        } else {
+            "im2col + GEMM"
+        }
+    }
+
     /// Scratch (im2col) floats this convolution needs for input shape `x`.
     pub fn scratch_len(&self, x: Shape) -> usize {
         if self.is_depthwise() {
             super::depthwise::scratch_len(self, x)
+        } else if let Some(d) = &self.direct {
+            d.scratch_len(self)
         } else if self.is_pointwise() {
             0
         } else {
@@ -105,6 +126,8 @@ impl Conv {
         let os = self.out_shape(xs);
         if self.is_depthwise() {
             super::depthwise::forward(self, x, xs, out, col, threads);
+        } else if let Some(d) = &self.direct {
+            super::direct::forward(self, d, x, xs, out, col, threads);
         } else {
             let icg = self.in_c / self.groups;
             let ocg = self.out_c / self.groups;
