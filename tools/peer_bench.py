@@ -53,7 +53,6 @@ import argparse
 import json
 import os
 import platform
-import re
 import struct
 import subprocess
 import sys
@@ -422,14 +421,10 @@ def run_camal(camal, frames):
 
 
 def camal_layer_shapes(camal, model):
-    """{layer: (C, H, W)} from `camal model inspect MODEL`."""
-    p = subprocess.run([camal, "model", "inspect", model], cwd=ROOT, capture_output=True, text=True, check=True)
-    shapes = {}
-    for line in p.stdout.splitlines():
-        m = re.match(r"^(\S+)\s+.+?\s+(\d+)x(\d+)x(\d+)\s+\d+\s+[\d.]+$", line)
-        if m:
-            shapes[m.group(1)] = tuple(int(g) for g in m.group(2, 3, 4))
-    return shapes
+    """{layer: (C, H, W)} from `camal model inspect MODEL --json`."""
+    p = subprocess.run([camal, "model", "inspect", model, "--json"], cwd=ROOT, capture_output=True, text=True,
+                       check=True)
+    return {l["name"]: (l["shape"]["c"], l["shape"]["h"], l["shape"]["w"]) for l in json.loads(p.stdout)}
 
 
 def camal_model_entry(bench, key):
