@@ -72,7 +72,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 serde_json::json!({
                     "name": l.name, "kind": l.kind.to_string(), "shape": l.shape.to_string(),
                     "flops": l.flops, "in_forward_ms": in_forward[i], "alone_ms": alone[i],
-                    "fused_into": l.fused_into,
+                    "fused_into": l.fused_into, "kernel": l.kernel,
                 })
             })
             .collect();

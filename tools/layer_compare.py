@@ -94,6 +94,9 @@ def main():
         rows = []
         for row in camal["layers"]:
             o = ort_ms.get(row["name"])
+            # Convolutions by the kernel camal runs them on (direct, GEMM, ...).
+            if row["kind"] == "conv" and row.get("kernel"):
+                row = {**row, "kind": f"conv ({row['kernel']})"}
             rows.append({**row, "onnxruntime_ms": o})
         if REORDERS in ort_ms:
             rows.append({"name": REORDERS, "kind": "", "shape": "", "in_forward_ms": None,
