@@ -445,7 +445,8 @@ fn direct_convolutions_match_the_naive_implementation() {
     // channels per group) and planar (CaffeNet's conv1 at stride 4, read in place; a
     // stem at stride 2 with asymmetric padding; groups of 6 channels). Widths below,
     // at and above a register tile (6), grouped tiles, more tiles than threads, taps
-    // over one chunk (256), every activation; 1, 2 and 3 threads.
+    // over one chunk (256), every activation; 1, 2, 3 and 5 threads (bands of rows
+    // where the threads outnumber the tiles).
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
     let cases = [
         // (c, h, w, out, k, s, pad, groups, activation)
@@ -499,7 +500,7 @@ fn direct_convolutions_match_the_naive_implementation() {
             camal::cpu::simd() && cfg!(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma"));
         assert_eq!(kernel, Some(if direct { "direct" } else { "im2col + GEMM" }), "case {case}");
         let mut ws = net.workspace();
-        for threads in [1, 2, 3] {
+        for threads in [1, 2, 3, 5] {
             ws.input_mut().copy_from_slice(&x);
             net.forward(&mut ws, threads);
             let got = ws.value(net.layer_id("c").unwrap());

@@ -119,15 +119,50 @@ impl Direct {
     }
 
     /// Scratch floats: the padded input (unless read in place), then one accumulator
-    /// buffer (a tile's 16 output channels at every position) per thread it may use.
+    /// buffer per thread, for whichever thread count needs the most.
     pub(super) fn scratch_len(&self, conv: &Conv) -> usize {
         let copy = if self.in_place(conv) { 0 } else { self.input.c * self.rows * self.cols };
-        copy + self.workers(conv, MAX_THREADS) * OC_TILE * conv.out_shape(self.input).plane()
+        let os = conv.out_shape(self.input);
+        let accs = (1..=MAX_THREADS)
+            .map(|t| {
+                let s = Split::new(conv, os, t);
+                s.workers * s.acc_len(os)
+            })
+            .max()
+            .unwrap_or(0);
+        copy + accs
+    }
+}
+
+/// How a layer's work is cut for `threads` threads: items of one tile of 16 output
+/// channels and one band of output rows, in runs of `per_worker` items.
+struct Split {
+    tiles: usize,
+    bands: usize,
+    workers: usize,
+    per_worker: usize,
+}
+
+impl Split {
+    fn new(conv: &Conv, os: Shape, threads: usize) -> Split {
+        let tiles = conv.out_c / OC_TILE;
+        // Whole tiles while there are enough for every thread (a tile's weights are
+        // then read by one core only); bands of rows as well when there are not (a
+        // stem's two tiles on many cores).
+        let bands = if threads > tiles { threads.div_ceil(tiles).min(os.h) } else { 1 };
+        let items = tiles * bands;
+        let workers = threads.clamp(1, items.min(MAX_THREADS));
+        Split { tiles, bands, workers, per_worker: items.div_ceil(workers) }
     }
 
-    /// The threads a layer uses out of `threads`: at most one per tile.
-    fn workers(&self, conv: &Conv, threads: usize) -> usize {
-        threads.clamp(1, (conv.out_c / OC_TILE).min(MAX_THREADS))
+    /// Output rows `y0 .. y1` of band `b`.
+    fn band(&self, os: Shape, b: usize) -> (usize, usize) {
+        (os.h * b / self.bands, os.h * (b + 1) / self.bands)
+    }
+
+    /// Floats of one accumulator buffer: 16 channels of the tallest band.
+    fn acc_len(&self, os: Shape) -> usize {
+        OC_TILE * os.h.div_ceil(self.bands) * os.w
     }
 }
 
@@ -180,46 +215,72 @@ pub(super) fn forward(
     };
     let (icg, ocg) = (conv.in_c / conv.groups, conv.out_c / conv.groups);
     let tile_len = d.taps.len() * OC_TILE;
-    let tiles = conv.out_c / OC_TILE;
-    assert!(d.weights.len() == tiles * tile_len && out.len() >= os.len());
-    // Each thread takes a run of tiles, so each tile's weights are read by one core.
-    let workers = d.workers(conv, threads);
-    let per_worker = tiles.div_ceil(workers);
-    let acc_len = OC_TILE * os.plane();
-    let run = |(i, (dst, acc)): (usize, (&mut [f32], &mut [f32]))| {
-        for (j, dst) in dst.chunks_mut(acc_len).enumerate() {
-            let t = i * per_worker + j;
+    let split = Split::new(conv, os, threads);
+    assert!(d.weights.len() == split.tiles * tile_len && out.len() >= os.len());
+    let acc_len = split.acc_len(os);
+    let dst = OutPtr(out.as_mut_ptr());
+    let run = |(i, acc): (usize, &mut [f32])| {
+        let items = i * split.per_worker..((i + 1) * split.per_worker).min(split.tiles * split.bands);
+        for item in items {
+            let (t, band) = (item / split.bands, item % split.bands);
             let g = t * OC_TILE / ocg;
             let x = &inp[g * icg * rows * cols..(g + 1) * icg * rows * cols];
             let w = &d.weights[t * tile_len..(t + 1) * tile_len];
             let bias = &conv.bias[t * OC_TILE..(t + 1) * OC_TILE];
-            tile(conv, d, x, os, w, bias, acc, dst);
+            let at = Band { rows: split.band(os, band), channel: t * OC_TILE };
+            tile(conv, d, x, os, w, bias, at, acc, &dst);
         }
     };
-    let out = &mut out[..os.len()];
-    let accs = &mut accs[..workers * acc_len];
-    if workers > 1 {
-        out.par_chunks_mut(per_worker * acc_len).zip(accs.par_chunks_mut(acc_len)).enumerate().for_each(run);
+    let accs = &mut accs[..split.workers * acc_len];
+    if split.workers > 1 {
+        accs.par_chunks_mut(acc_len).enumerate().for_each(run);
     } else {
-        run((0, (out, accs)));
+        run((0, accs));
     }
 }
 
-/// Every output position of one tile of 16 output channels: `x` is the group's
-/// padded input, `w` the tile's packed filters, `acc` the accumulator buffer
-/// (`[position][16]`), `dst` the 16 output planes.
+/// The output, written by threads at disjoint places (a tile's channels, a band's
+/// rows).
+struct OutPtr(*mut f32);
+// SAFETY: only used for disjoint writes, justified where they are made.
+unsafe impl Sync for OutPtr {}
+
+/// Where one item writes: output rows `rows.0 .. rows.1` of channels `channel ..
+/// channel + 16`.
+#[derive(Clone, Copy)]
+struct Band {
+    rows: (usize, usize),
+    channel: usize,
+}
+
+/// One item: the band's output rows of one tile of 16 output channels. `x` is the
+/// group's padded input, `w` the tile's packed filters, `acc` the accumulator buffer
+/// (`[position][16]`, from the band's first row).
 #[allow(clippy::too_many_arguments)]
-fn tile(conv: &Conv, d: &Direct, x: &[f32], os: Shape, w: &[f32], bias: &[f32], acc: &mut [f32], dst: &mut [f32]) {
+fn tile(
+    conv: &Conv,
+    d: &Direct,
+    x: &[f32],
+    os: Shape,
+    w: &[f32],
+    bias: &[f32],
+    at: Band,
+    acc: &mut [f32],
+    out: &OutPtr,
+) {
+    let (y0, y1) = at.rows;
     // Floats between neighbouring positions, and between output rows.
     let unit = if d.blocked { LANES } else { 1 };
     let (step, row_step) = (conv.sw * unit, conv.sh * d.cols * unit);
-    let furthest = (os.h - 1) * row_step + (os.w - 1) * step + d.taps.iter().max().map_or(0, |&t| t as usize);
+    let furthest = (y1.max(1) - 1) * row_step + (os.w - 1) * step + d.taps.iter().max().map_or(0, |&t| t as usize);
+    let n_pos = (y1 - y0) * os.w;
     assert!(
         furthest < x.len()
             && w.len() == d.taps.len() * OC_TILE
             && bias.len() == OC_TILE
-            && acc.len() == OC_TILE * os.plane()
-            && dst.len() == OC_TILE * os.plane()
+            && acc.len() >= OC_TILE * n_pos
+            && y1 <= os.h
+            && at.channel + OC_TILE <= conv.out_c
     );
     // Each row in tiles of at most P positions, of even sizes (13 as 5 + 4 + 4: a tile
     // of one position is bound by its loads); the taps in chunks of even sizes.
@@ -230,11 +291,11 @@ fn tile(conv: &Conv, d: &Direct, x: &[f32], os: Shape, w: &[f32], bias: &[f32], 
         let nt = (d.taps.len() - t0).div_ceil(chunks - c);
         let taps = &d.taps[t0..t0 + nt];
         let w = &w[t0 * OC_TILE..(t0 + nt) * OC_TILE];
-        for oy in 0..os.h {
+        for oy in y0..y1 {
             let mut ox = 0;
             for r in 0..row_tiles {
                 let n = (os.w - ox).div_ceil(row_tiles - r);
-                let a = &mut acc[(oy * os.w + ox) * OC_TILE..][..n * OC_TILE];
+                let a = &mut acc[((oy - y0) * os.w + ox) * OC_TILE..][..n * OC_TILE];
                 let base = oy * row_step + ox * step;
                 // SAFETY: every read is at base + tap + j * step for j < n <= P, at
                 // most `furthest`, inside x (asserted); w holds 16 weights per tap and
@@ -257,8 +318,43 @@ fn tile(conv: &Conv, d: &Direct, x: &[f32], os: Shape, w: &[f32], bias: &[f32], 
         }
         t0 += nt;
     }
-    // The sums (bias and activation added by the last chunk) to CHW.
-    crate::simd::transpose(acc, os.plane(), OC_TILE, dst);
+    // The sums (bias and activation added by the last chunk) to CHW: positions
+    // y0 * ow .. y1 * ow of the tile's 16 planes.
+    let p0 = y0 * os.w;
+    // SAFETY: the item owns these positions of these channels (its tile and band,
+    // disjoint from every other item's), inside the output of os.len() floats
+    // (asserted by the caller and above).
+    unsafe { to_planes(&acc[..OC_TILE * n_pos], n_pos, out.0.add(at.channel * os.plane() + p0), os.plane()) };
+}
+
+/// `acc` (`[n][16]`) into 16 rows of `n` floats, `ld` apart, at `dst`.
+///
+/// # Safety
+/// `dst + c * ld .. + n` must be writable, and written by nobody else, for c < 16.
+unsafe fn to_planes(acc: &[f32], n: usize, dst: *mut f32, ld: usize) {
+    let mut p = 0;
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
+    while p + 8 <= n {
+        for half in 0..2 {
+            // SAFETY: rows p .. p + 8 of acc, channels half * 8 .. + 8 (inside acc);
+            // the caller guarantees the destination.
+            unsafe {
+                crate::simd::transpose_tile(
+                    acc.as_ptr().add(p * OC_TILE + half * 8),
+                    OC_TILE,
+                    dst.add(half * 8 * ld + p),
+                    ld,
+                )
+            };
+        }
+        p += 8;
+    }
+    for p in p..n {
+        for c in 0..OC_TILE {
+            // SAFETY: as the caller guarantees.
+            unsafe { *dst.add(c * ld + p) = acc[p * OC_TILE + c] };
+        }
+    }
 }
 
 /// What [`sums`] reads: the padded input, the tile's first position in it, the floats
