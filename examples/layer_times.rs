@@ -12,7 +12,14 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
+fn main() -> Result<(), String> {
+    // On a pool thread, as `Network::forward` runs a pass: each layer's parallel loops
+    // then start on the pool directly, instead of being handed over and waited for
+    // one by one (which would add that hand-over to every layer's time).
+    rayon::scope(|_| run().map_err(|e| e.to_string()))
+}
+
+fn run() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let json = args.iter().any(|a| a == "--json");
     let mut pos = args.iter().filter(|a| !a.starts_with("--"));
