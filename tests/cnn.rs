@@ -496,8 +496,15 @@ fn direct_convolutions_match_the_naive_implementation() {
             Err(e) => panic!("case {case}: {e}"),
         };
         let kernel = net.layers().iter().find(|l| l.name == "c").and_then(|l| l.kernel);
-        let direct =
-            camal::cpu::simd() && cfg!(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma"));
+        // The direct kernel: AVX2 + FMA builds, on CPUs without AVX-512 (where the GEMM
+        // crate's products are wider).
+        #[cfg(target_arch = "x86_64")]
+        let avx512 = std::is_x86_feature_detected!("avx512f");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx512 = false;
+        let direct = camal::cpu::simd()
+            && !avx512
+            && cfg!(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma"));
         assert_eq!(kernel, Some(if direct { "direct" } else { "im2col + GEMM" }), "case {case}");
         let mut ws = net.workspace();
         for threads in [1, 2, 3, 5] {

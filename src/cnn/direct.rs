@@ -39,6 +39,20 @@ const MAX_THREADS: usize = 16;
 /// Taps per chunk: their weights (16 KiB) stay in L1 while the positions go by.
 const CHUNK_TAPS: usize = 256;
 
+/// Whether the direct kernel runs on this CPU: built with AVX2 and FMA, not turned off
+/// (`CAMAL_KERNELS=portable`), and no AVX-512, where the `gemm` crate's products run
+/// twice as wide as this kernel's registers (untested here: this project's machines
+/// have none).
+pub fn available() -> bool {
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma"))]
+    {
+        static NO_AVX512: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        crate::cpu::simd() && *NO_AVX512.get_or_init(|| !std::is_x86_feature_detected!("avx512f"))
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma")))]
+    false
+}
+
 /// A convolution prepared for the direct kernel, for the input shape it was built for.
 #[derive(Debug, Clone)]
 pub(crate) struct Direct {
@@ -59,12 +73,7 @@ pub(crate) struct Direct {
 /// own paths), and its groups have whole tiles of output channels.
 pub(super) fn prepare(conv: &Conv, x: Shape) -> Option<Direct> {
     let (icg, ocg) = (conv.in_c / conv.groups, conv.out_c / conv.groups);
-    let applies = cfg!(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma"))
-        && crate::cpu::simd()
-        && !conv.is_pointwise()
-        && !conv.is_depthwise()
-        && ocg % OC_TILE == 0
-        && x.c == conv.in_c;
+    let applies = available() && !conv.is_pointwise() && !conv.is_depthwise() && ocg % OC_TILE == 0 && x.c == conv.in_c;
     if !applies {
         return None;
     }

@@ -8,7 +8,7 @@
 
 pub mod caffe;
 mod depthwise;
-mod direct;
+pub mod direct;
 mod fused;
 pub mod model;
 pub mod ops;
