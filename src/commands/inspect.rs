@@ -58,15 +58,16 @@ pub fn run(args: &InspectArgs) -> Result<()> {
     println!("{:<14} {:<16} {:>14} {:>10} {:>12}  kernel", "layer", "type", "output", "params", "MFLOPs");
     for l in &layers {
         let mark = if used.contains(&l.name) { "  <- used" } else { "" };
-        println!(
-            "{:<14} {:<16} {:>14} {:>10} {:>12.2}  {}{mark}",
+        let kernel = l.fused_into.as_ref().map_or(l.kernel.unwrap_or("").to_string(), |n| format!("in {n}"));
+        let line = format!(
+            "{:<14} {:<16} {:>14} {:>10} {:>12.2}  {kernel}{mark}",
             l.name,
             l.kind,
             l.shape.to_string(),
             l.params,
             l.flops as f64 / 1e6,
-            l.fused_into.as_ref().map_or(l.kernel.unwrap_or("").to_string(), |n| format!("in {n}"))
         );
+        println!("{}", line.trim_end());
     }
     let skipped: Vec<String> = model.not_computed().into_iter().map(|(n, k)| format!("{n} ({k})")).collect();
     if !skipped.is_empty() {
