@@ -385,6 +385,21 @@ fn region_fast_path_selects_as_labelling_everything_on_real_features() {
     }
 }
 
+/// Runs `net` on `x` at each thread count and checks its layer `c` against `expect` (to
+/// 1e-4, relative above 1).
+fn layer_c_matches(net: &Network, x: &[f32], expect: &[f32], case: usize, threads: &[usize]) {
+    let mut ws = net.workspace();
+    for &threads in threads {
+        ws.input_mut().copy_from_slice(x);
+        net.forward(&mut ws, threads);
+        let got = ws.value(net.layer_id("c").unwrap());
+        assert_eq!(got.len(), expect.len(), "case {case}");
+        for (i, (a, e)) in got.iter().zip(expect).enumerate() {
+            assert!((a - e).abs() <= 1e-4 * e.abs().max(1.0), "case {case} threads {threads} [{i}]: {a} vs {e}");
+        }
+    }
+}
+
 #[test]
 fn strided_grouped_convolutions_match_the_naive_implementation() {
     // Stride 3 and 4 (CaffeNet's conv1), odd widths, asymmetric padding and groups:
@@ -426,16 +441,7 @@ fn strided_grouped_convolutions_match_the_naive_implementation() {
             Ok(n) => n,
             Err(e) => panic!("case {case}: {e}"),
         };
-        let mut ws = net.workspace();
-        for threads in [1, 2, 3] {
-            ws.input_mut().copy_from_slice(&x);
-            net.forward(&mut ws, threads);
-            let got = ws.value(net.layer_id("c").unwrap());
-            assert_eq!(got.len(), expect.len(), "case {case}");
-            for (i, (a, e)) in got.iter().zip(&expect).enumerate() {
-                assert!((a - e).abs() <= 1e-4 * e.abs().max(1.0), "case {case} threads {threads} [{i}]: {a} vs {e}");
-            }
-        }
+        layer_c_matches(&net, &x, &expect, case, &[1, 2, 3]);
     }
 }
 
@@ -506,16 +512,7 @@ fn direct_convolutions_match_the_naive_implementation() {
             && !avx512
             && cfg!(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma"));
         assert_eq!(kernel, Some(if direct { "direct" } else { "im2col + GEMM" }), "case {case}");
-        let mut ws = net.workspace();
-        for threads in [1, 2, 3, 5] {
-            ws.input_mut().copy_from_slice(&x);
-            net.forward(&mut ws, threads);
-            let got = ws.value(net.layer_id("c").unwrap());
-            assert_eq!(got.len(), expect.len(), "case {case}");
-            for (i, (a, e)) in got.iter().zip(&expect).enumerate() {
-                assert!((a - e).abs() <= 1e-4 * e.abs().max(1.0), "case {case} threads {threads} [{i}]: {a} vs {e}");
-            }
-        }
+        layer_c_matches(&net, &x, &expect, case, &[1, 2, 3, 5]);
     }
 }
 
