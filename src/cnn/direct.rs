@@ -104,11 +104,8 @@ pub(super) fn prepare(conv: &Conv, x: Shape) -> Option<Direct> {
             }
         }
     }
-    let group_len = icg * rows * cols;
+    // Offsets within one group's input; a layer too large for them stays on im2col.
     let taps = order.iter().map(|&(.., at)| u32::try_from(at).ok()).collect::<Option<Vec<u32>>>()?;
-    if conv.groups * group_len > u32::MAX as usize {
-        return None;
-    }
     let kk = conv.kh * conv.kw;
     let mut weights = Vec::with_capacity(conv.weight.len());
     for t in 0..conv.out_c / OC_TILE {
