@@ -2,12 +2,13 @@
 //! as one pass, so that the expanded tensor (the block's largest, 4.8 MB in
 //! EfficientNet-Lite0's block 1) never goes to memory.
 //!
-//! The input is cut into strips of rows. For each strip, an AVX2 + FMA microkernel (16
-//! expanded channels by 6 positions, 12 accumulators, weights packed at build time)
-//! computes every expanded channel and stores it, with bias and activation, straight
-//! into small ring buffers of padded rows in the depthwise kernel's channel-innermost
-//! layout ([`super::depthwise`]); then every depthwise output row whose input rows are
-//! all there is computed and written out. Each thread takes whole channel groups for
+//! The input is cut into strips of rows. For each strip and each group of 16 expanded
+//! channels in turn, an AVX2 + FMA microkernel (16 channels by 6 positions, 12
+//! accumulators, weights packed at build time) computes the group's channels and
+//! stores them, with bias and activation, straight into small ring buffers of padded
+//! rows in the depthwise kernel's channel-innermost layout ([`super::depthwise`]);
+//! then the group's depthwise output rows whose input rows are all there are computed
+//! from the rows just written and go out. Each thread takes whole channel groups for
 //! the whole layer, so threads never wait for one another inside it.
 //!
 //! The expansion's sums are the `gemm` crate's, bit for bit: one fused multiply-add
@@ -206,45 +207,53 @@ fn worker(
         let mut filled = 0; // image rows in the rings
         let mut next = 0; // next output row
         while next < g.os.h {
-            if filled < g.xs.h {
-                let rows = g.strip.min(g.xs.h - filled);
-                let n = rows * g.xs.w;
-                let pack = &mut pack[..n.next_multiple_of(TILE) * e.k];
-                if !g.by_group {
-                    pack_strip(x, hw, filled * g.xs.w, n, e.k, pack);
+            let rows = g.strip.min(g.xs.h - filled);
+            let n = rows * g.xs.w;
+            let pack = &mut pack[..n.next_multiple_of(TILE) * e.k];
+            if !g.by_group {
+                pack_strip(x, hw, filled * g.xs.w, n, e.k, pack);
+            }
+            let y0 = filled;
+            filled += rows;
+            // Every output row whose padded rows are in: all rows are, once the image is.
+            let mut end = next;
+            while end < g.os.h && (filled == g.xs.h || end * dw.sh + dw.kh <= filled + pt) {
+                end += 1;
+            }
+            // Group by group, its strip and then its output rows, so the depthwise
+            // reads rows just written, still in L1 or L2.
+            for grp in chunk.clone() {
+                let b0 = (grp - chunk.start) * 2;
+                let blocks = b0..(b0 + 2).min(nb);
+                if rows > 0 {
+                    expand_strip(e, pack, g, grp, y0, rows, pt, pl, &mut rings[b0 * ring_len..]);
                 }
-                for grp in chunk.clone() {
-                    let b = (grp - chunk.start) * 2;
-                    expand_strip(e, pack, g, grp, filled, rows, pt, pl, &mut rings[b * ring_len..]);
-                }
-                filled += rows;
                 if filled == g.xs.h && g.ring < padded_rows {
                     // Bottom padding rows whose ring slots held image rows.
                     for py in g.xs.h + pt..padded_rows {
                         let slot = py % g.ring;
-                        for b in 0..nb {
+                        for b in blocks.clone() {
                             rings[b * ring_len + slot * g.cols * LANES..][..g.cols * LANES].fill(0.0);
                         }
                     }
                 }
-            }
-            // Every output row whose padded rows are in: all rows are, once the image is.
-            while next < g.os.h && (filled == g.xs.h || next * dw.sh + dw.kh <= filled + pt) {
-                for (ky, o) in offsets[..dw.kh].iter_mut().enumerate() {
-                    *o = (next * dw.sh + ky) % g.ring * g.cols;
+                for oy in next..end {
+                    for (ky, o) in offsets[..dw.kh].iter_mut().enumerate() {
+                        *o = (oy * dw.sh + ky) % g.ring * g.cols;
+                    }
+                    for b in blocks.clone() {
+                        let gb = first + b;
+                        let c0 = c_lo + gb * LANES;
+                        let nc = LANES.min(c_hi - c0);
+                        let (w, bias) = depthwise::block_taps(dw, c0 / LANES);
+                        let ring = &rings[b * ring_len..(b + 1) * ring_len];
+                        depthwise::output_row(dw, ring, &offsets, g.os.w, w, bias, row);
+                        let o = &mut out[(gb * LANES) * g.os.plane()..];
+                        depthwise::deinterleave(row, g.os.w, nc, &mut o[oy * g.os.w..], g.os.plane());
+                    }
                 }
-                for b in 0..nb {
-                    let gb = first + b;
-                    let c0 = c_lo + gb * LANES;
-                    let nc = LANES.min(c_hi - c0);
-                    let (w, bias) = depthwise::block_taps(dw, c0 / LANES);
-                    let ring = &rings[b * ring_len..(b + 1) * ring_len];
-                    depthwise::output_row(dw, ring, &offsets, g.os.w, w, bias, row);
-                    let o = &mut out[(gb * LANES) * g.os.plane()..];
-                    depthwise::deinterleave(row, g.os.w, nc, &mut o[next * g.os.w..], g.os.plane());
-                }
-                next += 1;
             }
+            next = end;
         }
     }
 }
