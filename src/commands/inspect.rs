@@ -45,7 +45,15 @@ pub fn run(args: &InspectArgs) -> Result<()> {
         Some(p) => p.layers.into_iter().map(|l| l.name).collect(),
         None => Vec::new(),
     };
-    let net = model.network(h, w, &[])?;
+    // Built as a pipeline builds it, with every layer no other layer reads (and every
+    // layer the pipeline reads) asked for: every layer is listed, and the layers fused
+    // into the next one show as they run.
+    let read: std::collections::HashSet<&str> =
+        model.spec.layers.iter().flat_map(|l| l.inputs.iter().map(String::as_str)).collect();
+    let mut outputs: Vec<String> =
+        model.spec.layers.iter().filter(|l| !read.contains(l.name.as_str())).map(|l| l.name.clone()).collect();
+    outputs.extend(used.iter().filter(|u| !outputs.contains(u)).cloned().collect::<Vec<_>>());
+    let net = model.network(h, w, &outputs)?;
     let layers = net.layers();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&layers).unwrap_or_default());
