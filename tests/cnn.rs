@@ -618,11 +618,7 @@ fn depthwise_convolutions_match_the_naive_implementation() {
         let fused = Network::build(&spec, &mut weights, h, w, &["d".to_string()]).unwrap_or_else(|e| panic!("{e}"));
         let unfused = Network::build(&spec, &mut weights, h, w, &[]).unwrap_or_else(|e| panic!("{e}"));
         let fusion = fused.layers()[0].fused_into.clone();
-        #[cfg(target_arch = "x86_64")]
-        let kernel =
-            camal::cpu::simd() && std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
-        #[cfg(not(target_arch = "x86_64"))]
-        let kernel = false;
+        let kernel = fuses_here();
         assert_eq!(fusion.as_deref(), kernel.then_some("d"), "case {case}: fused where the CPU runs the kernel");
         assert_eq!(unfused.layers()[0].fused_into, None);
         for (label, net) in [("fused", &fused), ("unfused", &unfused)] {
@@ -641,6 +637,34 @@ fn depthwise_convolutions_match_the_naive_implementation() {
             }
         }
     }
+}
+
+/// Whether this CPU (and `CAMAL_KERNELS`) runs the fused expansion + depthwise kernel.
+fn fuses_here() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return camal::cpu::simd() && std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+#[test]
+fn inspect_lists_the_network_as_a_pipeline_runs_it() {
+    // Every layer listed, and each expansion shown in the depthwise layer that runs it
+    // where the CPU fuses them (a child of the portable run below does not).
+    let out = camal().args(["model", "inspect", "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let layers: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    let model = Model::open("default", std::path::Path::new(".")).unwrap();
+    assert_eq!(layers.len(), model.spec.layers.len());
+    let layer = |name: &str| layers.iter().find(|l| l["name"] == name).unwrap_or_else(|| panic!("{name}"));
+    if fuses_here() {
+        assert_eq!(layer("b1.expand")["fused_into"], "b1.dw");
+        assert_eq!(layer("b1.dw")["kernel"], "expansion + depthwise, fused");
+    } else {
+        assert!(layer("b1.expand").get("fused_into").is_none());
+        assert_eq!(layer("b1.expand")["kernel"], "GEMM");
+    }
+    assert_eq!(layer("b1.project")["kernel"], "GEMM");
 }
 
 #[test]
