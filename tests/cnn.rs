@@ -639,6 +639,74 @@ fn depthwise_convolutions_match_the_naive_implementation() {
     }
 }
 
+#[test]
+fn blocked_projections_match_the_naive_implementation() {
+    // An inverted-residual block's expansion, depthwise and projection, only the
+    // projection asked for: the depthwise layer hands its value over blocked where the
+    // CPU fuses. Tiles of 16 and of 8 output channels (24, 40, 80, 112), chunks that
+    // end inside a tile (196, 63 and 2250 positions), shallow and deep inputs (in
+    // chunks of 96 and 24 positions), the strip-by-strip and group-by-group fused
+    // paths, with and without an activation, on 1, 2 and 3 threads.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(29);
+    let cases = [
+        // (c, h, w, k, s, pad, m, activation)
+        (96, 28, 28, 3, 2, [0, 0, 1, 1], 24, Activation::None),
+        (144, 20, 22, 3, 1, [1, 1, 1, 1], 40, Activation::None),
+        (64, 100, 90, 3, 2, [0, 0, 1, 1], 80, Activation::Relu6),
+        (480, 7, 9, 5, 1, [2, 2, 2, 2], 112, Activation::Relu),
+    ];
+    for (case, &(c, h, w, k, s, pad, m, act)) in cases.iter().enumerate() {
+        let w0 = rand_vec(&mut rng, c * 3, -0.5, 0.5);
+        let wt = rand_vec(&mut rng, c * k * k, -0.5, 0.5);
+        let b = rand_vec(&mut rng, c, -0.2, 0.2);
+        let wq = rand_vec(&mut rng, m * c, -0.2, 0.2);
+        let bq = rand_vec(&mut rng, m, -0.2, 0.2);
+        let x = rand_vec(&mut rng, 3 * h * w, -1.0, 1.0);
+        let spec = NetworkSpec {
+            name: "block".into(),
+            input: InputSpec { height: h, width: w, channel_order: ChannelOrder::Rgb, mean: [0.0; 3], std: [1.0; 3] },
+            layers: vec![
+                conv("p", "input", c, 1, 1, Padding::Explicit([0; 4]), 1, false, false, Activation::Relu6),
+                conv("d", "p", c, k, s, Padding::Explicit(pad), c, true, false, Activation::Relu6),
+                conv("q", "d", m, 1, 1, Padding::Explicit([0; 4]), 1, true, false, act),
+            ],
+        };
+        let mut weights = MapWeights(HashMap::from([
+            ("p.weight".to_string(), (vec![c, 3, 1, 1], w0.clone())),
+            ("d.weight".to_string(), (vec![c, 1, k, k], wt.clone())),
+            ("d.bias".to_string(), (vec![c], b.clone())),
+            ("q.weight".to_string(), (vec![m, c, 1, 1], wq.clone())),
+            ("q.bias".to_string(), (vec![m], bq.clone())),
+        ]));
+        let relu6 = |v: &mut Vec<f32>| v.iter_mut().for_each(|v| *v = v.clamp(0.0, 6.0));
+        let (mut x1, _) = naive_conv(&x, (3, h, w), &w0, None, c, 1, 1, [0; 4], 1);
+        relu6(&mut x1);
+        let (mut x2, (_, oh, ow)) = naive_conv(&x1, (c, h, w), &wt, Some(&b), c, k, s, pad, c);
+        relu6(&mut x2);
+        let (mut expect, _) = naive_conv(&x2, (c, oh, ow), &wq, Some(&bq), m, 1, 1, [0; 4], 1);
+        for v in &mut expect {
+            *v = match act {
+                Activation::None => *v,
+                Activation::Relu => v.max(0.0),
+                Activation::Relu6 => v.clamp(0.0, 6.0),
+            };
+        }
+        let net = Network::build(&spec, &mut weights, h, w, &["q".to_string()]).unwrap_or_else(|e| panic!("{e}"));
+        let kernel = net.layers()[2].kernel;
+        assert_eq!(kernel, Some(if fuses_here() { "pointwise, blocked input" } else { "GEMM" }), "case {case}");
+        let mut ws = net.workspace();
+        for threads in [1, 2, 3] {
+            ws.input_mut().copy_from_slice(&x);
+            net.forward(&mut ws, threads);
+            let got = ws.value(net.layer_id("q").unwrap());
+            assert_eq!(got.len(), expect.len(), "case {case}");
+            for (i, (a, e)) in got.iter().zip(&expect).enumerate() {
+                assert!((a - e).abs() <= 1e-4 * e.abs().max(1.0), "case {case} threads {threads} [{i}]: {a} vs {e}");
+            }
+        }
+    }
+}
+
 /// Whether this CPU (and `CAMAL_KERNELS`) runs the fused expansion + depthwise kernel.
 fn fuses_here() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -664,7 +732,10 @@ fn inspect_lists_the_network_as_a_pipeline_runs_it() {
         assert!(layer("b1.expand").get("fused_into").is_none());
         assert_eq!(layer("b1.expand")["kernel"], "GEMM");
     }
-    assert_eq!(layer("b1.project")["kernel"], "GEMM");
+    let projection = if fuses_here() { "pointwise, blocked input" } else { "GEMM" };
+    assert_eq!(layer("b1.project")["kernel"], projection);
+    // b0.dw is not fused, so its projection reads CHW.
+    assert_eq!(layer("b0.project")["kernel"], "GEMM");
 }
 
 #[test]

@@ -72,7 +72,7 @@ impl Expansion {
 }
 
 /// Whether this CPU runs the expansion microkernel.
-fn available() -> bool {
+pub(super) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         crate::cpu::simd() && std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
@@ -119,8 +119,19 @@ pub fn scratch_len(e: &Expansion, dw: &Conv, es: Shape) -> usize {
     groups * 2 * ring * cols * LANES + MAX_THREADS * per_thread(e, dw, es)
 }
 
-/// Depthwise `dw` of the expansion `e` of CHW `x` (shape `xs`) into CHW `out`.
-pub fn forward(e: &Expansion, dw: &Conv, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut [f32], threads: usize) {
+/// Depthwise `dw` of the expansion `e` of CHW `x` (shape `xs`) into `out`: CHW, or
+/// blocked (`[block][position][8]`, for [`super::pointwise`]) when `blocked`.
+#[allow(clippy::too_many_arguments)]
+pub fn forward(
+    e: &Expansion,
+    dw: &Conv,
+    x: &[f32],
+    xs: Shape,
+    out: &mut [f32],
+    scratch: &mut [f32],
+    threads: usize,
+    blocked: bool,
+) {
     let es = Shape { c: e.channels, ..xs };
     let os = dw.out_shape(es);
     let (strip, ring, by_group) = rings(e, dw, es);
@@ -133,7 +144,7 @@ pub fn forward(e: &Expansion, dw: &Conv, x: &[f32], xs: Shape, out: &mut [f32], 
     let run = |(w, ((o, bb), row)): (usize, Parts)| {
         let g0 = w * per_worker;
         let g1 = (g0 + per_worker).min(groups);
-        let geo = Geometry { xs, es, os, strip, ring, cols, by_group };
+        let geo = Geometry { xs, es, os, strip, ring, cols, by_group, blocked };
         worker(e, dw, x, geo, g0..g1, o, bb, row);
     };
     let out = &mut out[..e.channels * os.plane()];
@@ -167,6 +178,8 @@ struct Geometry {
     cols: usize,
     /// Group by group, each whole, instead of strip by strip.
     by_group: bool,
+    /// Output blocked, not CHW.
+    blocked: bool,
 }
 
 /// Channel groups `groups` of the layer, start to end: `out` holds their output
@@ -247,9 +260,15 @@ fn worker(
                         let nc = LANES.min(c_hi - c0);
                         let (w, bias) = depthwise::block_taps(dw, c0 / LANES);
                         let ring = &rings[b * ring_len..(b + 1) * ring_len];
-                        depthwise::output_row(dw, ring, &offsets, g.os.w, w, bias, row);
                         let o = &mut out[(gb * LANES) * g.os.plane()..];
-                        depthwise::deinterleave(row, g.os.w, nc, &mut o[oy * g.os.w..], g.os.plane());
+                        if g.blocked {
+                            // Block gb's rows where its eight channels' planes would be.
+                            let o = &mut o[oy * g.os.w * LANES..(oy + 1) * g.os.w * LANES];
+                            depthwise::output_row(dw, ring, &offsets, g.os.w, w, bias, o);
+                        } else {
+                            depthwise::output_row(dw, ring, &offsets, g.os.w, w, bias, row);
+                            depthwise::deinterleave(row, g.os.w, nc, &mut o[oy * g.os.w..], g.os.plane());
+                        }
                     }
                 }
             }

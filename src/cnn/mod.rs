@@ -12,6 +12,7 @@ pub mod direct;
 mod fused;
 pub mod model;
 pub mod ops;
+mod pointwise;
 pub mod preprocess;
 pub mod spec;
 pub mod zoo;
@@ -48,6 +49,18 @@ struct Node {
     kernel: Kernel,
     shape: Shape,
     fused: Fused,
+    layout: Layout,
+}
+
+/// How a value between a fused depthwise layer and the projection that alone reads it
+/// is laid out ([`pointwise`]).
+#[derive(Debug, Clone)]
+enum Layout {
+    Chw,
+    /// This (fused depthwise) node writes its value blocked.
+    BlockedOut,
+    /// This pointwise node reads its input blocked, with its weights packed for that.
+    BlockedIn(Box<pointwise::Blocked>),
 }
 
 /// A pointwise expansion and the depthwise convolution that alone reads it run as one
@@ -234,7 +247,15 @@ impl Network {
             }
             shapes.push(shape);
             by_name.insert(l.name.clone(), shapes.len() - 1);
-            nodes.push(Node { name: l.name.clone(), kind: l.kind(), inputs, kernel, shape, fused: Fused::No });
+            nodes.push(Node {
+                name: l.name.clone(),
+                kind: l.kind(),
+                inputs,
+                kernel,
+                shape,
+                fused: Fused::No,
+                layout: Layout::Chw,
+            });
         }
         // Fuse each pointwise expansion into the depthwise convolution right after it,
         // where nothing else reads the expansion and it was not asked for. With no
@@ -260,6 +281,25 @@ impl Network {
                 scratch = scratch.max(fused::scratch_len(&expansion, dw, nodes[e].shape));
                 nodes[e].fused = Fused::IntoNext;
                 nodes[j].fused = Fused::WithExpansion(Box::new(expansion));
+            }
+        }
+        // Hand each fused depthwise value over blocked to the projection that alone reads
+        // it, where neither was asked for.
+        for j in 1..nodes.len() {
+            let value = j + 1;
+            let free = !outputs.is_empty() && readers[value] == 1 && !wanted.contains(&value);
+            if !free || !matches!(nodes[j].fused, Fused::WithExpansion(_)) || nodes[j].shape.c % depthwise::LANES != 0 {
+                continue;
+            }
+            let Some(r) = nodes.iter().position(|n| n.inputs.contains(&value)) else { continue };
+            let Kernel::Conv(pw) = &nodes[r].kernel else { continue };
+            if nodes[r].inputs != [value] || !matches!(nodes[r].fused, Fused::No) {
+                continue;
+            }
+            if let Some(p) = pointwise::Blocked::new(pw) {
+                scratch = scratch.max(p.scratch_len());
+                nodes[j].layout = Layout::BlockedOut;
+                nodes[r].layout = Layout::BlockedIn(Box::new(p));
             }
         }
         let (slots, buffers) = assign_buffers(input, &nodes, (!outputs.is_empty()).then_some(&wanted));
@@ -308,6 +348,9 @@ impl Network {
                 let kernel = match (&n.fused, &n.kernel) {
                     (Fused::IntoNext, _) => None,
                     (Fused::WithExpansion(_), _) => Some("expansion + depthwise, fused"),
+                    (Fused::No, Kernel::Conv(_)) if matches!(n.layout, Layout::BlockedIn(_)) => {
+                        Some("pointwise, blocked input")
+                    }
                     (Fused::No, Kernel::Conv(c)) => Some(c.kernel()),
                     _ => None,
                 };
@@ -362,7 +405,8 @@ impl Network {
                 let (mut out, mut col) = (ws.take(i + 1), std::mem::take(&mut ws.col));
                 let x = ws.value(e.inputs[0]);
                 let o = &mut out[..node.shape.len()];
-                fused::forward(expansion, dw, x, self.shape_of(e.inputs[0]), o, &mut col, threads);
+                let blocked = matches!(node.layout, Layout::BlockedOut);
+                fused::forward(expansion, dw, x, self.shape_of(e.inputs[0]), o, &mut col, threads, blocked);
                 ws.put(i + 1, out);
                 ws.col = col;
                 return;
@@ -378,7 +422,10 @@ impl Network {
             let x = before.value(node.inputs[0]);
             let xs = self.shape_of(node.inputs[0]);
             match &node.kernel {
-                Kernel::Conv(c) => c.forward(x, xs, out, &mut col, threads),
+                Kernel::Conv(c) => match &node.layout {
+                    Layout::BlockedIn(p) => pointwise::forward(p, x, xs, out, &mut col, threads),
+                    _ => c.forward(x, xs, out, &mut col, threads),
+                },
                 Kernel::MaxPool(p) => p.max(x, xs, out, &mut col, threads),
                 Kernel::AvgPool(p) => p.avg(x, xs, out, threads),
                 Kernel::Lrn(l) => l.forward(x, xs, out, threads),
