@@ -646,17 +646,22 @@ fn blocked_projections_match_the_naive_implementation() {
     // CPU fuses. Tiles of 16 and of 8 output channels (24, 40, 80, 112), chunks that
     // end inside a tile (196, 63 and 2250 positions), shallow and deep inputs (in
     // chunks of 96 and 24 positions), the strip-by-strip and group-by-group fused
-    // paths, with and without an activation, on 1, 2 and 3 threads.
+    // paths, with and without an activation, on 1, 2 and 3 threads. And a stem
+    // instead of the expansion (a 3x3 direct convolution at stride 2), whose depthwise
+    // layer is not fused: stem to depthwise to projection, all blocked in between.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(29);
     let cases = [
-        // (c, h, w, k, s, pad, m, activation)
-        (96, 28, 28, 3, 2, [0, 0, 1, 1], 24, Activation::None),
-        (144, 20, 22, 3, 1, [1, 1, 1, 1], 40, Activation::None),
-        (64, 100, 90, 3, 2, [0, 0, 1, 1], 80, Activation::Relu6),
-        (480, 7, 9, 5, 1, [2, 2, 2, 2], 112, Activation::Relu),
+        // (first layer's kernel, c, h, w, k, s, pad, m, activation)
+        (1, 96, 28, 28, 3, 2, [0, 0, 1, 1], 24, Activation::None),
+        (1, 144, 20, 22, 3, 1, [1, 1, 1, 1], 40, Activation::None),
+        (1, 64, 100, 90, 3, 2, [0, 0, 1, 1], 80, Activation::Relu6),
+        (1, 480, 7, 9, 5, 1, [2, 2, 2, 2], 112, Activation::Relu),
+        (3, 32, 61, 54, 3, 1, [1, 1, 1, 1], 16, Activation::None),
+        (3, 48, 23, 20, 5, 2, [1, 2, 2, 1], 24, Activation::Relu6),
     ];
-    for (case, &(c, h, w, k, s, pad, m, act)) in cases.iter().enumerate() {
-        let w0 = rand_vec(&mut rng, c * 3, -0.5, 0.5);
+    for (case, &(fk, c, h, w, k, s, pad, m, act)) in cases.iter().enumerate() {
+        let (fs, fpad) = if fk == 1 { (1, [0; 4]) } else { (2, [0, 0, 1, 1]) };
+        let w0 = rand_vec(&mut rng, c * 3 * fk * fk, -0.5, 0.5);
         let wt = rand_vec(&mut rng, c * k * k, -0.5, 0.5);
         let b = rand_vec(&mut rng, c, -0.2, 0.2);
         let wq = rand_vec(&mut rng, m * c, -0.2, 0.2);
@@ -666,22 +671,22 @@ fn blocked_projections_match_the_naive_implementation() {
             name: "block".into(),
             input: InputSpec { height: h, width: w, channel_order: ChannelOrder::Rgb, mean: [0.0; 3], std: [1.0; 3] },
             layers: vec![
-                conv("p", "input", c, 1, 1, Padding::Explicit([0; 4]), 1, false, false, Activation::Relu6),
+                conv("p", "input", c, fk, fs, Padding::Explicit(fpad), 1, false, false, Activation::Relu6),
                 conv("d", "p", c, k, s, Padding::Explicit(pad), c, true, false, Activation::Relu6),
                 conv("q", "d", m, 1, 1, Padding::Explicit([0; 4]), 1, true, false, act),
             ],
         };
         let mut weights = MapWeights(HashMap::from([
-            ("p.weight".to_string(), (vec![c, 3, 1, 1], w0.clone())),
+            ("p.weight".to_string(), (vec![c, 3, fk, fk], w0.clone())),
             ("d.weight".to_string(), (vec![c, 1, k, k], wt.clone())),
             ("d.bias".to_string(), (vec![c], b.clone())),
             ("q.weight".to_string(), (vec![m, c, 1, 1], wq.clone())),
             ("q.bias".to_string(), (vec![m], bq.clone())),
         ]));
         let relu6 = |v: &mut Vec<f32>| v.iter_mut().for_each(|v| *v = v.clamp(0.0, 6.0));
-        let (mut x1, _) = naive_conv(&x, (3, h, w), &w0, None, c, 1, 1, [0; 4], 1);
+        let (mut x1, (_, h1, w1)) = naive_conv(&x, (3, h, w), &w0, None, c, fk, fs, fpad, 1);
         relu6(&mut x1);
-        let (mut x2, (_, oh, ow)) = naive_conv(&x1, (c, h, w), &wt, Some(&b), c, k, s, pad, c);
+        let (mut x2, (_, oh, ow)) = naive_conv(&x1, (c, h1, w1), &wt, Some(&b), c, k, s, pad, c);
         relu6(&mut x2);
         let (mut expect, _) = naive_conv(&x2, (c, oh, ow), &wq, Some(&bq), m, 1, 1, [0; 4], 1);
         for v in &mut expect {
@@ -692,8 +697,13 @@ fn blocked_projections_match_the_naive_implementation() {
             };
         }
         let net = Network::build(&spec, &mut weights, h, w, &["q".to_string()]).unwrap_or_else(|e| panic!("{e}"));
-        let kernel = net.layers()[2].kernel;
-        assert_eq!(kernel, Some(if fuses_here() { "pointwise, blocked input" } else { "GEMM" }), "case {case}");
+        let layers = net.layers();
+        let blocked = fuses_here();
+        assert_eq!(layers[2].kernel, Some(if blocked { "pointwise, blocked input" } else { "GEMM" }), "case {case}");
+        if fk == 3 {
+            let direct = camal::cnn::direct::available();
+            assert_eq!(layers[0].kernel, Some(if direct { "direct" } else { "im2col + GEMM" }), "case {case}");
+        }
         let mut ws = net.workspace();
         for threads in [1, 2, 3] {
             ws.input_mut().copy_from_slice(&x);
@@ -733,9 +743,9 @@ fn inspect_lists_the_network_as_a_pipeline_runs_it() {
         assert_eq!(layer("b1.expand")["kernel"], "GEMM");
     }
     let projection = if fuses_here() { "pointwise, blocked input" } else { "GEMM" };
-    assert_eq!(layer("b1.project")["kernel"], projection);
-    // b0.dw is not fused, so its projection reads CHW.
-    assert_eq!(layer("b0.project")["kernel"], "GEMM");
+    for name in ["b0.project", "b1.project", "b8.project"] {
+        assert_eq!(layer(name)["kernel"], projection, "{name}");
+    }
 }
 
 #[test]

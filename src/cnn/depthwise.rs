@@ -40,9 +40,27 @@ pub fn scratch_len(conv: &Conv, x: Shape) -> usize {
     per_thread(conv, x) * x.c.div_ceil(LANES).min(MAX_THREADS)
 }
 
-/// Runs depthwise `conv` on CHW `x` into CHW `out`, channel blocks spread over up to
-/// `threads` threads.
-pub fn forward(conv: &Conv, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut [f32], threads: usize) {
+/// Where a layer's input comes from and its output goes: CHW, or blocked
+/// (`[block][position][8]`, see [`super::pointwise`]).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Blocked {
+    pub input: bool,
+    pub output: bool,
+}
+
+/// Runs depthwise `conv` on `x` into `out`, channel blocks spread over up to `threads`
+/// threads; input and output CHW, or blocked as `layout` says (whole blocks of 8
+/// channels only).
+pub fn forward(
+    conv: &Conv,
+    x: &[f32],
+    xs: Shape,
+    out: &mut [f32],
+    scratch: &mut [f32],
+    threads: usize,
+    layout: Blocked,
+) {
+    assert!(!(layout.input || layout.output) || xs.c % LANES == 0, "blocked layers have whole blocks of 8 channels");
     let os = conv.out_shape(xs);
     let blocks = xs.c.div_ceil(LANES);
     let per = per_thread(conv, xs);
@@ -55,7 +73,7 @@ pub fn forward(conv: &Conv, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut
         inp.fill(0.0);
         for (i, o) in o.chunks_mut(LANES * os.plane()).enumerate() {
             let c0 = (w * per_worker + i) * LANES;
-            block(conv, x, xs, c0, o, os, inp, acc);
+            block(conv, x, xs, c0, o, os, inp, acc, layout);
         }
     };
     let scratch = &mut scratch[..per * workers];
@@ -72,7 +90,17 @@ pub fn forward(conv: &Conv, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut
 /// CHW as soon as it is done, so both are still in L1 when read again, whatever the
 /// size of the plane.
 #[allow(clippy::too_many_arguments)]
-fn block(conv: &Conv, x: &[f32], xs: Shape, c0: usize, out: &mut [f32], os: Shape, inp: &mut [f32], acc: &mut [f32]) {
+fn block(
+    conv: &Conv,
+    x: &[f32],
+    xs: Shape,
+    c0: usize,
+    out: &mut [f32],
+    os: Shape,
+    inp: &mut [f32],
+    acc: &mut [f32],
+    layout: Blocked,
+) {
     let nc = LANES.min(xs.c - c0);
     let (_, cols) = padded(conv, xs, os);
     let (pt, pl) = (conv.pad[0], conv.pad[1]);
@@ -87,14 +115,23 @@ fn block(conv: &Conv, x: &[f32], xs: Shape, c0: usize, out: &mut [f32], os: Shap
         let need = (oy * conv.sh + conv.kh).saturating_sub(pt).min(xs.h);
         while filled < need {
             let dst = &mut inp[((filled + pt) * cols + pl) * LANES..][..xs.w * LANES];
-            interleave(src, xs.plane(), filled * xs.w, xs.w, nc, dst);
+            if layout.input {
+                // The block's eight planes are its rows of eight channels.
+                dst.copy_from_slice(&src[filled * xs.w * LANES..(filled + 1) * xs.w * LANES]);
+            } else {
+                interleave(src, xs.plane(), filled * xs.w, xs.w, nc, dst);
+            }
             filled += 1;
         }
         for (ky, r) in rows[..conv.kh].iter_mut().enumerate() {
             *r = (oy * conv.sh + ky) * cols;
         }
-        output_row(conv, inp, &rows, os.w, w, bias, row);
-        deinterleave(row, os.w, nc, &mut out[oy * os.w..], os.plane());
+        if layout.output {
+            output_row(conv, inp, &rows, os.w, w, bias, &mut out[oy * os.w * LANES..(oy + 1) * os.w * LANES]);
+        } else {
+            output_row(conv, inp, &rows, os.w, w, bias, row);
+            deinterleave(row, os.w, nc, &mut out[oy * os.w..], os.plane());
+        }
     }
 }
 

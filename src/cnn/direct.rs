@@ -172,7 +172,9 @@ impl Split {
     }
 }
 
-/// Runs `conv` (prepared as `d`) on CHW `x` into CHW `out`.
+/// Runs `conv` (prepared as `d`) on CHW `x` into `out`: CHW, or blocked
+/// (`[block][position][8]`, see [`super::pointwise`]) when `blocked`.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn forward(
     conv: &Conv,
     d: &Direct,
@@ -181,6 +183,7 @@ pub(super) fn forward(
     out: &mut [f32],
     scratch: &mut [f32],
     threads: usize,
+    blocked: bool,
 ) {
     assert_eq!(xs, d.input, "the direct convolution was prepared for another input shape");
     let os = conv.out_shape(xs);
@@ -233,7 +236,7 @@ pub(super) fn forward(
             let x = &inp[g * icg * rows * cols..(g + 1) * icg * rows * cols];
             let w = &d.weights[t * tile_len..(t + 1) * tile_len];
             let bias = &conv.bias[t * OC_TILE..(t + 1) * OC_TILE];
-            let at = Band { rows: split.band(os, band), channel: t * OC_TILE };
+            let at = Band { rows: split.band(os, band), channel: t * OC_TILE, blocked };
             tile(conv, d, x, os, w, bias, at, acc, &dst);
         }
     };
@@ -257,6 +260,8 @@ unsafe impl Sync for OutPtr {}
 struct Band {
     rows: (usize, usize),
     channel: usize,
+    /// The output is blocked, not CHW.
+    blocked: bool,
 }
 
 /// One item: the band's output rows of one tile of 16 output channels. `x` is the
@@ -327,6 +332,22 @@ fn tile(
     // The sums (bias and activation added by the last chunk) to CHW: positions
     // y0 * ow .. y1 * ow of the tile's 16 planes.
     let p0 = y0 * os.w;
+    if at.blocked {
+        // Blocked: the tile's two blocks of eight channels, each `[position][8]` from
+        // its channels' first plane on.
+        // SAFETY: as below; blocks channel / 8 and channel / 8 + 1, positions p0 ..
+        // p0 + n_pos.
+        let (b0, b1) =
+            unsafe { (out.0.add(at.channel * os.plane() + p0 * 8), out.0.add((at.channel + 8) * os.plane() + p0 * 8)) };
+        for (p, a) in acc[..OC_TILE * n_pos].chunks_exact(OC_TILE).enumerate() {
+            // SAFETY: position p < n_pos of each block, as above.
+            unsafe {
+                std::ptr::copy_nonoverlapping(a.as_ptr(), b0.add(p * 8), 8);
+                std::ptr::copy_nonoverlapping(a.as_ptr().add(8), b1.add(p * 8), 8);
+            }
+        }
+        return;
+    }
     // SAFETY: the item owns these positions of these channels (its tile and band,
     // disjoint from every other item's), inside the output of os.len() floats
     // (asserted by the caller and above).

@@ -52,15 +52,16 @@ struct Node {
     layout: Layout,
 }
 
-/// How a value between a fused depthwise layer and the projection that alone reads it
-/// is laid out ([`pointwise`]).
-#[derive(Debug, Clone)]
-enum Layout {
-    Chw,
-    /// This (fused depthwise) node writes its value blocked.
-    BlockedOut,
-    /// This pointwise node reads its input blocked, with its weights packed for that.
-    BlockedIn(Box<pointwise::Blocked>),
+/// How a node's input and output are laid out: CHW, or blocked (`[block][position][8]`)
+/// where two layers that alone exchange a value both run blocked ([`pointwise`]).
+#[derive(Debug, Clone, Default)]
+struct Layout {
+    /// This node writes its value blocked.
+    output: bool,
+    /// This node reads its input blocked.
+    input: bool,
+    /// A pointwise node that reads blocked: its weights packed for that.
+    pointwise: Option<Box<pointwise::Blocked>>,
 }
 
 /// A pointwise expansion and the depthwise convolution that alone reads it run as one
@@ -254,7 +255,7 @@ impl Network {
                 kernel,
                 shape,
                 fused: Fused::No,
-                layout: Layout::Chw,
+                layout: Layout::default(),
             });
         }
         // Fuse each pointwise expansion into the depthwise convolution right after it,
@@ -283,24 +284,36 @@ impl Network {
                 nodes[j].fused = Fused::WithExpansion(Box::new(expansion));
             }
         }
-        // Hand each fused depthwise value over blocked to the projection that alone reads
-        // it, where neither was asked for.
-        for j in 1..nodes.len() {
+        // Hand values over blocked where the layer writing one and the one layer reading
+        // it both run blocked and neither value was asked for: a stem or depthwise layer
+        // into a depthwise layer or a projection. The transposes to CHW and back go.
+        for j in 0..nodes.len() {
             let value = j + 1;
             let free = !outputs.is_empty() && readers[value] == 1 && !wanted.contains(&value);
-            if !free || !matches!(nodes[j].fused, Fused::WithExpansion(_)) || nodes[j].shape.c % depthwise::LANES != 0 {
+            if !free || !fused::available() || nodes[j].shape.c % depthwise::LANES != 0 {
                 continue;
             }
+            let writes = match (&nodes[j].fused, &nodes[j].kernel) {
+                (Fused::WithExpansion(_), _) => true,
+                (Fused::No, Kernel::Conv(c)) => c.is_depthwise() || c.direct.is_some(),
+                _ => false,
+            };
             let Some(r) = nodes.iter().position(|n| n.inputs.contains(&value)) else { continue };
-            let Kernel::Conv(pw) = &nodes[r].kernel else { continue };
-            if nodes[r].inputs != [value] || !matches!(nodes[r].fused, Fused::No) {
+            let Kernel::Conv(c) = &nodes[r].kernel else { continue };
+            if !writes || nodes[r].inputs != [value] || !matches!(nodes[r].fused, Fused::No) {
                 continue;
             }
-            if let Some(p) = pointwise::Blocked::new(pw) {
+            let pointwise = if c.is_depthwise() {
+                None
+            } else if let Some(p) = pointwise::Blocked::new(c) {
                 scratch = scratch.max(p.scratch_len());
-                nodes[j].layout = Layout::BlockedOut;
-                nodes[r].layout = Layout::BlockedIn(Box::new(p));
-            }
+                Some(Box::new(p))
+            } else {
+                continue;
+            };
+            nodes[j].layout.output = true;
+            nodes[r].layout.input = true;
+            nodes[r].layout.pointwise = pointwise;
         }
         let (slots, buffers) = assign_buffers(input, &nodes, (!outputs.is_empty()).then_some(&wanted));
         Ok(Network { name: spec.name.clone(), input, nodes, by_name, scratch, slots, buffers })
@@ -348,9 +361,7 @@ impl Network {
                 let kernel = match (&n.fused, &n.kernel) {
                     (Fused::IntoNext, _) => None,
                     (Fused::WithExpansion(_), _) => Some("expansion + depthwise, fused"),
-                    (Fused::No, Kernel::Conv(_)) if matches!(n.layout, Layout::BlockedIn(_)) => {
-                        Some("pointwise, blocked input")
-                    }
+                    (Fused::No, Kernel::Conv(_)) if n.layout.pointwise.is_some() => Some("pointwise, blocked input"),
                     (Fused::No, Kernel::Conv(c)) => Some(c.kernel()),
                     _ => None,
                 };
@@ -405,7 +416,7 @@ impl Network {
                 let (mut out, mut col) = (ws.take(i + 1), std::mem::take(&mut ws.col));
                 let x = ws.value(e.inputs[0]);
                 let o = &mut out[..node.shape.len()];
-                let blocked = matches!(node.layout, Layout::BlockedOut);
+                let blocked = node.layout.output;
                 fused::forward(expansion, dw, x, self.shape_of(e.inputs[0]), o, &mut col, threads, blocked);
                 ws.put(i + 1, out);
                 ws.col = col;
@@ -422,9 +433,12 @@ impl Network {
             let x = before.value(node.inputs[0]);
             let xs = self.shape_of(node.inputs[0]);
             match &node.kernel {
-                Kernel::Conv(c) => match &node.layout {
-                    Layout::BlockedIn(p) => pointwise::forward(p, x, xs, out, &mut col, threads),
-                    _ => c.forward(x, xs, out, &mut col, threads),
+                Kernel::Conv(c) => match &node.layout.pointwise {
+                    Some(p) => pointwise::forward(p, x, xs, out, &mut col, threads),
+                    None => {
+                        let layout = depthwise::Blocked { input: node.layout.input, output: node.layout.output };
+                        c.forward_in(x, xs, out, &mut col, threads, layout)
+                    }
                 },
                 Kernel::MaxPool(p) => p.max(x, xs, out, &mut col, threads),
                 Kernel::AvgPool(p) => p.avg(x, xs, out, threads),

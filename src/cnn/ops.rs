@@ -123,12 +123,28 @@ impl Conv {
 
     /// Runs the convolution; `threads` > 1 parallelises the GEMM and the channel loops.
     pub fn forward(&self, x: &[f32], xs: Shape, out: &mut [f32], col: &mut [f32], threads: usize) {
+        self.forward_in(x, xs, out, col, threads, super::depthwise::Blocked::default())
+    }
+
+    /// [`Conv::forward`], with the input blocked (depthwise layers) and the output
+    /// blocked (depthwise and direct layers) as `layout` says.
+    pub(super) fn forward_in(
+        &self,
+        x: &[f32],
+        xs: Shape,
+        out: &mut [f32],
+        col: &mut [f32],
+        threads: usize,
+        layout: super::depthwise::Blocked,
+    ) {
         let os = self.out_shape(xs);
         if self.is_depthwise() {
-            super::depthwise::forward(self, x, xs, out, col, threads);
+            super::depthwise::forward(self, x, xs, out, col, threads, layout);
         } else if let Some(d) = &self.direct {
-            super::direct::forward(self, d, x, xs, out, col, threads);
+            assert!(!layout.input, "direct convolutions read CHW");
+            super::direct::forward(self, d, x, xs, out, col, threads, layout.output);
         } else {
+            assert!(!(layout.input || layout.output), "im2col and GEMM layers run on CHW");
             let icg = self.in_c / self.groups;
             let ocg = self.out_c / self.groups;
             let k = icg * self.kh * self.kw;

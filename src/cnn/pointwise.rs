@@ -1,8 +1,10 @@
 //! A pointwise convolution that reads its input blocked (`[block][position][8]`, eight
-//! channels innermost), as the fused expansion + depthwise layer before it hands it
-//! over ([`super::fused`]): an inverted-residual block's projection. The depthwise
-//! output then skips its transposes back to CHW, and the product reads eight channels
-//! of a position in one place instead of striding across the planes.
+//! channels innermost), as the depthwise layer before it hands it over (fused with
+//! its expansion, [`super::fused`], or alone, [`super::depthwise`]): an
+//! inverted-residual block's projection. The depthwise output then skips its
+//! transposes back to CHW, and the product reads eight channels of a position in one
+//! place instead of striding across the planes. (A stem hands its output to the
+//! depthwise layer after it blocked the same way: [`super::direct`].)
 //!
 //! An AVX2 + FMA register tile of 16 output channels by 6 positions (or 8 by 12, for
 //! the last 8 channels of 24 or 40), 12 accumulators, sums one fused multiply-add
