@@ -348,7 +348,7 @@ struct Place {
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
+pub(super) mod avx2 {
     use std::arch::x86_64::*;
 
     use super::{Activation, Place, GROUP, LANES, TILE};
@@ -391,6 +391,22 @@ mod avx2 {
             // SAFETY: as the caller guarantees, for positions p .. p + n.
             unsafe { tile(k, pack.as_ptr().add(p * k), w, bias, act, n, &offs, rings, second) };
             p += n;
+        }
+    }
+
+    /// `a + b` (`a` where `keep` is set) and the activation, as `ops::apply` does them.
+    ///
+    /// # Safety
+    /// AVX2 must be present.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(in crate::cnn) unsafe fn finish(a: __m256, b: __m256, keep: __m256, act: Activation, six: __m256) -> __m256 {
+        let zero = _mm256_setzero_ps();
+        let v = _mm256_blendv_ps(_mm256_add_ps(a, b), a, keep);
+        match act {
+            Activation::None => v,
+            Activation::Relu => _mm256_max_ps(v, zero),
+            Activation::Relu6 => _mm256_min_ps(_mm256_max_ps(v, zero), six),
         }
     }
 
@@ -439,14 +455,7 @@ mod avx2 {
                 // would turn -0 into +0).
                 let keep = if act == Activation::None { _mm256_cmp_ps::<_CMP_EQ_OQ>(b, zero) } else { zero };
                 for (i, acc) in acc.iter().enumerate().take(n) {
-                    let a = acc[h];
-                    let v = _mm256_blendv_ps(_mm256_add_ps(a, b), a, keep);
-                    let v = match act {
-                        Activation::None => v,
-                        Activation::Relu => _mm256_max_ps(v, zero),
-                        Activation::Relu6 => _mm256_min_ps(_mm256_max_ps(v, zero), six),
-                    };
-                    _mm256_storeu_ps(rings.add(h * second + offs[i]), v);
+                    _mm256_storeu_ps(rings.add(h * second + offs[i]), finish(acc[h], b, keep, act, six));
                 }
             }
         }

@@ -231,14 +231,10 @@ mod avx2 {
                 // would turn -0 into +0).
                 let skip = if act == Activation::None { _mm256_cmp_ps::<_CMP_EQ_OQ>(b, zero) } else { zero };
                 for (j, acc) in acc.iter().enumerate().take(keep) {
-                    let a = acc[h];
-                    let v = _mm256_blendv_ps(_mm256_add_ps(a, b), a, skip);
-                    let v = match act {
-                        Activation::None => v,
-                        Activation::Relu => _mm256_max_ps(v, zero),
-                        Activation::Relu6 => _mm256_min_ps(_mm256_max_ps(v, zero), six),
-                    };
-                    _mm256_storeu_ps(out.add(j * ld + h * LANES), v);
+                    _mm256_storeu_ps(
+                        out.add(j * ld + h * LANES),
+                        super::super::fused::avx2::finish(acc[h], b, skip, act, six),
+                    );
                 }
             }
         }
