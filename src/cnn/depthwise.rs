@@ -43,7 +43,7 @@ pub fn scratch_len(conv: &Conv, x: Shape) -> usize {
 /// Where a layer's input comes from and its output goes: CHW, or blocked
 /// (`[block][position][8]`, see [`super::pointwise`]).
 #[derive(Clone, Copy, Debug, Default)]
-pub struct Blocked {
+pub struct BlockedIo {
     pub input: bool,
     pub output: bool,
 }
@@ -58,7 +58,7 @@ pub fn forward(
     out: &mut [f32],
     scratch: &mut [f32],
     threads: usize,
-    layout: Blocked,
+    layout: BlockedIo,
 ) {
     assert!(!(layout.input || layout.output) || xs.c % LANES == 0, "blocked layers have whole blocks of 8 channels");
     let os = conv.out_shape(xs);
@@ -99,7 +99,7 @@ fn block(
     os: Shape,
     inp: &mut [f32],
     acc: &mut [f32],
-    layout: Blocked,
+    layout: BlockedIo,
 ) {
     let nc = LANES.min(xs.c - c0);
     let (_, cols) = padded(conv, xs, os);

@@ -436,7 +436,7 @@ impl Network {
                 Kernel::Conv(c) => match &node.layout.pointwise {
                     Some(p) => pointwise::forward(p, x, xs, out, &mut col, threads),
                     None => {
-                        let layout = depthwise::Blocked { input: node.layout.input, output: node.layout.output };
+                        let layout = depthwise::BlockedIo { input: node.layout.input, output: node.layout.output };
                         c.forward_in(x, xs, out, &mut col, threads, layout)
                     }
                 },

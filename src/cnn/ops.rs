@@ -123,7 +123,7 @@ impl Conv {
 
     /// Runs the convolution; `threads` > 1 parallelises the GEMM and the channel loops.
     pub fn forward(&self, x: &[f32], xs: Shape, out: &mut [f32], col: &mut [f32], threads: usize) {
-        self.forward_in(x, xs, out, col, threads, super::depthwise::Blocked::default())
+        self.forward_in(x, xs, out, col, threads, super::depthwise::BlockedIo::default())
     }
 
     /// [`Conv::forward`], with the input blocked (depthwise layers) and the output
@@ -135,7 +135,7 @@ impl Conv {
         out: &mut [f32],
         col: &mut [f32],
         threads: usize,
-        layout: super::depthwise::Blocked,
+        layout: super::depthwise::BlockedIo,
     ) {
         let os = self.out_shape(xs);
         if self.is_depthwise() {
