@@ -717,6 +717,90 @@ fn blocked_projections_match_the_naive_implementation() {
     }
 }
 
+#[test]
+fn residual_sums_fused_into_projections_match_the_naive_implementation() {
+    // A whole inverted-residual block: its input (a 1x1 convolution of the image, read
+    // by the expansion and the sum), expansion, depthwise, projection and the residual
+    // sum, only the sum asked for: where the CPU fuses, the sum is added as the
+    // blocked projection writes its output. Either input order of the sum, tiles of 16
+    // and 8 channels, chunks of 96 and 24 positions that end inside a tile, with and
+    // without an activation, 1 to 3 threads. And the projection asked for too: then
+    // nothing is fused, and both values are right.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(31);
+    let cases = [
+        // (m, c, h, w, k, activation, projection first in the sum, projection asked for)
+        (24, 144, 28, 28, 3, Activation::None, true, false),
+        (40, 240, 14, 14, 5, Activation::None, false, false),
+        (16, 96, 9, 7, 3, Activation::Relu6, true, false),
+        (80, 480, 15, 150, 3, Activation::None, false, false),
+        (40, 120, 10, 11, 3, Activation::None, true, true),
+    ];
+    for (case, &(m, c, h, w, k, act, q_first, want_q)) in cases.iter().enumerate() {
+        let wr = rand_vec(&mut rng, m * 3, -0.5, 0.5);
+        let w0 = rand_vec(&mut rng, c * m, -0.5, 0.5);
+        let wt = rand_vec(&mut rng, c * k * k, -0.5, 0.5);
+        let b = rand_vec(&mut rng, c, -0.2, 0.2);
+        let wq = rand_vec(&mut rng, m * c, -0.2, 0.2);
+        let bq = rand_vec(&mut rng, m, -0.2, 0.2);
+        let x = rand_vec(&mut rng, 3 * h * w, -1.0, 1.0);
+        let pad = Padding::Explicit([k / 2; 4]);
+        let sum = if q_first { vec!["q".into(), "r".into()] } else { vec!["r".into(), "q".into()] };
+        let spec = NetworkSpec {
+            name: "block".into(),
+            input: InputSpec { height: h, width: w, channel_order: ChannelOrder::Rgb, mean: [0.0; 3], std: [1.0; 3] },
+            layers: vec![
+                conv("r", "input", m, 1, 1, Padding::Explicit([0; 4]), 1, false, false, Activation::None),
+                conv("p", "r", c, 1, 1, Padding::Explicit([0; 4]), 1, false, false, Activation::Relu6),
+                conv("d", "p", c, k, 1, pad, c, true, false, Activation::Relu6),
+                conv("q", "d", m, 1, 1, Padding::Explicit([0; 4]), 1, true, false, act),
+                LayerSpec { name: "add".into(), inputs: sum, op: Op::Add },
+            ],
+        };
+        let mut weights = MapWeights(HashMap::from([
+            ("r.weight".to_string(), (vec![m, 3, 1, 1], wr.clone())),
+            ("p.weight".to_string(), (vec![c, m, 1, 1], w0.clone())),
+            ("d.weight".to_string(), (vec![c, 1, k, k], wt.clone())),
+            ("d.bias".to_string(), (vec![c], b.clone())),
+            ("q.weight".to_string(), (vec![m, c, 1, 1], wq.clone())),
+            ("q.bias".to_string(), (vec![m], bq.clone())),
+        ]));
+        let relu6 = |v: &mut Vec<f32>| v.iter_mut().for_each(|v| *v = v.clamp(0.0, 6.0));
+        let (r, _) = naive_conv(&x, (3, h, w), &wr, None, m, 1, 1, [0; 4], 1);
+        let (mut x1, _) = naive_conv(&r, (m, h, w), &w0, None, c, 1, 1, [0; 4], 1);
+        relu6(&mut x1);
+        let (mut x2, _) = naive_conv(&x1, (c, h, w), &wt, Some(&b), c, k, 1, [k / 2; 4], c);
+        relu6(&mut x2);
+        let (mut q, _) = naive_conv(&x2, (c, h, w), &wq, Some(&bq), m, 1, 1, [0; 4], 1);
+        if act == Activation::Relu6 {
+            relu6(&mut q);
+        }
+        let expect: Vec<f32> = q.iter().zip(&r).map(|(a, b)| a + b).collect();
+        let outputs: Vec<String> = if want_q { vec!["add".into(), "q".into()] } else { vec!["add".into()] };
+        let net = Network::build(&spec, &mut weights, h, w, &outputs).unwrap_or_else(|e| panic!("{e}"));
+        let layers = net.layers();
+        let fused = fuses_here() && !want_q;
+        assert_eq!(layers[3].fused_into.as_deref(), fused.then_some("add"), "case {case}");
+        assert_eq!(layers[4].kernel, fused.then_some("projection + residual sum, fused"), "case {case}");
+        let mut ws = net.workspace();
+        for threads in [1, 2, 3] {
+            ws.input_mut().copy_from_slice(&x);
+            net.forward(&mut ws, threads);
+            let mut checks = vec![("add", &expect)];
+            if want_q {
+                checks.push(("q", &q));
+            }
+            for (name, expect) in checks {
+                let got = ws.value(net.layer_id(name).unwrap());
+                assert_eq!(got.len(), expect.len(), "case {case} {name}");
+                for (i, (a, e)) in got.iter().zip(expect).enumerate() {
+                    let ok = (a - e).abs() <= 1e-4 * e.abs().max(1.0);
+                    assert!(ok, "case {case} {name} threads {threads} [{i}]: {a} vs {e}");
+                }
+            }
+        }
+    }
+}
+
 /// Whether this CPU (and `CAMAL_KERNELS`) runs the fused expansion + depthwise kernel.
 fn fuses_here() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -746,6 +830,15 @@ fn inspect_lists_the_network_as_a_pipeline_runs_it() {
     for name in ["b0.project", "b1.project", "b8.project"] {
         assert_eq!(layer(name)["kernel"], projection, "{name}");
     }
+    // A residual sum runs its blocked projection; b9's projection (672 input channels,
+    // deeper than the blocked tiles take) runs on the GEMM, and its sum alone.
+    if fuses_here() {
+        assert_eq!(layer("b2.project")["fused_into"], "b2.add");
+        assert_eq!(layer("b2.add")["kernel"], "projection + residual sum, fused");
+    } else {
+        assert!(layer("b2.add").get("kernel").is_none());
+    }
+    assert!(layer("b9.add").get("kernel").is_none());
 }
 
 #[test]

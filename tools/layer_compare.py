@@ -20,6 +20,7 @@ beside onnxruntime's two layers.
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -54,8 +55,10 @@ def ort_layers(model_bytes, outputs, x, runs, threads, names):
         sess.run(outputs, {"input": x})
     for _ in range(runs):
         sess.run(outputs, {"input": x})
-    with open(sess.end_profiling()) as f:
+    profile = sess.end_profiling()
+    with open(profile) as f:
         events = json.load(f)
+    shutil.rmtree(os.path.dirname(profile), ignore_errors=True)
     per_node = {}
     for e in events:
         if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
@@ -127,7 +130,11 @@ def main():
         kinds = {}
         fused = set(fused_ort) | {r["name"] for r in rows if r.get("fused_into")}
         for r in rows:
-            kind = "expansion + depthwise (fused)" if r["name"] in fused else r["kind"] or "reorder"
+            # A fused pair under the kernel that runs both (expansion + depthwise,
+            # projection + residual sum).
+            runs = r.get("fused_into") or r["name"]
+            pair = next((x.get("kernel") for x in rows if x["name"] == runs), None)
+            kind = pair if r["name"] in fused and pair else r["kind"] or "reorder"
             k = kinds.setdefault(kind, [0.0, 0.0])
             k[0] += r["in_forward_ms"] or 0
             k[1] += r["onnxruntime_ms"] or 0

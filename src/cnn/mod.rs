@@ -64,8 +64,10 @@ struct Layout {
     pointwise: Option<Box<pointwise::Blocked>>,
 }
 
-/// A pointwise expansion and the depthwise convolution that alone reads it run as one
-/// ([`fused`]): the expansion's output is never written.
+/// Two layers run as one, where the first one's value is read by the second alone: a
+/// pointwise expansion and its depthwise convolution ([`fused`]), a blocked projection
+/// and the residual sum after it ([`pointwise`]). The first one's value is never
+/// written.
 #[derive(Debug, Clone)]
 enum Fused {
     No,
@@ -74,6 +76,9 @@ enum Fused {
     /// This depthwise node also computes the expansion (the node before it), with its
     /// weights packed for the fused kernel.
     WithExpansion(Box<fused::Expansion>),
+    /// This residual sum also computes the projection before it (which reads blocked),
+    /// adding its other input as each chunk of the projection is written.
+    WithProjection,
 }
 
 /// Weights for a layer, looked up by the checkpoint's names (`NAME.weight`, `NAME.bias`,
@@ -315,6 +320,20 @@ impl Network {
             nodes[r].layout.input = true;
             nodes[r].layout.pointwise = pointwise;
         }
+        // Fuse each residual sum into the blocked projection right before it, where the
+        // sum alone reads the projection and it was not asked for: the sum is added
+        // while the projection's chunk is in cache, instead of in a pass of its own over
+        // three planes. (a + b is b + a in floating point: the same sums.)
+        for j in 1..nodes.len() {
+            let (q, value) = (j - 1, j);
+            let free = readers[value] == 1 && !wanted.contains(&value);
+            let adds = matches!(nodes[j].kernel, Kernel::Add) && nodes[j].inputs.len() == 2;
+            if !free || !adds || !nodes[j].inputs.contains(&value) || nodes[q].layout.pointwise.is_none() {
+                continue;
+            }
+            nodes[q].fused = Fused::IntoNext;
+            nodes[j].fused = Fused::WithProjection;
+        }
         let (slots, buffers) = assign_buffers(input, &nodes, (!outputs.is_empty()).then_some(&wanted));
         Ok(Network { name: spec.name.clone(), input, nodes, by_name, scratch, slots, buffers })
     }
@@ -361,6 +380,7 @@ impl Network {
                 let kernel = match (&n.fused, &n.kernel) {
                     (Fused::IntoNext, _) => None,
                     (Fused::WithExpansion(_), _) => Some("expansion + depthwise, fused"),
+                    (Fused::WithProjection, _) => Some("projection + residual sum, fused"),
                     (Fused::No, Kernel::Conv(_)) if n.layout.pointwise.is_some() => Some("pointwise, blocked input"),
                     (Fused::No, Kernel::Conv(c)) => Some(c.kernel()),
                     _ => None,
@@ -422,6 +442,18 @@ impl Network {
                 ws.col = col;
                 return;
             }
+            (Fused::WithProjection, _) => {
+                let q = &self.nodes[i - 1];
+                let p = q.layout.pointwise.as_deref().expect("a fused residual sum follows a blocked projection");
+                let residual = node.inputs.iter().copied().find(|&v| v != i).expect("a residual sum has two inputs");
+                let (mut out, mut col) = (ws.take(i + 1), std::mem::take(&mut ws.col));
+                let o = &mut out[..node.shape.len()];
+                let (x, xs) = (ws.value(q.inputs[0]), self.shape_of(q.inputs[0]));
+                pointwise::forward(p, x, xs, o, &mut col, threads, Some(ws.value(residual)));
+                ws.put(i + 1, out);
+                ws.col = col;
+                return;
+            }
             _ => {}
         }
         // The output's buffer is taken out while the layer runs: no input shares it
@@ -434,7 +466,7 @@ impl Network {
             let xs = self.shape_of(node.inputs[0]);
             match &node.kernel {
                 Kernel::Conv(c) => match &node.layout.pointwise {
-                    Some(p) => pointwise::forward(p, x, xs, out, &mut col, threads),
+                    Some(p) => pointwise::forward(p, x, xs, out, &mut col, threads, None),
                     None => {
                         let layout = depthwise::BlockedIo { input: node.layout.input, output: node.layout.output };
                         c.forward_in(x, xs, out, &mut col, threads, layout)
@@ -595,12 +627,12 @@ impl Workspace {
 /// own buffer; a layer's output never shares a buffer with its inputs.
 fn assign_buffers(input: Shape, nodes: &[Node], kept: Option<&Vec<ValueId>>) -> (Vec<usize>, Vec<usize>) {
     let n = nodes.len() + 1;
-    // The last node that reads each value (a fused depthwise node also reads its
-    // expansion's input).
+    // The last node that reads each value (a fused node also reads the inputs of the
+    // node it runs).
     let mut last = vec![0usize; n];
     for (i, node) in nodes.iter().enumerate() {
         let fused_inputs = match node.fused {
-            Fused::WithExpansion(_) => nodes[i - 1].inputs.as_slice(),
+            Fused::WithExpansion(_) | Fused::WithProjection => nodes[i - 1].inputs.as_slice(),
             _ => &[],
         };
         for &v in node.inputs.iter().chain(fused_inputs) {

@@ -4,7 +4,9 @@
 //! inverted-residual block's projection. The depthwise output then skips its
 //! transposes back to CHW, and the product reads eight channels of a position in one
 //! place instead of striding across the planes. (A stem hands its output to the
-//! depthwise layer after it blocked the same way: [`super::direct`].)
+//! depthwise layer after it blocked the same way: [`super::direct`].) Where the
+//! block's residual sum alone reads the projection, it is added here, per chunk while
+//! the chunk's output is in L1, and the sum's own pass over three planes goes.
 //!
 //! An AVX2 + FMA register tile of 16 output channels by 6 positions (or 8 by 12, for
 //! the last 8 channels of 24 or 40), 12 accumulators, sums one fused multiply-add
@@ -73,10 +75,20 @@ impl Blocked {
     }
 }
 
-/// `p` of blocked `x` (shape `xs`, channels in whole blocks of 8) into CHW `out`.
-pub fn forward(p: &Blocked, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut [f32], threads: usize) {
+/// `p` of blocked `x` (shape `xs`, channels in whole blocks of 8) into CHW `out`, plus
+/// CHW `residual` where given (a residual sum fused into the projection).
+pub fn forward(
+    p: &Blocked,
+    x: &[f32],
+    xs: Shape,
+    out: &mut [f32],
+    scratch: &mut [f32],
+    threads: usize,
+    residual: Option<&[f32]>,
+) {
     let plane = xs.plane();
     assert!(xs.c == p.k && x.len() >= xs.len() && out.len() >= p.m * plane);
+    assert!(residual.is_none_or(|r| r.len() >= p.m * plane));
     // Even shares of the positions (a 14 x 14 plane in chunks of 96 left one of two
     // threads 4 positions), each in chunks whose input stays in L1 and L2 while every
     // tile reads it: 96 positions for shallow inputs, 24 for 672 channels.
@@ -87,7 +99,7 @@ pub fn forward(p: &Blocked, x: &[f32], xs: Shape, out: &mut [f32], scratch: &mut
     let run = |(w, buf): (usize, &mut [f32])| {
         let (from, to) = (plane * w / workers, plane * (w + 1) / workers);
         for p0 in (from..to).step_by(size) {
-            chunk(p, x, plane, p0, size.min(to - p0), buf, &dst);
+            chunk(p, x, plane, p0, size.min(to - p0), buf, &dst, residual);
         }
     };
     let scratch = &mut scratch[..workers * own];
@@ -104,8 +116,18 @@ struct OutPtr(*mut f32);
 unsafe impl Sync for OutPtr {}
 
 /// Positions `p0 .. p0 + n` of every output channel: the tiles into `buf`
-/// (`[position][m]`, then a tail tile's input), then to CHW.
-fn chunk(p: &Blocked, x: &[f32], plane: usize, p0: usize, n: usize, buf: &mut [f32], out: &OutPtr) {
+/// (`[position][m]`, then a tail tile's input), then to CHW, plus `residual`'s.
+#[allow(clippy::too_many_arguments)]
+fn chunk(
+    p: &Blocked,
+    x: &[f32],
+    plane: usize,
+    p0: usize,
+    n: usize,
+    buf: &mut [f32],
+    out: &OutPtr,
+    residual: Option<&[f32]>,
+) {
     let (sums, tail) = buf.split_at_mut(CHUNK * p.m);
     assert!(n > 0 && n <= CHUNK && p0 + n <= plane && x.len() >= p.k * plane && tail.len() >= p.k * 12);
     let mut w_at = 0;
@@ -176,6 +198,16 @@ fn chunk(p: &Blocked, x: &[f32], plane: usize, p0: usize, n: usize, buf: &mut [f
         for c in 0..p.m {
             // SAFETY: as above, position p0 + q of channel c.
             unsafe { *out.0.add(c * plane + p0 + q) = sums[q * p.m + c] };
+        }
+    }
+    // The residual, while this chunk of the output is in L1.
+    if let Some(r) = residual {
+        for c in 0..p.m {
+            let at = c * plane + p0;
+            // SAFETY: positions p0 .. p0 + n of channel c, written above by this thread
+            // alone.
+            let o = unsafe { std::slice::from_raw_parts_mut(out.0.add(at), n) };
+            o.iter_mut().zip(&r[at..at + n]).for_each(|(o, r)| *o += r);
         }
     }
 }
