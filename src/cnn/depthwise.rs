@@ -28,11 +28,11 @@ pub(super) fn padded(conv: &Conv, x: Shape, o: Shape) -> (usize, usize) {
     (rows, cols)
 }
 
-/// Floats of one thread's buffers: the padded input block and an output row.
+/// Floats of one thread's buffers: a ring of `kh` padded input rows and an output row.
 fn per_thread(conv: &Conv, x: Shape) -> usize {
     let o = conv.out_shape(x);
-    let (rows, cols) = padded(conv, x, o);
-    (rows * cols + o.w) * LANES
+    let (_, cols) = padded(conv, x, o);
+    (conv.kh * cols + o.w) * LANES
 }
 
 /// Scratch floats a depthwise layer needs.
@@ -69,7 +69,8 @@ pub fn forward(
     let chunk = per_worker * LANES * os.plane();
     let run = |(w, (o, buf)): (usize, (&mut [f32], &mut [f32]))| {
         let (inp, acc) = buf.split_at_mut(per - os.w * LANES);
-        // The padding stays zero from block to block: only the interior is rewritten.
+        // The padding columns stay zero from block to block: only the interior of a
+        // row is rewritten.
         inp.fill(0.0);
         for (i, o) in o.chunks_mut(LANES * os.plane()).enumerate() {
             let c0 = (w * per_worker + i) * LANES;
@@ -86,9 +87,11 @@ pub fn forward(
 }
 
 /// Channels `c0 .. c0 + 8` (fewer at the end; `out` holds theirs). Input rows are
-/// interleaved as the output rows come to need them and each output row goes back to
-/// CHW as soon as it is done, so both are still in L1 when read again, whatever the
-/// size of the plane.
+/// interleaved as the output rows come to need them, into a ring of `kh` padded rows
+/// (padded row r in slot r % kh: an output row reads kh consecutive rows), and each
+/// output row goes back to CHW as soon as it is done, so both are still in L1 when
+/// read again, whatever the size of the plane. (A whole padded plane, 416 KB for
+/// EfficientNet's b0, went through L2 and back to memory for every block.)
 #[allow(clippy::too_many_arguments)]
 fn block(
     conv: &Conv,
@@ -107,24 +110,27 @@ fn block(
     let src = &x[c0 * xs.plane()..(c0 + nc) * xs.plane()];
     let (w, bias) = block_taps(conv, c0 / LANES);
     let row = &mut acc[..os.w * LANES];
-    let mut filled = 0;
+    let kh = conv.kh;
+    // The padded row each slot holds (none yet for this block).
+    let mut held = [usize::MAX; MAX_K];
     let mut rows = [0usize; MAX_K];
     for oy in 0..os.h {
-        // Output row oy reads padded rows oy * sh .. oy * sh + kh: input rows below
-        // oy * sh + kh - pt.
-        let need = (oy * conv.sh + conv.kh).saturating_sub(pt).min(xs.h);
-        while filled < need {
-            let dst = &mut inp[((filled + pt) * cols + pl) * LANES..][..xs.w * LANES];
-            if layout.input {
-                // The block's eight planes are its rows of eight channels.
-                dst.copy_from_slice(&src[filled * xs.w * LANES..(filled + 1) * xs.w * LANES]);
-            } else {
-                interleave(src, xs.plane(), filled * xs.w, xs.w, nc, dst);
+        // Output row oy reads padded rows oy * sh .. oy * sh + kh.
+        for (ky, r) in rows[..kh].iter_mut().enumerate() {
+            let pr = oy * conv.sh + ky;
+            let slot = pr % kh;
+            *r = slot * cols;
+            if held[slot] == pr {
+                continue;
             }
-            filled += 1;
-        }
-        for (ky, r) in rows[..conv.kh].iter_mut().enumerate() {
-            *r = (oy * conv.sh + ky) * cols;
+            held[slot] = pr;
+            let dst = &mut inp[(slot * cols + pl) * LANES..][..xs.w * LANES];
+            match pr.checked_sub(pt).filter(|&y| y < xs.h) {
+                // The block's eight planes are its rows of eight channels.
+                Some(y) if layout.input => dst.copy_from_slice(&src[y * xs.w * LANES..(y + 1) * xs.w * LANES]),
+                Some(y) => interleave(src, xs.plane(), y * xs.w, xs.w, nc, dst),
+                None => dst.fill(0.0),
+            }
         }
         if layout.output {
             output_row(conv, inp, &rows, os.w, w, bias, &mut out[oy * os.w * LANES..(oy + 1) * os.w * LANES]);
