@@ -97,9 +97,10 @@ def main():
         rows = []
         for row in camal["layers"]:
             o = ort_ms.get(row["name"])
-            # Convolutions by the kernel camal runs them on (direct, GEMM, ...).
-            if row["kind"] == "conv" and row.get("kernel"):
-                row = {**row, "kind": f"conv ({row['kernel']})"}
+            # Convolutions by the kernel camal runs them on (direct, GEMM, ...), and a
+            # residual sum that runs its projection.
+            if row["kind"] in ("conv", "add") and row.get("kernel"):
+                row = {**row, "kind": f"{row['kind']} ({row['kernel']})"}
             rows.append({**row, "onnxruntime_ms": o})
         if REORDERS in ort_ms:
             rows.append({"name": REORDERS, "kind": "", "shape": "", "in_forward_ms": None,
@@ -118,7 +119,8 @@ def main():
                 print(f"| {r['name']} | {r['kind']} | {r['shape']} | in {r['fused_into']} | "
                       f"{'' if o is None else f'{o:.3f}'} | |")
                 continue
-            both = o + fused_ort[r["name"]] if r["name"] in fused_ort and o is not None else o
+            # (onnxruntime fuses a residual sum into its projection: no node of its own.)
+            both = (o or 0) + fused_ort[r["name"]] if r["name"] in fused_ort else o
             ratio = f"{c / both:.1f}x" if c and both else ""
             if r["name"] in fused_ort:
                 ratio += " (of both)"
