@@ -388,8 +388,10 @@ fn region_fast_path_selects_as_labelling_everything_on_real_features() {
 /// Runs `net` on `x` at each thread count and checks its layer `c` against `expect` (to
 /// 1e-4, relative above 1).
 fn layer_c_matches(net: &Network, x: &[f32], expect: &[f32], case: usize, threads: &[usize]) {
-    let mut ws = net.workspace();
     for &threads in threads {
+        // A fresh workspace each run: an output a run fails to write would keep the
+        // last run's.
+        let mut ws = net.workspace();
         ws.input_mut().copy_from_slice(x);
         net.forward(&mut ws, threads);
         let got = ws.value(net.layer_id("c").unwrap());
@@ -622,8 +624,10 @@ fn depthwise_convolutions_match_the_naive_implementation() {
         assert_eq!(fusion.as_deref(), kernel.then_some("d"), "case {case}: fused where the CPU runs the kernel");
         assert_eq!(unfused.layers()[0].fused_into, None);
         for (label, net) in [("fused", &fused), ("unfused", &unfused)] {
-            let mut ws = net.workspace();
             for threads in [1, 2, 3] {
+                // A fresh workspace each run: an output a run fails to write would keep the
+                // last run's.
+                let mut ws = net.workspace();
                 ws.input_mut().copy_from_slice(&x);
                 net.forward(&mut ws, threads);
                 let got = ws.value(net.layer_id("d").unwrap());
@@ -704,8 +708,10 @@ fn blocked_projections_match_the_naive_implementation() {
             let direct = camal::cnn::direct::available();
             assert_eq!(layers[0].kernel, Some(if direct { "direct" } else { "im2col + GEMM" }), "case {case}");
         }
-        let mut ws = net.workspace();
         for threads in [1, 2, 3] {
+            // A fresh workspace each run: an output a run fails to write would keep the
+            // last run's.
+            let mut ws = net.workspace();
             ws.input_mut().copy_from_slice(&x);
             net.forward(&mut ws, threads);
             let got = ws.value(net.layer_id("q").unwrap());
@@ -781,8 +787,10 @@ fn residual_sums_fused_into_projections_match_the_naive_implementation() {
         let fused = fuses_here() && !want_q;
         assert_eq!(layers[3].fused_into.as_deref(), fused.then_some("add"), "case {case}");
         assert_eq!(layers[4].kernel, fused.then_some("projection + residual sum, fused"), "case {case}");
-        let mut ws = net.workspace();
         for threads in [1, 2, 3] {
+            // A fresh workspace each run: an output a run fails to write would keep the
+            // last run's.
+            let mut ws = net.workspace();
             ws.input_mut().copy_from_slice(&x);
             net.forward(&mut ws, threads);
             let mut checks = vec![("add", &expect)];

@@ -8,8 +8,10 @@
 //! stores them, with bias and activation, straight into small ring buffers of padded
 //! rows in the depthwise kernel's channel-innermost layout ([`super::depthwise`]);
 //! then the group's depthwise output rows whose input rows are all there are computed
-//! from the rows just written and go out. Each thread takes whole channel groups for
-//! the whole layer, so threads never wait for one another inside it.
+//! from the rows just written and go out. Each thread takes whole channel groups (small
+//! planes) or a band of output rows with every group (larger ones, where it expands
+//! the few input rows its neighbour's band also reads) for the whole layer, so threads
+//! never wait for one another inside it.
 //!
 //! The expansion's sums are the `gemm` crate's, bit for bit: one fused multiply-add
 //! chain per output over the input channels from zero (the crate splits no depth below
@@ -111,12 +113,27 @@ fn per_thread(e: &Expansion, dw: &Conv, es: Shape) -> usize {
 }
 
 /// Scratch floats of the fused layer for expansion `e` of shape `es`: every block's
-/// ring, and each thread's own buffers.
+/// ring (one set per thread where threads may split the rows, [`row_split`]), and each
+/// thread's own buffers.
 pub fn scratch_len(e: &Expansion, dw: &Conv, es: Shape) -> usize {
-    let (_, ring, _) = rings(e, dw, es);
+    let (_, ring, by_group) = rings(e, dw, es);
     let (_, cols) = depthwise::padded(dw, es, dw.out_shape(es));
     let groups = es.c.div_ceil(GROUP);
-    groups * 2 * ring * cols * LANES + MAX_THREADS * per_thread(e, dw, es)
+    let sets = if by_group { 1 } else { MAX_THREADS };
+    sets * groups * 2 * ring * cols * LANES + MAX_THREADS * per_thread(e, dw, es)
+}
+
+/// How many threads split a strip-by-strip layer's output rows between them, each doing
+/// every channel group for its rows (None: they split the channel groups, as
+/// group-by-group layers do). Rows cost each thread the expansion of the `kh - sh` input
+/// rows its neighbour also needs; groups cost every thread packing the whole block input,
+/// and the busiest thread a group more where they do not divide (b2 and b3 of
+/// EfficientNet-Lite0 have nine for two threads). Rows won or tied on every
+/// strip-by-strip layer of EfficientNet-Lite0, alternated in one process at two
+/// threads: b1 0.89-0.91x, b2 and b3 0.90-0.92x, b4 level, b5 0.97-0.99x.
+fn row_split(os: Shape, threads: usize, by_group: bool) -> Option<usize> {
+    let workers = threads.clamp(1, os.h.min(MAX_THREADS));
+    (!by_group && workers > 1).then_some(workers)
 }
 
 /// Depthwise `dw` of the expansion `e` of CHW `x` (shape `xs`) into `out`: CHW, or
@@ -137,33 +154,46 @@ pub fn forward(
     let (strip, ring, by_group) = rings(e, dw, es);
     let (_, cols) = depthwise::padded(dw, es, os);
     let groups = e.channels.div_ceil(GROUP);
-    let workers = threads.clamp(1, groups.min(MAX_THREADS));
-    let per_worker = groups.div_ceil(workers);
     let per_block = ring * cols * LANES;
-    let (blocks_buf, rows_buf) = scratch.split_at_mut(groups * 2 * per_block);
-    let run = |(w, ((o, bb), row)): (usize, Parts)| {
-        let g0 = w * per_worker;
-        let g1 = (g0 + per_worker).min(groups);
-        let geo = Geometry { xs, es, os, strip, ring, cols, by_group, blocked };
-        worker(e, dw, x, geo, g0..g1, o, bb, row);
-    };
-    let out = &mut out[..e.channels * os.plane()];
-    let chunk = per_worker * GROUP * os.plane();
+    let geo = Geometry { xs, es, os, strip, ring, cols, by_group, blocked };
     let own = per_thread(e, dw, es);
-    let rows_buf = &mut rows_buf[..workers * own];
+    let out = &mut out[..e.channels * os.plane()];
+    let dst = OutPtr(out.as_mut_ptr());
+    let split = row_split(os, threads, by_group);
+    // Worker w's channel groups and output rows, and the floats of its rings.
+    let (workers, per_worker) = match split {
+        Some(workers) => (workers, groups),
+        None => {
+            let workers = threads.clamp(1, groups.min(MAX_THREADS));
+            (workers, groups.div_ceil(workers))
+        }
+    };
+    let ring_set = per_worker * 2 * per_block;
+    let part = |w: usize| match split {
+        Some(_) => (0..groups, os.h * w / workers..os.h * (w + 1) / workers),
+        None => (w * per_worker..((w + 1) * per_worker).min(groups), 0..os.h),
+    };
+    let sets = if by_group { 1 } else { MAX_THREADS };
+    let (rings_buf, own_buf) = scratch.split_at_mut(sets * groups * 2 * per_block);
+    let rings_buf = &mut rings_buf[..(workers * ring_set).min(groups * 2 * per_block * sets)];
+    let own_buf = &mut own_buf[..workers * own];
+    let run = |(w, (bb, row)): (usize, (&mut [f32], &mut [f32]))| {
+        let (g, r) = part(w);
+        if !g.is_empty() && !r.is_empty() {
+            worker(e, dw, x, geo, g, r, &dst, bb, row);
+        }
+    };
     if workers > 1 {
-        out.par_chunks_mut(chunk)
-            .zip(blocks_buf.par_chunks_mut(per_worker * 2 * per_block))
-            .zip(rows_buf.par_chunks_mut(own))
-            .enumerate()
-            .for_each(run);
+        rings_buf.par_chunks_mut(ring_set).zip(own_buf.par_chunks_mut(own)).enumerate().for_each(run);
     } else {
-        run((0, ((out, blocks_buf), rows_buf)));
+        run((0, (rings_buf, own_buf)));
     }
 }
 
-/// One worker's output channels, blocks' buffers and own buffers.
-type Parts<'a> = ((&'a mut [f32], &'a mut [f32]), &'a mut [f32]);
+/// The output, written by threads at disjoint places (their channels, or their rows).
+struct OutPtr(*mut f32);
+// SAFETY: only used for disjoint writes, justified where they are made.
+unsafe impl Sync for OutPtr {}
 
 /// The shapes and ring geometry of one fused layer.
 #[derive(Clone, Copy)]
@@ -182,8 +212,9 @@ struct Geometry {
     blocked: bool,
 }
 
-/// Channel groups `groups` of the layer, start to end: `out` holds their output
-/// channels, `rings` their blocks' rings, `own` this thread's buffers.
+/// Channel groups `groups` of the layer at output rows `out_rows`, top to bottom:
+/// `out` is the layer's output (these channels and rows are this thread's alone),
+/// `rings` the groups' blocks' rings, `own` this thread's buffers.
 #[allow(clippy::too_many_arguments)]
 fn worker(
     e: &Expansion,
@@ -191,7 +222,8 @@ fn worker(
     x: &[f32],
     g: Geometry,
     groups: std::ops::Range<usize>,
-    out: &mut [f32],
+    out_rows: std::ops::Range<usize>,
+    out: &OutPtr,
     rings: &mut [f32],
     own: &mut [f32],
 ) {
@@ -200,6 +232,10 @@ fn worker(
     let ring_len = g.ring * g.cols * LANES;
     let c_lo = groups.start * GROUP;
     let c_hi = (groups.end * GROUP).min(e.channels);
+    // The image rows these output rows read: from the first one's top tap to the last
+    // one's bottom tap.
+    let first_in = (out_rows.start * dw.sh).saturating_sub(pt).min(g.xs.h);
+    let last_in = ((out_rows.end - 1) * dw.sh + dw.kh).saturating_sub(pt).min(g.xs.h);
     let (padded_rows, _) = depthwise::padded(dw, g.es, g.os);
     let mut offsets = [0usize; MAX_K];
     let hw = g.xs.plane();
@@ -217,10 +253,10 @@ fn worker(
         // Padding rows and columns read zero: columns are never written, rows are
         // zeroed again where the ring reuses the slot of an image row (below).
         rings.fill(0.0);
-        let mut filled = 0; // image rows in the rings
-        let mut next = 0; // next output row
-        while next < g.os.h {
-            let rows = g.strip.min(g.xs.h - filled);
+        let mut filled = first_in; // image rows in the rings, from first_in
+        let mut next = out_rows.start; // next output row
+        while next < out_rows.end {
+            let rows = g.strip.min(last_in - filled);
             let n = rows * g.xs.w;
             let pack = &mut pack[..n.next_multiple_of(TILE) * e.k];
             if !g.by_group {
@@ -230,7 +266,7 @@ fn worker(
             filled += rows;
             // Every output row whose padded rows are in: all rows are, once the image is.
             let mut end = next;
-            while end < g.os.h && (filled == g.xs.h || end * dw.sh + dw.kh <= filled + pt) {
+            while end < out_rows.end && (filled == g.xs.h || end * dw.sh + dw.kh <= filled + pt) {
                 end += 1;
             }
             // Group by group, its strip and then its output rows, so the depthwise
@@ -260,19 +296,51 @@ fn worker(
                         let nc = LANES.min(c_hi - c0);
                         let (w, bias) = depthwise::block_taps(dw, c0 / LANES);
                         let ring = &rings[b * ring_len..(b + 1) * ring_len];
-                        let o = &mut out[(gb * LANES) * g.os.plane()..];
+                        let (plane, ow) = (g.os.plane(), g.os.w);
                         if g.blocked {
                             // Block gb's rows where its eight channels' planes would be.
-                            let o = &mut o[oy * g.os.w * LANES..(oy + 1) * g.os.w * LANES];
-                            depthwise::output_row(dw, ring, &offsets, g.os.w, w, bias, o);
+                            // SAFETY: row oy of block c0 / 8 (inside the output: c0 <
+                            // channels, whole blocks when blocked), this thread's alone.
+                            let o = unsafe {
+                                std::slice::from_raw_parts_mut(out.0.add(c0 * plane + oy * ow * LANES), ow * LANES)
+                            };
+                            depthwise::output_row(dw, ring, &offsets, ow, w, bias, o);
                         } else {
-                            depthwise::output_row(dw, ring, &offsets, g.os.w, w, bias, row);
-                            depthwise::deinterleave(row, g.os.w, nc, &mut o[oy * g.os.w..], g.os.plane());
+                            depthwise::output_row(dw, ring, &offsets, ow, w, bias, row);
+                            // SAFETY: row oy of channels c0 .. c0 + nc, inside the output
+                            // and this thread's alone.
+                            unsafe { scatter_row(row, ow, nc, out.0.add(c0 * plane + oy * ow), plane) };
                         }
                     }
                 }
             }
             next = end;
+        }
+    }
+}
+
+/// Positions `0 .. n` of `src` (`[position][8]`) into `nc` rows at `dst`, `plane` apart:
+/// [`depthwise::deinterleave`] through a pointer, as the rows of other threads lie
+/// between.
+///
+/// # Safety
+/// `dst + c * plane + p` for c < nc, p < n must be writable, and written by no other
+/// thread meanwhile.
+unsafe fn scatter_row(src: &[f32], n: usize, nc: usize, dst: *mut f32, plane: usize) {
+    assert!(src.len() >= n * LANES && nc <= LANES);
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
+    if nc == LANES && n >= 8 {
+        for i in (0..n - 7).step_by(8).chain(std::iter::once(n - 8)) {
+            // SAFETY: an 8 x 8 block of src from i * 8 (inside, asserted); eight rows of
+            // eight floats at dst + i + c * plane, as the caller guarantees (i + 8 <= n).
+            unsafe { crate::simd::transpose_tile(src.as_ptr().add(i * LANES), LANES, dst.add(i), plane) };
+        }
+        return;
+    }
+    for p in 0..n {
+        for c in 0..nc {
+            // SAFETY: as the caller guarantees.
+            unsafe { *dst.add(c * plane + p) = src[p * LANES + c] };
         }
     }
 }
