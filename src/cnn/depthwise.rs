@@ -342,19 +342,32 @@ pub(super) fn interleave(src: &[f32], plane: usize, at: usize, n: usize, nc: usi
 /// The inverse of [`interleave`]: `n` positions of `src` into `nc` rows of `dst`,
 /// `plane` apart.
 pub(super) fn deinterleave(src: &[f32], n: usize, nc: usize, dst: &mut [f32], plane: usize) {
+    assert!(n > 0 && nc > 0 && (nc - 1) * plane + n <= dst.len());
+    // SAFETY: rows c < nc of n floats at dst[c * plane..]: inside dst (asserted), and
+    // dst is borrowed whole.
+    unsafe { deinterleave_to(src, n, nc, dst.as_mut_ptr(), plane) }
+}
+
+/// [`deinterleave`] through a pointer, for rows with other threads' rows between them.
+///
+/// # Safety
+/// `dst + c * plane + p` for c < nc, p < n must be writable, and written by no other
+/// thread meanwhile.
+pub(super) unsafe fn deinterleave_to(src: &[f32], n: usize, nc: usize, dst: *mut f32, plane: usize) {
+    assert!(src.len() >= n * LANES && nc <= LANES);
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
     if nc == LANES && n >= 8 && crate::cpu::simd() {
-        assert!(n * LANES <= src.len() && 7 * plane + n <= dst.len());
         for i in (0..n - 7).step_by(8).chain(std::iter::once(n - 8)) {
-            // SAFETY: an 8 x 8 block of src from i * 8; eight rows of eight floats at
-            // dst[i + c * plane]: inside both (asserted, i + 8 <= n).
-            unsafe { crate::simd::transpose_tile(src.as_ptr().add(i * LANES), LANES, dst.as_mut_ptr().add(i), plane) };
+            // SAFETY: an 8 x 8 block of src from i * 8 (inside, asserted); eight rows of
+            // eight floats at dst + i + c * plane, as the caller guarantees (i + 8 <= n).
+            unsafe { crate::simd::transpose_tile(src.as_ptr().add(i * LANES), LANES, dst.add(i), plane) };
         }
         return;
     }
     for p in 0..n {
         for c in 0..nc {
-            dst[c * plane + p] = src[p * LANES + c];
+            // SAFETY: as the caller guarantees.
+            unsafe { *dst.add(c * plane + p) = src[p * LANES + c] };
         }
     }
 }

@@ -309,38 +309,12 @@ fn worker(
                             depthwise::output_row(dw, ring, &offsets, ow, w, bias, row);
                             // SAFETY: row oy of channels c0 .. c0 + nc, inside the output
                             // and this thread's alone.
-                            unsafe { scatter_row(row, ow, nc, out.0.add(c0 * plane + oy * ow), plane) };
+                            unsafe { depthwise::deinterleave_to(row, ow, nc, out.0.add(c0 * plane + oy * ow), plane) };
                         }
                     }
                 }
             }
             next = end;
-        }
-    }
-}
-
-/// Positions `0 .. n` of `src` (`[position][8]`) into `nc` rows at `dst`, `plane` apart:
-/// [`depthwise::deinterleave`] through a pointer, as the rows of other threads lie
-/// between.
-///
-/// # Safety
-/// `dst + c * plane + p` for c < nc, p < n must be writable, and written by no other
-/// thread meanwhile.
-unsafe fn scatter_row(src: &[f32], n: usize, nc: usize, dst: *mut f32, plane: usize) {
-    assert!(src.len() >= n * LANES && nc <= LANES);
-    #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
-    if nc == LANES && n >= 8 {
-        for i in (0..n - 7).step_by(8).chain(std::iter::once(n - 8)) {
-            // SAFETY: an 8 x 8 block of src from i * 8 (inside, asserted); eight rows of
-            // eight floats at dst + i + c * plane, as the caller guarantees (i + 8 <= n).
-            unsafe { crate::simd::transpose_tile(src.as_ptr().add(i * LANES), LANES, dst.add(i), plane) };
-        }
-        return;
-    }
-    for p in 0..n {
-        for c in 0..nc {
-            // SAFETY: as the caller guarantees.
-            unsafe { *dst.add(c * plane + p) = src[p * LANES + c] };
         }
     }
 }
