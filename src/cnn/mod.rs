@@ -76,9 +76,13 @@ enum Fused {
     /// This depthwise node also computes the expansion (the node before it), with its
     /// weights packed for the fused kernel.
     WithExpansion(Box<fused::Expansion>),
-    /// This residual sum also computes the projection before it (which reads blocked),
-    /// adding its other input as each chunk of the projection is written.
-    WithProjection,
+    /// This residual sum also computes the projection before it (which reads blocked,
+    /// its weights packed here), adding its other input, `residual`, as each chunk of
+    /// the projection is written.
+    WithProjection {
+        projection: Box<pointwise::Blocked>,
+        residual: ValueId,
+    },
 }
 
 /// Weights for a layer, looked up by the checkpoint's names (`NAME.weight`, `NAME.bias`,
@@ -328,11 +332,13 @@ impl Network {
             let (q, value) = (j - 1, j);
             let free = readers[value] == 1 && !wanted.contains(&value);
             let adds = matches!(nodes[j].kernel, Kernel::Add) && nodes[j].inputs.len() == 2;
-            if !free || !adds || !nodes[j].inputs.contains(&value) || nodes[q].layout.pointwise.is_none() {
+            let Some(&residual) = nodes[j].inputs.iter().find(|&&v| v != value) else { continue };
+            if !free || !adds || !nodes[j].inputs.contains(&value) {
                 continue;
             }
+            let Some(projection) = nodes[q].layout.pointwise.take() else { continue };
             nodes[q].fused = Fused::IntoNext;
-            nodes[j].fused = Fused::WithProjection;
+            nodes[j].fused = Fused::WithProjection { projection, residual };
         }
         let (slots, buffers) = assign_buffers(input, &nodes, (!outputs.is_empty()).then_some(&wanted));
         Ok(Network { name: spec.name.clone(), input, nodes, by_name, scratch, slots, buffers })
@@ -380,7 +386,7 @@ impl Network {
                 let kernel = match (&n.fused, &n.kernel) {
                     (Fused::IntoNext, _) => None,
                     (Fused::WithExpansion(_), _) => Some("expansion + depthwise, fused"),
-                    (Fused::WithProjection, _) => Some("projection + residual sum, fused"),
+                    (Fused::WithProjection { .. }, _) => Some("projection + residual sum, fused"),
                     (Fused::No, Kernel::Conv(_)) if n.layout.pointwise.is_some() => Some("pointwise, blocked input"),
                     (Fused::No, Kernel::Conv(c)) => Some(c.kernel()),
                     _ => None,
@@ -442,14 +448,12 @@ impl Network {
                 ws.col = col;
                 return;
             }
-            (Fused::WithProjection, _) => {
+            (Fused::WithProjection { projection, residual }, _) => {
                 let q = &self.nodes[i - 1];
-                let p = q.layout.pointwise.as_deref().expect("a fused residual sum follows a blocked projection");
-                let residual = node.inputs.iter().copied().find(|&v| v != i).expect("a residual sum has two inputs");
                 let (mut out, mut col) = (ws.take(i + 1), std::mem::take(&mut ws.col));
                 let o = &mut out[..node.shape.len()];
                 let (x, xs) = (ws.value(q.inputs[0]), self.shape_of(q.inputs[0]));
-                pointwise::forward(p, x, xs, o, &mut col, threads, Some(ws.value(residual)));
+                pointwise::forward(projection, x, xs, o, &mut col, threads, Some(ws.value(*residual)));
                 ws.put(i + 1, out);
                 ws.col = col;
                 return;
@@ -632,7 +636,7 @@ fn assign_buffers(input: Shape, nodes: &[Node], kept: Option<&Vec<ValueId>>) -> 
     let mut last = vec![0usize; n];
     for (i, node) in nodes.iter().enumerate() {
         let fused_inputs = match node.fused {
-            Fused::WithExpansion(_) | Fused::WithProjection => nodes[i - 1].inputs.as_slice(),
+            Fused::WithExpansion(_) | Fused::WithProjection { .. } => nodes[i - 1].inputs.as_slice(),
             _ => &[],
         };
         for &v in node.inputs.iter().chain(fused_inputs) {
