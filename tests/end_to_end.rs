@@ -122,3 +122,27 @@ fn help_explains_every_command() {
         assert!(h.contains(f), "{h}");
     }
 }
+
+#[test]
+fn bench_reports_every_stage_of_both_models_as_json() {
+    // Structure, not speed: each figure is there, positive and consistent (min <=
+    // median <= max), and the forward pass is reported beside M_f, which holds it.
+    let run = camal()
+        .args(["bench", "--quick", "--no-stream", "--frames", "3", "--json"])
+        .current_dir(repo())
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let b: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let models = b["models"].as_array().unwrap();
+    assert_eq!(models.len(), 2, "{b}");
+    for m in models {
+        for k in ["m_f", "forward", "m_e", "m_v", "t_e", "m_m_single"] {
+            let s = &m[k];
+            let (lo, mid, hi) = (s["min"].as_f64().unwrap(), s["median"].as_f64().unwrap(), s["max"].as_f64().unwrap());
+            assert!(lo > 0.0 && lo <= mid && mid <= hi && hi.is_finite(), "{} {k}: {s}", m["name"]);
+        }
+        assert!(m["cnn_gflop"].as_f64().unwrap() > 0.1, "{}", m["name"]);
+    }
+    assert!(b["sgemm_gflops"].as_f64().unwrap() > 0.0);
+}

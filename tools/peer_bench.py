@@ -20,19 +20,25 @@ Setup and run (from the repository root):
 
 After the peers, `camal bench` runs a second time, and the report gives camal's CNN
 before and after beside onnxruntime's (the tables use the first run): this machine's speed
-drifts by the minute, and the bracket shows by how much during the run.
+drifts by the minute, and the bracket shows by how much during the run. Then come
+`--rounds` - 1 more rounds (5 in all by default) of the CNN peers alone, each followed by
+camal bench again: the report's alternated figures set the median of the peers' rounds
+against the median of camal's runs, so that a slow or a fast stretch of the machine falls
+on both sides alike, and give each round's ratio against the camal runs before and after.
 
 Options: --frames N frames timed per stage (after 3 warm-up frames; camal's bench gets the
 same N), --reference-frames M frames for the slow scikit-image reference regions (default 3),
 --json FILE writes every figure and check, --markdown also prints the tables as Markdown
-(for the README), --camal PATH the camal binary.
+(for the README), --camal PATH the camal binary, --rounds R rounds of the CNN comparison.
 
 Fairness rules. Each peer gets at most 2 threads (cv2.setNumThreads(2); onnxruntime
 intra_op_num_threads=2, inter_op_num_threads=1), OpenBLAS keeps its default (one thread per
 core), and nothing runs concurrently: camal first, then the peers one after another. The CNN
-rows time only the network forward (input tensors prepared beforehand; their preparation has
-its own row), while camal's CNN figure also covers its resize, normalisation and copying out
-of the two layers. Frames are camal bench's: every third JPEG of sample_logs/query/
+rows time only the network forward on input tensors prepared beforehand, one frame after
+another, for the peers and for camal alike (camal bench's `forward`). The preparation has
+its own row, and the row "CNN with its input" sets camal's M_f (resize, normalisation,
+forward pass and copying out of the two layers, timed inside the encoder between the
+other stages, as t_e sums it) beside the fastest peer's forward plus the resize. Frames are camal bench's: every third JPEG of sample_logs/query/
 (192x144 RGB), the first N of them. The machine may be shared: run it when nothing else
 does, and compare figures from one run only.
 
@@ -588,8 +594,9 @@ def bench_vlad_match(regions, res):
     res["match_matvec_per_reference"] = stat([t / REFERENCES for t in time_repeated(lambda: db @ q, calls=3)])
 
 
-def bench_network(net, frames, args, log):
-    """Every peer figure and check for one network."""
+def bench_network(net, frames, args, log, again):
+    """Every peer figure and check for one network; `again[key]` keeps what a later
+    round of the CNN alone needs (the graph, its shapes, the prepared inputs)."""
     path = os.path.join(ROOT, net["path"])
     spec, tensors = load_camal_model(path)
     model, shapes = spec_to_onnx(spec, tensors, net["layers"])
@@ -608,7 +615,9 @@ def bench_network(net, frames, args, log):
     # figure includes its own resize and normalisation).
     ms, inputs = time_each(lambda f: preprocess(f, spec["input"]), frames)
     res["preprocess"] = stat(ms)
-    peers = build_peers(net, model.SerializeToString(), shapes, inputs[0], res, log)
+    model_bytes = model.SerializeToString()
+    again[net["key"]] = (model_bytes, shapes, inputs)
+    peers = build_peers(net, model_bytes, shapes, inputs[0], res, log)
     if net["key"] == "default":
         check_fixture(list(peers.values()), spec, log)
     feats = bench_cnn(net, peers, inputs, res, log)
@@ -619,6 +628,40 @@ def bench_network(net, frames, args, log):
         feat = feats.get(OrtPeer.name) or next(iter(feats.values()))
         bench_vlad_match(bench_regions(net, feat, args, res, log), res)
     return res
+
+
+def cnn_round(net, kept, log):
+    """One more timing of each CNN peer's forward pass on the same inputs (new sessions,
+    freed after), for the alternated rounds."""
+    model_bytes, shapes, inputs = kept
+    res = {"cnn": {}, "errors": {}}
+    peers = build_peers(net, model_bytes, shapes, inputs[0], res, log)
+    for name, peer in peers.items():
+        res["cnn"][name] = stat(time_each(peer, inputs)[0])
+    del peers
+    return res["cnn"]
+
+
+def alternation(net, camal_runs, peer_rounds):
+    """The CNN rows over every round: camal's runs and the peers' rounds alternate (camal,
+    peers, camal, ..., camal), so a drift of the machine's speed reaches both sides alike.
+    Per round, the peer's median against the camal runs before and after it; overall, the
+    median of the peer's round medians against the median of camal's run medians."""
+    camal = [camal_cnn(m)["median"] for m in (camal_model_entry(b, net["key"]) for b in camal_runs) if m]
+    if len(camal) != len(camal_runs):
+        return None
+    out = {"camal_runs_ms": camal, "camal_median_ms": float(np.median(camal)), "peers": {}}
+    for name in peer_rounds[0]:
+        per = [r[name]["median"] for r in peer_rounds if name in r]
+        if len(per) != len(peer_rounds):
+            continue
+        out["peers"][name] = {
+            "rounds_ms": per,
+            "median_ms": float(np.median(per)),
+            "ratio_per_round": [[p / camal[i], p / camal[i + 1]] for i, p in enumerate(per)],
+            "ratio": float(np.median(per)) / float(np.median(camal)),
+        }
+    return out
 
 
 def sgemm_gflops(n=2048, runs=7):
@@ -657,6 +700,15 @@ def fmt_stat(s):
     return "n/a" if s is None else f"{fmt(s['median'])} ({fmt(s['min'])}-{fmt(s['max'])})"
 
 
+def camal_cnn(cm):
+    """camal's figure for the CNN rows: its forward pass alone on prepared inputs, as
+    the peers are timed (M_f, which also holds the resize, the normalisation and the
+    copying out, from a camal without that figure)."""
+    if not cm:
+        return None
+    return cm.get("forward") or cm["m_f"]
+
+
 def table_rows(res, cm, sgemm, camal_bench):
     """[stage, peer, peer figure, camal figure, peer/camal] for one network."""
     def c(key):
@@ -670,11 +722,18 @@ def table_rows(res, cm, sgemm, camal_bench):
     rows = []
     for peer in (OpenCvPeer.name, OrtPeer.name):
         if peer in res["cnn"]:
-            rows.append(row(f"CNN to {layers}", peer, res["cnn"][peer], c("m_f")))
+            rows.append(row(f"CNN to {layers}", peer, res["cnn"][peer], camal_cnn(cm)))
         else:
-            rows.append([f"CNN to {layers}", peer, "could not run: " + res["errors"].get(peer, "?"), fmt_stat(c("m_f")), "n/a"])
+            rows.append([f"CNN to {layers}", peer, "could not run: " + res["errors"].get(peer, "?"),
+                         fmt_stat(camal_cnn(cm)), "n/a"])
     rows.append(["input resize + normalise", "OpenCV resize + numpy", fmt_stat(res["preprocess"]),
-                 "inside camal's CNN figure", "n/a"])
+                 "inside camal's M_f", "n/a"])
+    if res["cnn"]:
+        best_cnn = min(res["cnn"].values(), key=lambda s: s["median"])
+        prep = best_cnn["median"] + res["preprocess"]["median"]
+        cmf = c("m_f")
+        rows.append(["CNN with its input (M_f)", "fastest peer + resize", fmt(prep), fmt_stat(cmf),
+                     fmt_ratio(prep / cmf["median"] if cmf else None)])
     if "vlad" in res:
         nref = res["regions_reference"]["n"]
         rows.append(row("regions, 2 layers, N=300", f"skimage {skimage.__version__} reference ({nref} frames)",
@@ -743,7 +802,10 @@ def main():
     ap.add_argument("--json", metavar="FILE", help="write every figure and check as JSON")
     ap.add_argument("--markdown", action="store_true", help="also print the tables as Markdown")
     ap.add_argument("--camal", default=os.path.join(ROOT, "target/release/camal"), help="the camal binary")
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="rounds of the CNN peers, each followed by a camal bench run (the first with every stage)")
     args = ap.parse_args()
+    args.rounds = max(args.rounds, 1)
     args.frames = max(args.frames, WARM + 1)
     cv2.setNumThreads(THREADS)
 
@@ -785,10 +847,10 @@ def main():
     print(f"{len(frames)} frames from sample_logs/query/ ({frames[0].shape[1]}x{frames[0].shape[0]})", flush=True)
 
     check_golden(log)
-    results = {}
+    results, again = {}, {}
     for net in networks:
         print(f"peers on {net['title']} ...", flush=True)
-        results[net["key"]] = bench_network(net, frames, args, log)
+        results[net["key"]] = bench_network(net, frames, args, log, again)
         cm = camal_model_entry(camal_bench, net["key"])
         if cm and "regions_per_layer" in results[net["key"]]:
             log(f"{net['key']}: regions per layer, peers' features vs camal's", "info",
@@ -800,17 +862,27 @@ def main():
     # the two camal runs bracket the peers' and show how far the machine moved meanwhile.
     print(f"running camal bench again on {args.frames} frames (after the peers) ...", flush=True)
     camal_after, _ = run_camal(args.camal, args.frames)
+    camal_runs = [camal_bench, camal_after]
+    peer_rounds = {n["key"]: [results[n["key"]]["cnn"]] for n in networks}
+    for r in range(2, args.rounds + 1):
+        print(f"round {r} of {args.rounds}: the CNN peers, then camal bench ...", flush=True)
+        for net in networks:
+            peer_rounds[net["key"]].append(cnn_round(net, again[net["key"]], log))
+        camal_runs.append(run_camal(args.camal, args.frames)[0])
+    alternated = {}
+    for net in networks:
+        if all(camal_runs):
+            alternated[net["key"]] = alternation(net, camal_runs, peer_rounds[net["key"]])
     drift = []
     for net in networks:
         a, b = camal_model_entry(camal_bench, net["key"]), camal_model_entry(camal_after, net["key"])
         ort_cnn = results[net["key"]]["cnn"].get(OrtPeer.name)
         if a and b:
-            line = (f"{net['title']}: camal CNN before the peers {fmt(a['m_f']['median'])} ms, after "
-                    f"{fmt(b['m_f']['median'])} ms")
+            ca, cb = camal_cnn(a)["median"], camal_cnn(b)["median"]
+            line = f"{net['title']}: camal CNN before the peers {fmt(ca)} ms, after {fmt(cb)} ms"
             if ort_cnn:
                 line += (f"; {OrtPeer.name} {fmt(ort_cnn['median'])} ms in between "
-                         f"(peer/camal {fmt_ratio(ort_cnn['median'] / a['m_f']['median'])} and "
-                         f"{fmt_ratio(ort_cnn['median'] / b['m_f']['median'])})")
+                         f"(peer/camal {fmt_ratio(ort_cnn['median'] / ca)} and {fmt_ratio(ort_cnn['median'] / cb)})")
             drift.append(line)
 
     tables = []
@@ -830,6 +902,22 @@ def main():
         for line in drift:
             print("  " + line)
         print()
+    if any(alternated.values()):
+        print(f"CNN alternated over {args.rounds} round(s) (camal bench, peers, camal bench, ...; medians in ms; "
+              "peer/camal > 1: camal is faster):")
+        for net in networks:
+            a = alternated.get(net["key"])
+            if not a:
+                continue
+            print(f"  {net['title']}: camal runs " + ", ".join(fmt(v) for v in a["camal_runs_ms"])
+                  + f" (median {fmt(a['camal_median_ms'])})")
+            for name, p in a["peers"].items():
+                brackets = ", ".join(f"{fmt_ratio(lo)}-{fmt_ratio(hi)}" if lo <= hi else f"{fmt_ratio(hi)}-{fmt_ratio(lo)}"
+                                     for lo, hi in p["ratio_per_round"])
+                print(f"    {name}: rounds " + ", ".join(fmt(v) for v in p["rounds_ms"])
+                      + f" (median {fmt(p['median_ms'])}); peer/camal {fmt_ratio(p['ratio'])} over all rounds, "
+                      f"per round against the camal runs around it {brackets}")
+        print()
     if args.markdown:
         print(header + "\n")
         print(note + "\n")
@@ -841,6 +929,7 @@ def main():
                        "threads": THREADS, "frames": len(frames), "checks": checks, "peers": results,
                        "numpy_sgemm": sgemm, "camal_command": camal_cmd, "camal": camal_bench,
                        "camal_after_peers": camal_after, "drift": drift,
+                       "camal_runs": camal_runs, "cnn_rounds": peer_rounds, "cnn_alternated": alternated,
                        "tables": {t: r for t, r in tables}}, f, indent=2)
         print(f"wrote {args.json}")
     failed = [c for c in checks if c["ok"] is False]

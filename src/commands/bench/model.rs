@@ -10,12 +10,13 @@ use serde::Serialize;
 
 use super::machine::cpu_seconds;
 use super::{random_database, time_ms, Stat};
+use crate::cnn::preprocess::rgb_to_tensor;
 use crate::database::Storage;
 use crate::encoder::{Encoder, EncoderSpec};
 use crate::error::{Error, Result};
 use crate::matcher;
 use crate::source::{self, Frame};
-use crate::timing::FrameTimes;
+use crate::timing::{ms_since, FrameTimes};
 use crate::vlad::Codebook;
 
 /// The figures of one network configuration.
@@ -28,6 +29,10 @@ pub struct ModelBench {
     pub words: usize,
     pub cnn_gflop: f64,
     pub m_f: Stat,
+    /// The network's forward pass alone, on inputs prepared beforehand: what M_f holds
+    /// besides the resize, normalisation and copying out of the region layers, and what
+    /// a peer's CNN figure covers.
+    pub forward: Stat,
     pub m_e: Stat,
     pub m_v: Stat,
     pub t_e: Stat,
@@ -128,6 +133,16 @@ pub(super) fn bench_model(name: &str, spec: Arc<EncoderSpec>, setup: &Setup) -> 
         regions += enc.all_regions();
     }
     let u_e = (cpu_seconds() - cpu0) / (wall0.elapsed().as_secs_f64() * cores as f64);
+    let mut ws = spec.network.workspace();
+    let mut forward_ms = Vec::with_capacity(frames.len());
+    for (i, f) in frames.iter().take(3).chain(frames).enumerate() {
+        rgb_to_tensor(&f.rgb, f.width, f.height, &spec.input, ws.input_mut());
+        let t = Instant::now();
+        spec.network.forward(&mut ws, cores);
+        if i >= 3.min(frames.len()) {
+            forward_ms.push(ms_since(t));
+        }
+    }
     let te: Vec<f64> = f_ms.iter().zip(&e_ms).zip(&v_ms).map(|((a, b), c)| a + b + c).collect();
     let m_f = Stat::of(&f_ms);
     let gflop = spec.network.flops() as f64 / 1e9;
@@ -177,6 +192,7 @@ pub(super) fn bench_model(name: &str, spec: Arc<EncoderSpec>, setup: &Setup) -> 
         words,
         cnn_gflop: gflop,
         m_f,
+        forward: Stat::of(&forward_ms),
         m_e: Stat::of(&e_ms),
         m_v: Stat::of(&v_ms),
         t_e,

@@ -37,14 +37,17 @@ pub fn table(b: &Bench) -> String {
     for m in &b.models {
         s += &format!("{}:\n", m.name);
         s += &format!(
-            "  CNN {:.3} GFLOP at {}: {:.1} GFLOP/s = {:.0}% of SGEMM peak; M_f {:.2} ms ({:.2}..{:.2})\n",
+            "  CNN {:.3} GFLOP at {}: {:.1} GFLOP/s = {:.0}% of SGEMM peak; M_f {:.2} ms ({:.2}..{:.2}), of which the forward pass {:.2} ms ({:.2}..{:.2}; the rest: resize, normalisation, copying out)\n",
             m.cnn_gflop,
             m.input,
             m.cnn_gflops,
             100.0 * m.cnn_share_of_peak,
             m.m_f.median,
             m.m_f.min,
-            m.m_f.max
+            m.m_f.max,
+            m.forward.median,
+            m.forward.min,
+            m.forward.max
         );
         s += &format!(
             "  regions: {:.0} per layer before selection, N = {}; M_e {:.3} ms ({:.3}..{:.3}); M_v {:.3} ms ({:.3}..{:.3})\n",
