@@ -143,6 +143,11 @@ fn bench_reports_every_stage_of_both_models_as_json() {
             assert!(lo > 0.0 && lo <= mid && mid <= hi && hi.is_finite(), "{} {k}: {s}", m["name"]);
         }
         assert!(m["cnn_gflop"].as_f64().unwrap() > 0.1, "{}", m["name"]);
+        // Where the cores were while the CNN was timed: a round trip each side of it.
+        if b["cores"].as_u64().unwrap() >= 2 {
+            let trips = m["core_round_trip_ns"].as_array().unwrap();
+            assert!(trips.len() == 2 && trips.iter().all(|t| t.as_f64().unwrap() > 0.0), "{}", m["core_round_trip_ns"]);
+        }
     }
     assert!(b["sgemm_gflops"].as_f64().unwrap() > 0.0);
 }

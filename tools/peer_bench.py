@@ -25,6 +25,11 @@ drifts by the minute, and the bracket shows by how much during the run. Then com
 camal bench again: the report's alternated figures set the median of the peers' rounds
 against the median of camal's runs, so that a slow or a fast stretch of the machine falls
 on both sides alike, and give each round's ratio against the camal runs before and after.
+camal bench also measures where the host has the two cores (a cache line's round trip
+between them, before and after its CNN figures: about 75 ns where they share a cache,
+350-450 ns where the host put them apart, which makes every 2-thread pass, camal's and
+onnxruntime's, about a third slower), and the report names each run's placement
+("moved" where the two disagree).
 
 Options: --frames N frames timed per stage (after 3 warm-up frames; camal's bench gets the
 same N), --reference-frames M frames for the slow scikit-image reference regions (default 3),
@@ -80,6 +85,7 @@ N_REGIONS = 300
 WORDS = 128
 REFERENCES = 1622  # the paper's R, as camal bench uses
 AGREE_TOL = 1e-3
+NEAR_NS = 150  # a cache line's round trip below this: the two cores share a cache
 
 # The two configurations camal bench times, with the pipeline settings camal uses for them
 # (pipelines/camal.toml, pipelines/camal-hybridnet.toml).
@@ -650,7 +656,19 @@ def alternation(net, camal_runs, peer_rounds):
     camal = [camal_cnn(m)["median"] for m in (camal_model_entry(b, net["key"]) for b in camal_runs) if m]
     if len(camal) != len(camal_runs):
         return None
-    out = {"camal_runs_ms": camal, "camal_median_ms": float(np.median(camal)), "peers": {}}
+    # Where the host had the two cores: sharing a cache (a line's round trip about 75 ns)
+    # or apart (350-450 ns on this project's machine, and a 2-thread pass about a third
+    # slower, camal's and onnxruntime's alike), when the round trips before and after a
+    # run's CNN agree. Shown, not used: the host also moves them and back within a run.
+    def placement(b):
+        trips = (camal_model_entry(b, net["key"]) or {}).get("core_round_trip_ns")
+        if not trips:
+            return None
+        kinds = {"near" if t < NEAR_NS else "apart" for t in trips}
+        return kinds.pop() if len(kinds) == 1 else None
+
+    places = [placement(b) for b in camal_runs]
+    out = {"camal_runs_ms": camal, "camal_median_ms": float(np.median(camal)), "placements": places, "peers": {}}
     for name in peer_rounds[0]:
         per = [r[name]["median"] for r in peer_rounds if name in r]
         if len(per) != len(peer_rounds):
@@ -910,7 +928,7 @@ def main():
             if not a:
                 continue
             print(f"  {net['title']}: camal runs " + ", ".join(fmt(v) for v in a["camal_runs_ms"])
-                  + f" (median {fmt(a['camal_median_ms'])})")
+                  + f" (median {fmt(a['camal_median_ms'])}); cores " + ", ".join(p or "moved" for p in a["placements"]))
             for name, p in a["peers"].items():
                 brackets = ", ".join(f"{fmt_ratio(lo)}-{fmt_ratio(hi)}" if lo <= hi else f"{fmt_ratio(hi)}-{fmt_ratio(lo)}"
                                      for lo, hi in p["ratio_per_round"])

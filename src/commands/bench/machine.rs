@@ -64,3 +64,80 @@ pub(super) fn read_bandwidth(bytes: usize) -> f64 {
     );
     bytes as f64 / (s.min * 1e6)
 }
+
+/// The time a cache line takes to go from one core to another and back, in ns: two
+/// threads on the first two CPUs this process may use hand a counter back and forth
+/// (the median of 7 batches). It tells where a virtual machine's cores are: about 75 ns
+/// where two share a last-level cache, 350-400 ns on this project's machine when the
+/// host puts them on different ones, which it does for minutes at a time and which
+/// slows multi-threaded passes by a third (every value one thread writes and the
+/// other reads crosses between them). None with fewer than two CPUs.
+pub fn core_round_trip_ns() -> Option<f64> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    let cpus = allowed_cpus();
+    if cpus.len() < 2 {
+        return None;
+    }
+    const TRIPS: u64 = 20_000;
+    let line = AtomicU64::new(0);
+    let mut batches = Vec::new();
+    let (first, second) = (cpus[0], cpus[1]);
+    std::thread::scope(|s| {
+        let line = &line;
+        s.spawn(move || {
+            pin_to(second);
+            for i in 0..7 * TRIPS {
+                while line.load(Ordering::Acquire) != 2 * i + 1 {
+                    std::hint::spin_loop();
+                }
+                line.store(2 * i + 2, Ordering::Release);
+            }
+        });
+        let batches = &mut batches;
+        s.spawn(move || {
+            pin_to(first);
+            for b in 0..7 {
+                let t = std::time::Instant::now();
+                for i in b * TRIPS..(b + 1) * TRIPS {
+                    line.store(2 * i + 1, Ordering::Release);
+                    while line.load(Ordering::Acquire) != 2 * i + 2 {
+                        std::hint::spin_loop();
+                    }
+                }
+                batches.push(t.elapsed().as_secs_f64() * 1e9 / TRIPS as f64);
+            }
+        });
+    });
+    batches.sort_by(f64::total_cmp);
+    Some(batches[batches.len() / 2])
+}
+
+/// The CPUs this process may run on (where the system does not say: as many as the
+/// machine has, unnumbered).
+fn allowed_cpus() -> Vec<usize> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: a zeroed cpu_set_t is a valid empty set, filled by the call.
+        let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+        // SAFETY: the size passed is the set's own.
+        if unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) } == 0 {
+            // SAFETY: CPU_ISSET reads the set, for indices below its capacity.
+            return (0..libc::CPU_SETSIZE as usize).filter(|&c| unsafe { libc::CPU_ISSET(c, &set) }).collect();
+        }
+    }
+    (0..crate::pipeline::cores()).collect()
+}
+
+/// Pins the calling thread to `cpu` (where the system allows; elsewhere the scheduler
+/// keeps two spinning threads apart anyway).
+fn pin_to(cpu: usize) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: a set holding `cpu` alone, passed with its own size, for this thread (0).
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = cpu;
+}

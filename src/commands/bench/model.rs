@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::machine::cpu_seconds;
+use super::machine::{core_round_trip_ns, cpu_seconds};
 use super::{random_database, time_ms, Stat};
 use crate::cnn::preprocess::rgb_to_tensor;
 use crate::database::Storage;
@@ -33,6 +33,9 @@ pub struct ModelBench {
     /// besides the resize, normalisation and copying out of the region layers, and what
     /// a peer's CNN figure covers.
     pub forward: Stat,
+    /// [`super::machine::core_round_trip_ns`] before and after the CNN was timed: which
+    /// placement of the cores the CNN figures come from (None: one CPU).
+    pub core_round_trip_ns: Option<[f64; 2]>,
     pub m_e: Stat,
     pub m_v: Stat,
     pub t_e: Stat,
@@ -120,6 +123,7 @@ pub(super) fn bench_model(name: &str, spec: Arc<EncoderSpec>, setup: &Setup) -> 
     for f in frames.iter().take(3) {
         enc.encode(&f.rgb, f.width, f.height, &cb, &mut out, &mut t);
     }
+    let trip_before = core_round_trip_ns();
     let (cpu0, wall0) = (cpu_seconds(), Instant::now());
     for f in frames {
         enc.encode(&f.rgb, f.width, f.height, &cb, &mut out, &mut t);
@@ -143,6 +147,7 @@ pub(super) fn bench_model(name: &str, spec: Arc<EncoderSpec>, setup: &Setup) -> 
             forward_ms.push(ms_since(t));
         }
     }
+    let core_round_trip_ns = trip_before.zip(core_round_trip_ns()).map(|(a, b)| [a, b]);
     let te: Vec<f64> = f_ms.iter().zip(&e_ms).zip(&v_ms).map(|((a, b), c)| a + b + c).collect();
     let m_f = Stat::of(&f_ms);
     let gflop = spec.network.flops() as f64 / 1e9;
@@ -193,6 +198,7 @@ pub(super) fn bench_model(name: &str, spec: Arc<EncoderSpec>, setup: &Setup) -> 
         cnn_gflop: gflop,
         m_f,
         forward: Stat::of(&forward_ms),
+        core_round_trip_ns,
         m_e: Stat::of(&e_ms),
         m_v: Stat::of(&v_ms),
         t_e,

@@ -49,6 +49,11 @@ pub fn table(b: &Bench) -> String {
             m.forward.min,
             m.forward.max
         );
+        if let Some([a, b]) = m.core_round_trip_ns {
+            s += &format!(
+                "  a cache line's round trip between two cores: {a:.0} ns before the CNN was timed, {b:.0} ns after (about 75 where they share a cache)\n"
+            );
+        }
         s += &format!(
             "  regions: {:.0} per layer before selection, N = {}; M_e {:.3} ms ({:.3}..{:.3}); M_v {:.3} ms ({:.3}..{:.3})\n",
             m.regions_per_layer, m.n, m.m_e.median, m.m_e.min, m.m_e.max, m.m_v.median, m.m_v.min, m.m_v.max
