@@ -453,8 +453,9 @@ fn direct_convolutions_match_the_naive_implementation() {
     // channels per group) and planar (CaffeNet's conv1 at stride 4, read in place; a
     // stem at stride 2 with asymmetric padding; groups of 6 channels). Widths below,
     // at and above a register tile (6), grouped tiles, more tiles than threads, taps
-    // over one chunk (256), every activation; 1, 2, 3 and 5 threads (bands of rows
-    // where the threads outnumber the tiles).
+    // over one chunk (256), every activation; 1, 2, 3 and 5 threads (whole tiles per
+    // thread where there are two or more a thread, as for 96 outputs on 2 and 3
+    // threads; bands of rows, each with every tile, where there are fewer).
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
     let cases = [
         // (c, h, w, out, k, s, pad, groups, activation)
@@ -466,6 +467,7 @@ fn direct_convolutions_match_the_naive_implementation() {
         (3, 31, 29, 16, 11, 4, [0, 0, 0, 0], 1, Activation::Relu),
         (3, 17, 20, 32, 3, 2, [0, 0, 1, 1], 1, Activation::Relu6),
         (12, 10, 9, 32, 3, 1, [1, 1, 1, 1], 2, Activation::None),
+        (8, 9, 10, 96, 3, 1, [1, 1, 1, 1], 1, Activation::Relu),
     ];
     for (case, &(c, h, w, out, k, s, pad, g, act)) in cases.iter().enumerate() {
         let wt = rand_vec(&mut rng, out * (c / g) * k * k, -0.5, 0.5);

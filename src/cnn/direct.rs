@@ -152,10 +152,13 @@ struct Split {
 impl Split {
     fn new(conv: &Conv, os: Shape, threads: usize) -> Split {
         let tiles = conv.out_c / OC_TILE;
-        // Whole tiles while there are enough for every thread (a tile's weights are
-        // then read by one core only); bands of rows as well when there are not (a
-        // stem's two tiles on many cores).
-        let bands = if threads > tiles { threads.div_ceil(tiles).min(os.h) } else { 1 };
+        // Whole tiles while there are at least two for every thread (a tile's weights
+        // are then read by one core only); otherwise a band of rows for each thread,
+        // with every tile, so that each thread reads only its band's input rows. The
+        // stem's two tiles on two threads, one each, had both threads stream the whole
+        // 600 KB padded input past L2: its bands are 0.95-0.96x the time, alternated in
+        // one process.
+        let bands = if tiles < 2 * threads { threads.min(os.h) } else { 1 };
         let items = tiles * bands;
         let workers = threads.clamp(1, items.min(MAX_THREADS));
         Split { tiles, bands, workers, per_worker: items.div_ceil(workers) }
@@ -231,7 +234,8 @@ pub(super) fn forward(
     let run = |(i, acc): (usize, &mut [f32])| {
         let items = i * split.per_worker..((i + 1) * split.per_worker).min(split.tiles * split.bands);
         for item in items {
-            let (t, band) = (item / split.bands, item % split.bands);
+            // Band-major, so that a worker's items are whole bands.
+            let (t, band) = (item % split.tiles, item / split.tiles);
             let g = t * OC_TILE / ocg;
             let x = &inp[g * icg * rows * cols..(g + 1) * icg * rows * cols];
             let w = &d.weights[t * tile_len..(t + 1) * tile_len];
