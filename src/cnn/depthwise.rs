@@ -37,7 +37,7 @@ fn per_thread(conv: &Conv, x: Shape) -> usize {
 
 /// Scratch floats a depthwise layer needs.
 pub fn scratch_len(conv: &Conv, x: Shape) -> usize {
-    per_thread(conv, x) * x.c.div_ceil(LANES).min(MAX_THREADS)
+    per_thread(conv, x) * conv.out_shape(x).h.min(MAX_THREADS)
 }
 
 /// Where a layer's input comes from and its output goes: CHW, or blocked
@@ -48,9 +48,16 @@ pub struct BlockedIo {
     pub output: bool,
 }
 
-/// Runs depthwise `conv` on `x` into `out`, channel blocks spread over up to `threads`
-/// threads; input and output CHW, or blocked as `layout` says (whole blocks of 8
-/// channels only).
+/// Runs depthwise `conv` on `x` into `out`, bands of output rows spread over up to
+/// `threads` threads; input and output CHW, or blocked as `layout` says (whole blocks of
+/// 8 channels only).
+///
+/// Each thread takes a band of rows with every channel block, not whole blocks: a band
+/// reads only its own input rows (and the `kh - sh` next to it), where the layer before
+/// wrote them when it too split by rows or positions (the stem, a projection), and the
+/// projection after reads the band's positions where they were written. On two cores
+/// that the host keeps apart, every value one thread writes and the other reads crosses
+/// between them.
 pub fn forward(
     conv: &Conv,
     x: &[f32],
@@ -64,42 +71,48 @@ pub fn forward(
     let os = conv.out_shape(xs);
     let blocks = xs.c.div_ceil(LANES);
     let per = per_thread(conv, xs);
-    let workers = threads.clamp(1, blocks.min(MAX_THREADS));
-    let per_worker = blocks.div_ceil(workers);
-    let chunk = per_worker * LANES * os.plane();
-    let run = |(w, (o, buf)): (usize, (&mut [f32], &mut [f32]))| {
+    let workers = threads.clamp(1, os.h.min(MAX_THREADS));
+    let out = &mut out[..xs.c * os.plane()];
+    let dst = OutPtr(out.as_mut_ptr());
+    let run = |(w, buf): (usize, &mut [f32])| {
         let (inp, acc) = buf.split_at_mut(per - os.w * LANES);
         // The padding columns stay zero from block to block: only the interior of a
         // row is rewritten.
         inp.fill(0.0);
-        for (i, o) in o.chunks_mut(LANES * os.plane()).enumerate() {
-            let c0 = (w * per_worker + i) * LANES;
-            block(conv, x, xs, c0, o, os, inp, acc, layout);
+        let rows = os.h * w / workers..os.h * (w + 1) / workers;
+        for b in 0..blocks {
+            block(conv, x, xs, b * LANES, &dst, os, rows.clone(), inp, acc, layout);
         }
     };
     let scratch = &mut scratch[..per * workers];
-    let out = &mut out[..xs.c * os.plane()];
     if workers > 1 {
-        out.par_chunks_mut(chunk).zip(scratch.par_chunks_mut(per)).enumerate().for_each(run);
+        scratch.par_chunks_mut(per).enumerate().for_each(run);
     } else {
-        out.chunks_mut(chunk).zip(scratch.chunks_mut(per)).enumerate().for_each(run);
+        run((0, scratch));
     }
 }
 
-/// Channels `c0 .. c0 + 8` (fewer at the end; `out` holds theirs). Input rows are
-/// interleaved as the output rows come to need them, into a ring of `kh` padded rows
-/// (padded row r in slot r % kh: an output row reads kh consecutive rows), and each
-/// output row goes back to CHW as soon as it is done, so both are still in L1 when
-/// read again, whatever the size of the plane. (A whole padded plane, 416 KB for
-/// EfficientNet's b0, went through L2 and back to memory for every block.)
+/// The output, written by threads at disjoint rows.
+struct OutPtr(*mut f32);
+// SAFETY: only used for disjoint writes, justified where they are made.
+unsafe impl Sync for OutPtr {}
+
+/// Channels `c0 .. c0 + 8` (fewer at the end) at output rows `out_rows`, into `out`
+/// (these rows of these channels are this thread's alone). Input rows are interleaved
+/// as the output rows come to need them, into a ring of `kh` padded rows (padded row r
+/// in slot r % kh: an output row reads kh consecutive rows), and each output row goes
+/// back to CHW as soon as it is done, so both are still in L1 when read again, whatever
+/// the size of the plane. (A whole padded plane, 416 KB for EfficientNet's b0, went
+/// through L2 and back to memory for every block.)
 #[allow(clippy::too_many_arguments)]
 fn block(
     conv: &Conv,
     x: &[f32],
     xs: Shape,
     c0: usize,
-    out: &mut [f32],
+    out: &OutPtr,
     os: Shape,
+    out_rows: std::ops::Range<usize>,
     inp: &mut [f32],
     acc: &mut [f32],
     layout: BlockedIo,
@@ -114,7 +127,7 @@ fn block(
     // The padded row each slot holds (none yet for this block).
     let mut held = [usize::MAX; MAX_K];
     let mut rows = [0usize; MAX_K];
-    for oy in 0..os.h {
+    for oy in out_rows {
         // Output row oy reads padded rows oy * sh .. oy * sh + kh.
         for (ky, r) in rows[..kh].iter_mut().enumerate() {
             let pr = oy * conv.sh + ky;
@@ -133,10 +146,16 @@ fn block(
             }
         }
         if layout.output {
-            output_row(conv, inp, &rows, os.w, w, bias, &mut out[oy * os.w * LANES..(oy + 1) * os.w * LANES]);
+            // SAFETY: row oy of block c0 / 8 (whole blocks when blocked), inside the
+            // output and this thread's alone.
+            let o =
+                unsafe { std::slice::from_raw_parts_mut(out.0.add(c0 * os.plane() + oy * os.w * LANES), os.w * LANES) };
+            output_row(conv, inp, &rows, os.w, w, bias, o);
         } else {
             output_row(conv, inp, &rows, os.w, w, bias, row);
-            deinterleave(row, os.w, nc, &mut out[oy * os.w..], os.plane());
+            // SAFETY: row oy of channels c0 .. c0 + nc, inside the output and this
+            // thread's alone.
+            unsafe { deinterleave_to(row, os.w, nc, out.0.add(c0 * os.plane() + oy * os.w), os.plane()) };
         }
     }
 }
@@ -339,16 +358,8 @@ pub(super) fn interleave(src: &[f32], plane: usize, at: usize, n: usize, nc: usi
     }
 }
 
-/// The inverse of [`interleave`]: `n` positions of `src` into `nc` rows of `dst`,
-/// `plane` apart.
-pub(super) fn deinterleave(src: &[f32], n: usize, nc: usize, dst: &mut [f32], plane: usize) {
-    assert!(n > 0 && nc > 0 && (nc - 1) * plane + n <= dst.len());
-    // SAFETY: rows c < nc of n floats at dst[c * plane..]: inside dst (asserted), and
-    // dst is borrowed whole.
-    unsafe { deinterleave_to(src, n, nc, dst.as_mut_ptr(), plane) }
-}
-
-/// [`deinterleave`] through a pointer, for rows with other threads' rows between them.
+/// The inverse of [`interleave`]: `n` positions of `src` into `nc` rows at `dst`,
+/// `plane` apart (through a pointer: other threads write the rows between them).
 ///
 /// # Safety
 /// `dst + c * plane + p` for c < nc, p < n must be writable, and written by no other
