@@ -570,9 +570,9 @@ fn depthwise_convolutions_match_the_naive_implementation() {
     // The channel-block kernel: full and partial blocks of 8 channels, rows narrower
     // than a transpose tile and not a multiple of it, the unrolled 3x3 and 5x5 taps
     // and the general path (1x1, 7x7), strides 1 to 3, asymmetric padding, every
-    // activation, on 1, 2 and 3 threads (bands of rows, or channel groups for small fused planes). The 1x1
-    // layer before it is fused into it (only "d" is asked for): group by group for
-    // small planes, strip by strip for large ones.
+    // activation, on 1, 2 and 3 threads (bands of rows, or channel groups for small
+    // fused planes). The 1x1 layer before it is fused into it (only "d" is asked for):
+    // group by group for small planes, strip by strip for large ones.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
     let cases = [
         // (c, h, w, k, s, pad, activation)
