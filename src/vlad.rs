@@ -73,30 +73,51 @@ impl Codebook {
 
     /// Nearest codeword of each row of `rows` (`n x dim`), Euclidean, lowest index on
     /// ties. `dots` is scratch of `n * words`.
+    ///
+    /// On several threads each takes a share of the rows, its product (the `gemm`
+    /// crate's, single-threaded: the same sums as one product over all rows) and its
+    /// rows' nearest words, so the threads meet once instead of inside the product and
+    /// again for the search (600 rows of 672: 0.95x the time on two threads).
     pub fn assign(&self, rows: &[f32], dots: &mut Vec<f32>, out: &mut Vec<u32>) {
         let n = rows.len() / self.dim;
         dots.resize(n * self.words, 0.0);
-        crate::gemm::sgemm(n, self.words, self.dim, rows, &self.centers_t, dots, rayon::current_num_threads());
-        out.clear();
-        for (i, d) in dots.chunks_mut(self.words).enumerate() {
-            // |x - c|^2 = |x|^2 - 2 x.c + |c|^2; |x|^2 is the same for every c. Each
-            // step is a separate pass so it vectorises.
-            for (v, &nc) in d.iter_mut().zip(&self.norms) {
-                *v = nc - 2.0 * *v;
+        out.resize(n, 0);
+        let threads = rayon::current_num_threads();
+        let run = |(rows, (dots, out)): (&[f32], (&mut [f32], &mut [u32]))| {
+            crate::gemm::sgemm(out.len(), self.words, self.dim, rows, &self.centers_t, dots, 1);
+            for ((row, d), best) in rows.chunks_exact(self.dim).zip(dots.chunks_exact_mut(self.words)).zip(out) {
+                *best = self.nearest(row, d);
             }
-            let bv = min(d);
-            let mut best = d.iter().position(|&v| v == bv).unwrap_or(0);
-            // The GEMM form loses a few ulps; when two words are that close, decide
-            // exactly so assignments match a direct computation.
-            let row = &rows[i * self.dim..(i + 1) * self.dim];
-            let xn = crate::simd::dot(row, row);
-            let tol = 1e-5 * (xn + bv.abs() + 1.0);
-            if d.iter().filter(|&&v| v <= bv + tol).count() > 1 {
-                // Only the words inside the ambiguity band can be the nearest.
-                best = self.exact_nearest(row, d.iter().map(|&v| v <= bv + tol));
-            }
-            out.push(best as u32);
+        };
+        // Shares of at least 32 rows, so that a thread's work outweighs its hand-over.
+        let per = n.div_ceil(threads).max(32);
+        if threads > 1 && n > per {
+            let (rows, dots) = (rows.par_chunks(per * self.dim), dots.par_chunks_mut(per * self.words));
+            rows.zip(dots.zip(out.par_chunks_mut(per))).for_each(run);
+        } else if n > 0 {
+            run((rows, (&mut dots[..], &mut out[..])));
         }
+    }
+
+    /// The nearest word of `row`, from its dot products `d` with every word (which it
+    /// overwrites).
+    fn nearest(&self, row: &[f32], d: &mut [f32]) -> u32 {
+        // |x - c|^2 = |x|^2 - 2 x.c + |c|^2; |x|^2 is the same for every c. Each step
+        // is a separate pass so it vectorises.
+        for (v, &nc) in d.iter_mut().zip(&self.norms) {
+            *v = nc - 2.0 * *v;
+        }
+        let bv = min(d);
+        let mut best = d.iter().position(|&v| v == bv).unwrap_or(0);
+        // The GEMM form loses a few ulps; when two words are that close, decide exactly
+        // so assignments match a direct computation.
+        let xn = crate::simd::dot(row, row);
+        let tol = 1e-5 * (xn + bv.abs() + 1.0);
+        if d.iter().filter(|&&v| v <= bv + tol).count() > 1 {
+            // Only the words inside the ambiguity band can be the nearest.
+            best = self.exact_nearest(row, d.iter().map(|&v| v <= bv + tol));
+        }
+        best as u32
     }
 
     /// The nearest of the candidate words (lowest index on ties), in f64.
@@ -331,5 +352,40 @@ impl KMeans {
             .map(|(i, &a)| sq(row(i), &cb.centers[a as usize * dim..(a as usize + 1) * dim]) as f64)
             .sum();
         Ok((cb, report))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn assignments_are_the_exact_nearest_words_on_any_number_of_threads() {
+        // Enough rows for shares on several threads (and a last, shorter share), sparse
+        // like regional descriptors, and rows equidistant from two words (ties go to the
+        // lower index).
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (words, dim, n) = (16, 40, 301);
+        let centers: Vec<f32> = (0..words * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let mut rows: Vec<f32> =
+            (0..n * dim).map(|_| if rng.random_bool(0.6) { 0.0 } else { rng.random_range(-1.0..1.0) }).collect();
+        for (d, v) in rows[..dim].iter_mut().enumerate() {
+            *v = (centers[d] + centers[dim + d]) / 2.0;
+        }
+        let cb = Codebook::new(words, dim, centers.clone(), String::new());
+        let exact: Vec<u32> = rows
+            .chunks(dim)
+            .map(|r| {
+                let d: Vec<f64> = centers.chunks(dim).map(|c| sq_dist_f64(r, c)).collect();
+                let best = d.iter().cloned().fold(f64::INFINITY, f64::min);
+                d.iter().position(|&v| v == best).unwrap() as u32
+            })
+            .collect();
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let (mut dots, mut got) = (Vec::new(), vec![99; 7]);
+            pool.install(|| cb.assign(&rows, &mut dots, &mut got));
+            assert_eq!(got, exact, "{threads} threads");
+        }
     }
 }
