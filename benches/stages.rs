@@ -9,7 +9,7 @@ use camal::cnn::Model;
 use camal::database::Database;
 use camal::encoder::EncoderSpec;
 use camal::encoder::LayerSetting;
-use camal::regions::{LayerRegions, RegionExtractor};
+use camal::regions::LayerRegions;
 use camal::source::{FrameSource, ImageFolder};
 use camal::vlad::{Codebook, VladEncoder};
 
@@ -72,7 +72,7 @@ fn main() {
         println!("cnn (EfficientNet-Lite0 to b10.dw, 1 thread)   {t:.3} ms");
     }
 
-    let mut ex = RegionExtractor::new();
+    let mut ex = Vec::new();
     let (mut lr, mut rows) = (Vec::<LayerRegions>::new(), Vec::new());
     if wanted("regions") {
         let t = median_ms(|| spec.regions(&mut ex, &features, &mut lr, &mut rows), 50 * repeat);

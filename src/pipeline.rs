@@ -281,9 +281,9 @@ pub fn run(
             }
         });
 
-        stage(s, opts.regions, cnn_rx, reg_tx, RegionExtractor::new, {
+        stage(s, opts.regions, cnn_rx, reg_tx, Vec::new, {
             let spec = spec.clone();
-            move |ex: &mut RegionExtractor, item: &mut Item| {
+            move |ex: &mut Vec<RegionExtractor>, item: &mut Item| {
                 let t = Instant::now();
                 spec.regions(ex, &item.features, &mut item.layers, &mut item.rows);
                 item.times.regions = ms(t);
