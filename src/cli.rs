@@ -77,6 +77,12 @@ pub struct BenchArgs {
     /// Databases (from `camal index`, projected) whose descriptors seed the large maps.
     #[arg(long, value_name = "DB", requires = "large_map")]
     pub map_from: Vec<std::path::PathBuf>,
+    /// Only say where the machine has two of its cores: a cache line's round trip
+    /// between them, in ns (about 75 where they share a cache; a virtual machine's host
+    /// may move them apart, and a multi-threaded pass is then slower). For scripts that
+    /// compare runs, such as tools/peer_bench.py.
+    #[arg(long, conflicts_with_all = ["large_map", "log"])]
+    pub core_round_trip: bool,
 }
 
 #[derive(Debug, Args)]

@@ -28,8 +28,11 @@ on both sides alike, and give each round's ratio against the camal runs before a
 camal bench also measures where the host has the two cores (a cache line's round trip
 between them, before and after its CNN figures: about 75 ns where they share a cache,
 350-450 ns where the host put them apart, which makes every 2-thread pass, camal's and
-onnxruntime's, about a third slower), and the report names each run's placement
-("moved" where the two disagree).
+onnxruntime's, about a third slower; about 30 ns where they are two hardware threads of
+one core, and a 2-thread pass then gains almost nothing), and the script asks `camal bench
+--core-round-trip` the same before and after each peer round; the report names each
+run's and round's placement ("moved" where before and after disagree) and also sets the
+rounds of each placement against the camal runs of the same one.
 
 Options: --frames N frames timed per stage (after 3 warm-up frames; camal's bench gets the
 same N), --reference-frames M frames for the slow scikit-image reference regions (default 3),
@@ -86,6 +89,7 @@ WORDS = 128
 REFERENCES = 1622  # the paper's R, as camal bench uses
 AGREE_TOL = 1e-3
 NEAR_NS = 150  # a cache line's round trip below this: the two cores share a cache
+ONE_CORE_NS = 50  # and below this: they are two hardware threads of one core
 
 # The two configurations camal bench times, with the pipeline settings camal uses for them
 # (pipelines/camal.toml, pipelines/camal-hybridnet.toml).
@@ -432,6 +436,26 @@ def run_camal(camal, frames):
         return None, shown
 
 
+def core_round_trip(camal):
+    """`camal bench --core-round-trip`: a cache line's round trip between two cores in
+    ns, which tells where the host has them (None where it cannot say)."""
+    try:
+        p = subprocess.run([camal, "bench", "--core-round-trip", "--json"], capture_output=True, text=True,
+                           check=True, timeout=30)
+        return json.loads(p.stdout)["core_round_trip_ns"]
+    except (OSError, subprocess.SubprocessError, json.JSONDecodeError, KeyError):
+        return None
+
+
+def placement_of(trips):
+    """'one core' (two hardware threads of one core: a 2-thread pass gains little),
+    'near' (two cores sharing a cache), 'apart', or None (unknown, or moved meanwhile)."""
+    if not trips or any(t is None for t in trips):
+        return None
+    kinds = {"one core" if t < ONE_CORE_NS else "near" if t < NEAR_NS else "apart" for t in trips}
+    return kinds.pop() if len(kinds) == 1 else None
+
+
 def camal_layer_shapes(camal, model):
     """{layer: (C, H, W)} from `camal model inspect MODEL --json`."""
     p = subprocess.run([camal, "model", "inspect", model, "--json"], cwd=ROOT, capture_output=True, text=True,
@@ -538,12 +562,15 @@ def build_peers(net, model_bytes, shapes, first_input, res, log):
     return peers
 
 
-def bench_cnn(net, peers, inputs, res, log):
-    """Times each peer's forward pass; returns each peer's per-frame layer outputs."""
+def bench_cnn(net, peers, inputs, res, log, probe):
+    """Times each peer's forward pass (with where the cores were before and after, from
+    `probe`); returns each peer's per-frame layer outputs."""
     feats = {}
     for name, peer in peers.items():
+        before = probe()
         ms, feats[name] = time_each(peer, inputs)
         res["cnn"][name] = stat(ms)
+        res["cnn"][name]["core_round_trip_ns"] = [before, probe()]
     if len(feats) == 2:
         a, b = feats.values()
         worst = max(float(np.abs(fa - fb).max() / max(np.abs(fa).max(), 1e-12))
@@ -626,7 +653,7 @@ def bench_network(net, frames, args, log, again):
     peers = build_peers(net, model_bytes, shapes, inputs[0], res, log)
     if net["key"] == "default":
         check_fixture(list(peers.values()), spec, log)
-    feats = bench_cnn(net, peers, inputs, res, log)
+    feats = bench_cnn(net, peers, inputs, res, log, lambda: core_round_trip(args.camal))
     # Free the sessions so no idle runtime thread pool shares the cores with what follows.
     del peers
     if feats:
@@ -636,14 +663,16 @@ def bench_network(net, frames, args, log, again):
     return res
 
 
-def cnn_round(net, kept, log):
+def cnn_round(net, kept, log, probe):
     """One more timing of each CNN peer's forward pass on the same inputs (new sessions,
     freed after), for the alternated rounds."""
     model_bytes, shapes, inputs = kept
     res = {"cnn": {}, "errors": {}}
     peers = build_peers(net, model_bytes, shapes, inputs[0], res, log)
     for name, peer in peers.items():
+        before = probe()
         res["cnn"][name] = stat(time_each(peer, inputs)[0])
+        res["cnn"][name]["core_round_trip_ns"] = [before, probe()]
     del peers
     return res["cnn"]
 
@@ -659,15 +688,9 @@ def alternation(net, camal_runs, peer_rounds):
     # Where the host had the two cores: sharing a cache (a line's round trip about 75 ns)
     # or apart (350-450 ns on this project's machine, and a 2-thread pass about a third
     # slower, camal's and onnxruntime's alike), when the round trips before and after a
-    # run's CNN agree. Shown, not used: the host also moves them and back within a run.
-    def placement(b):
-        trips = (camal_model_entry(b, net["key"]) or {}).get("core_round_trip_ns")
-        if not trips:
-            return None
-        kinds = {"near" if t < NEAR_NS else "apart" for t in trips}
-        return kinds.pop() if len(kinds) == 1 else None
-
-    places = [placement(b) for b in camal_runs]
+    # measurement agree. The host moves them every few seconds to minutes, so each
+    # placement's runs and rounds are also compared on their own.
+    places = [placement_of((camal_model_entry(b, net["key"]) or {}).get("core_round_trip_ns")) for b in camal_runs]
     out = {"camal_runs_ms": camal, "camal_median_ms": float(np.median(camal)), "placements": places, "peers": {}}
     for name in peer_rounds[0]:
         per = [r[name]["median"] for r in peer_rounds if name in r]
@@ -678,7 +701,17 @@ def alternation(net, camal_runs, peer_rounds):
             "median_ms": float(np.median(per)),
             "ratio_per_round": [[p / camal[i], p / camal[i + 1]] for i, p in enumerate(per)],
             "ratio": float(np.median(per)) / float(np.median(camal)),
+            "placements": [placement_of(r[name].get("core_round_trip_ns")) for r in peer_rounds],
+            "by_placement": {},
         }
+        for kind in ("one core", "near", "apart"):
+            cs = [c for c, p in zip(camal, places) if p == kind]
+            ps = [v for v, p in zip(per, out["peers"][name]["placements"]) if p == kind]
+            if cs and ps:
+                out["peers"][name]["by_placement"][kind] = {
+                    "camal_runs_ms": cs, "peer_rounds_ms": ps,
+                    "ratio": float(np.median(ps)) / float(np.median(cs)),
+                }
     return out
 
 
@@ -885,7 +918,8 @@ def main():
     for r in range(2, args.rounds + 1):
         print(f"round {r} of {args.rounds}: the CNN peers, then camal bench ...", flush=True)
         for net in networks:
-            peer_rounds[net["key"]].append(cnn_round(net, again[net["key"]], log))
+            peer_rounds[net["key"]].append(cnn_round(net, again[net["key"]], log,
+                                                     lambda: core_round_trip(args.camal)))
         camal_runs.append(run_camal(args.camal, args.frames)[0])
     alternated = {}
     for net in networks:
@@ -933,8 +967,14 @@ def main():
                 brackets = ", ".join(f"{fmt_ratio(lo)}-{fmt_ratio(hi)}" if lo <= hi else f"{fmt_ratio(hi)}-{fmt_ratio(lo)}"
                                      for lo, hi in p["ratio_per_round"])
                 print(f"    {name}: rounds " + ", ".join(fmt(v) for v in p["rounds_ms"])
-                      + f" (median {fmt(p['median_ms'])}); peer/camal {fmt_ratio(p['ratio'])} over all rounds, "
+                      + f" (median {fmt(p['median_ms'])}); cores " + ", ".join(q or "moved" for q in p["placements"])
+                      + f"; peer/camal {fmt_ratio(p['ratio'])} over all rounds, "
                       f"per round against the camal runs around it {brackets}")
+                for kind, g in p["by_placement"].items():
+                    print(f"      cores {kind}: {len(g['peer_rounds_ms'])} round(s), median "
+                          f"{fmt(float(np.median(g['peer_rounds_ms'])))}, against {len(g['camal_runs_ms'])} camal "
+                          f"run(s), median {fmt(float(np.median(g['camal_runs_ms'])))}: "
+                          f"peer/camal {fmt_ratio(g['ratio'])}")
         print()
     if args.markdown:
         print(header + "\n")

@@ -68,10 +68,12 @@ pub(super) fn read_bandwidth(bytes: usize) -> f64 {
 /// The time a cache line takes to go from one core to another and back, in ns: two
 /// threads on the first two CPUs this process may use hand a counter back and forth
 /// (the median of 7 batches). It tells where a virtual machine's cores are: about 75 ns
-/// where two share a last-level cache, 350-400 ns on this project's machine when the
-/// host puts them on different ones, which it does for minutes at a time and which
-/// slows multi-threaded passes by a third (every value one thread writes and the
-/// other reads crosses between them). None with fewer than two CPUs.
+/// where two share a last-level cache, 350-450 ns on this project's machine when the
+/// host puts them on different ones, which it does for seconds to minutes at a time and
+/// which slows multi-threaded passes by a third (every value one thread writes and the
+/// other reads crosses between them), and about 30 ns when it makes them two hardware
+/// threads of one core (a 2-thread pass then gains almost nothing). None with fewer
+/// than two CPUs.
 pub fn core_round_trip_ns() -> Option<f64> {
     use std::sync::atomic::{AtomicU64, Ordering};
     let cpus = allowed_cpus();

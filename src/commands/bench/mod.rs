@@ -120,6 +120,15 @@ pub struct Bench {
 
 /// Runs the command.
 pub fn run(args: &BenchArgs) -> Result<()> {
+    if args.core_round_trip {
+        let trip = machine::core_round_trip_ns();
+        match (args.json, trip) {
+            (true, _) => println!("{}", serde_json::json!({ "core_round_trip_ns": trip })),
+            (false, Some(t)) => println!("a cache line's round trip between two cores: {t:.0} ns"),
+            (false, None) => println!("one CPU: no round trip between cores"),
+        }
+        return Ok(());
+    }
     let cores = crate::pipeline::cores();
     let quick = args.quick;
     let input = input::BenchInput::find(args.log.as_deref())?;
