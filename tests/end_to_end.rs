@@ -150,4 +150,12 @@ fn bench_reports_every_stage_of_both_models_as_json() {
         }
     }
     assert!(b["sgemm_gflops"].as_f64().unwrap() > 0.0);
+
+    // The probe alone, as tools/peer_bench.py asks for it between its rounds.
+    let run = camal().args(["bench", "--core-round-trip", "--json"]).output().unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let p: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    if b["cores"].as_u64().unwrap() >= 2 {
+        assert!(p["core_round_trip_ns"].as_f64().unwrap() > 0.0, "{p}");
+    }
 }
