@@ -9,7 +9,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::cnn::preprocess::rgb_to_tensor;
+use crate::cnn::preprocess::rgb_to_tensor_on;
 use crate::cnn::spec::InputSpec;
 use crate::cnn::{Model, Network, Shape, Workspace};
 use crate::error::{Error, Result};
@@ -147,7 +147,7 @@ impl EncoderSpec {
         threads: usize,
         features: &mut Vec<f32>,
     ) {
-        rgb_to_tensor(rgb, width, height, &self.input, ws.input_mut());
+        rgb_to_tensor_on(rgb, width, height, &self.input, ws.input_mut(), threads);
         self.network.forward(ws, threads);
         features.clear();
         for &id in &self.layer_ids {

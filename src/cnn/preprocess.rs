@@ -10,9 +10,34 @@ use super::spec::{ChannelOrder, InputSpec};
 /// Sampling uses pixel centres (`src = (dst + 0.5) * scale - 0.5`, clamped), as
 /// OpenCV's and Caffe's bilinear resizes do.
 pub fn rgb_to_tensor(rgb: &[u8], sw: usize, sh: usize, spec: &InputSpec, out: &mut [f32]) {
+    rgb_to_tensor_on(rgb, sw, sh, spec, out, 1);
+}
+
+/// [`rgb_to_tensor`] on up to `threads` threads, each a band of output rows (the same
+/// values: each row is computed the same way wherever it is).
+pub fn rgb_to_tensor_on(rgb: &[u8], sw: usize, sh: usize, spec: &InputSpec, out: &mut [f32], threads: usize) {
     let (dw, dh) = (spec.width, spec.height);
     debug_assert_eq!(rgb.len(), sw * sh * 3);
     debug_assert_eq!(out.len(), 3 * dw * dh);
+    let plane = dw * dh;
+    let (p0, rest) = out[..3 * plane].split_at_mut(plane);
+    let (p1, p2) = rest.split_at_mut(plane);
+    // Bands of at least 16 rows, so that a thread's work outweighs its hand-over.
+    let band = dh.div_ceil(threads.max(1)).max(16) * dw;
+    let run = |b: usize, planes: [&mut [f32]; 3]| rows_into(rgb, sw, sh, spec, b * band / dw, planes);
+    if threads > 1 && plane > band {
+        use rayon::prelude::*;
+        let bands = p0.par_chunks_mut(band).zip(p1.par_chunks_mut(band)).zip(p2.par_chunks_mut(band));
+        bands.enumerate().for_each(|(b, ((r, g), bl))| run(b, [r, g, bl]));
+    } else {
+        run(0, [p0, p1, p2]);
+    }
+}
+
+/// Output rows `y_first ..` (as many as `planes` hold, each a run of whole rows of one
+/// channel) of the resize.
+fn rows_into(rgb: &[u8], sw: usize, sh: usize, spec: &InputSpec, y_first: usize, mut planes: [&mut [f32]; 3]) {
+    let (dw, dh) = (spec.width, spec.height);
     let order: [usize; 3] = match spec.channel_order {
         ChannelOrder::Rgb => [0, 1, 2],
         ChannelOrder::Bgr => [2, 1, 0],
@@ -20,7 +45,7 @@ pub fn rgb_to_tensor(rgb: &[u8], sw: usize, sh: usize, spec: &InputSpec, out: &m
     let inv = [1.0 / spec.std[0], 1.0 / spec.std[1], 1.0 / spec.std[2]];
     let fx = sw as f32 / dw as f32;
     let fy = sh as f32 / dh as f32;
-    let plane = dw * dh;
+    let rows_out = planes[0].len() / dw;
     SCRATCH.with_borrow_mut(|Scratch { taps, rows, held }| {
         // Column taps are the same for every row: byte offsets of the two source
         // pixels and the weight of the second.
@@ -35,7 +60,7 @@ pub fn rgb_to_tensor(rgb: &[u8], sw: usize, sh: usize, spec: &InputSpec, out: &m
         // contiguous floats.
         rows.resize(2 * 3 * dw, 0.0);
         *held = [usize::MAX; 2];
-        for y in 0..dh {
+        for (i, y) in (y_first..y_first + rows_out).enumerate() {
             let (y0, y1, wy) = tap(y, fy, sh);
             for r in [y0, y1] {
                 if held.contains(&r) {
@@ -53,9 +78,9 @@ pub fn rgb_to_tensor(rgb: &[u8], sw: usize, sh: usize, spec: &InputSpec, out: &m
             }
             let slot = |r: usize| if held[0] == r { 0 } else { 1 };
             let (top, bot) = (&rows[slot(y0) * 3 * dw..][..3 * dw], &rows[slot(y1) * 3 * dw..][..3 * dw]);
-            for c in 0..3 {
+            for (c, plane) in planes.iter_mut().enumerate() {
                 let (mean, inv) = (spec.mean[c], inv[c]);
-                let dst = &mut out[c * plane + y * dw..c * plane + (y + 1) * dw];
+                let dst = &mut plane[i * dw..(i + 1) * dw];
                 for ((o, &t), &b) in dst.iter_mut().zip(&top[c * dw..(c + 1) * dw]).zip(&bot[c * dw..(c + 1) * dw]) {
                     *o = (t * (1.0 - wy) + b * wy - mean) * inv;
                 }
@@ -138,11 +163,15 @@ mod tests {
                 mean: [123.7, 116.3, 103.5],
                 std: [58.4, 57.1, 57.4],
             };
-            let mut out = vec![0f32; 3 * dw * dh];
-            rgb_to_tensor(&rgb, sw, sh, &spec, &mut out);
             let want = naive(&rgb, sw, sh, &spec);
-            let differ = out.iter().zip(&want).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
-            assert_eq!(differ, 0, "{sw}x{sh} -> {dw}x{dh}: {differ} values differ");
+            // One thread, and bands of rows on two and three (the last band shorter).
+            for threads in [1, 2, 3] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let mut out = vec![0f32; 3 * dw * dh];
+                pool.install(|| rgb_to_tensor_on(&rgb, sw, sh, &spec, &mut out, threads));
+                let differ = out.iter().zip(&want).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+                assert_eq!(differ, 0, "{sw}x{sh} -> {dw}x{dh} on {threads} threads: {differ} values differ");
+            }
         }
     }
 }
