@@ -14,6 +14,7 @@ use rayon::prelude::*;
 
 use super::ops::{Conv, Shape};
 use super::spec::Activation;
+use super::OutPtr;
 
 /// Channels per block: one AVX register of f32.
 pub const LANES: usize = 8;
@@ -91,11 +92,6 @@ pub fn forward(
         run((0, scratch));
     }
 }
-
-/// The output, written by threads at disjoint rows.
-struct OutPtr(*mut f32);
-// SAFETY: only used for disjoint writes, justified where they are made.
-unsafe impl Sync for OutPtr {}
 
 /// Channels `c0 .. c0 + 8` (fewer at the end) at output rows `out_rows`, into `out`
 /// (these rows of these channels are this thread's alone). Input rows are interleaved

@@ -26,6 +26,7 @@ use rayon::prelude::*;
 
 use super::ops::{Conv, Shape};
 use super::spec::Activation;
+use super::OutPtr;
 
 /// Input channels per block of the blocked layout: one AVX register of f32.
 const LANES: usize = 8;
@@ -251,12 +252,6 @@ pub(super) fn forward(
         run((0, accs));
     }
 }
-
-/// The output, written by threads at disjoint places (a tile's channels, a band's
-/// rows).
-struct OutPtr(*mut f32);
-// SAFETY: only used for disjoint writes, justified where they are made.
-unsafe impl Sync for OutPtr {}
 
 /// Where one item writes: output rows `rows.0 .. rows.1` of channels `channel ..
 /// channel + 16`.

@@ -24,6 +24,7 @@ use rayon::prelude::*;
 use super::depthwise::{self, LANES, MAX_K};
 use super::ops::{Conv, Shape};
 use super::spec::Activation;
+use super::OutPtr;
 
 /// Expanded channels per microkernel tile: two vectors, two depthwise blocks.
 const GROUP: usize = 2 * LANES;
@@ -189,11 +190,6 @@ pub fn forward(
         run((0, (rings_buf, own_buf)));
     }
 }
-
-/// The output, written by threads at disjoint places (their channels, or their rows).
-struct OutPtr(*mut f32);
-// SAFETY: only used for disjoint writes, justified where they are made.
-unsafe impl Sync for OutPtr {}
 
 /// The shapes and ring geometry of one fused layer.
 #[derive(Clone, Copy)]

@@ -683,3 +683,9 @@ fn assign_buffers(input: Shape, nodes: &[Node], kept: Option<&Vec<ValueId>>) -> 
     }
     (slots, buffers)
 }
+
+/// A layer's output, written by several threads at once at disjoint places (their
+/// rows, channels or positions), each kernel justifying its writes where it makes them.
+pub(crate) struct OutPtr(pub(crate) *mut f32);
+// SAFETY: only used for disjoint writes, justified where they are made.
+unsafe impl Sync for OutPtr {}

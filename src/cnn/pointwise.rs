@@ -19,6 +19,7 @@ use rayon::prelude::*;
 use super::depthwise::LANES;
 use super::ops::{Conv, Shape};
 use super::spec::Activation;
+use super::OutPtr;
 
 /// The most positions per chunk: a multiple of both tiles' widths.
 const CHUNK: usize = 96;
@@ -109,11 +110,6 @@ pub fn forward(
         run((0, scratch));
     }
 }
-
-/// The output, written by threads at disjoint places (their chunks of positions).
-struct OutPtr(*mut f32);
-// SAFETY: only used for disjoint writes, justified where they are made.
-unsafe impl Sync for OutPtr {}
 
 /// Positions `p0 .. p0 + n` of every output channel: the tiles into `buf`
 /// (`[position][m]`, then a tail tile's input), then to CHW, plus `residual`'s.
