@@ -192,15 +192,15 @@ impl Index {
         let (coarse, _) = km.train(&train, dim, String::new())?;
 
         let mut residuals = train.into_owned();
-        let (mut dots, mut assign) = (Vec::new(), Vec::new());
+        let (mut scratch, mut assign) = (crate::vlad::AssignScratch::default(), Vec::new());
         for chunk in residuals.chunks_mut(ASSIGN_BATCH * dim) {
-            coarse.assign(chunk, &mut dots, &mut assign);
+            coarse.assign(chunk, &mut scratch, &mut assign);
             for (x, &l) in chunk.chunks_exact_mut(dim).zip(&assign) {
                 let c = &coarse.centers[l as usize * dim..(l as usize + 1) * dim];
                 x.iter_mut().zip(c).for_each(|(x, c)| *x -= c);
             }
         }
-        drop(dots);
+        drop(scratch);
 
         let dsub = dim / m;
         let books: Vec<Result<Vec<f32>>> = (0..m)
@@ -298,12 +298,12 @@ impl Index {
         }
 
         let mut lists = Vec::with_capacity(b);
-        let (mut dots, mut part) = (Vec::new(), Vec::new());
+        let (mut scratch, mut part) = (crate::vlad::AssignScratch::default(), Vec::new());
         for chunk in vectors.chunks(ASSIGN_BATCH * dim) {
-            self.coarse.assign(chunk, &mut dots, &mut part);
+            self.coarse.assign(chunk, &mut scratch, &mut part);
             lists.extend_from_slice(&part);
         }
-        drop(dots);
+        drop(scratch);
         let mut codes = vec![0u8; b * m];
         codes.par_chunks_mut(m).zip(vectors.par_chunks(dim)).zip(lists.par_iter()).for_each_init(
             || (vec![0f32; dim], [0f32; KSUB]),

@@ -21,6 +21,10 @@ pub struct Codebook {
     /// `dim x words`: the GEMM kernel runs faster on a row-major right operand than
     /// on a transposed one.
     centers_t: Vec<f32>,
+    /// `tiles x dim x TILE`: the words in tiles of [`TILE`] (the last padded with
+    /// zeros), each tile `dim x TILE` row-major, so that a tile's values stream from
+    /// memory in order.
+    centers_p: Vec<f32>,
     norms: Vec<f32>,
     /// Settings that produced it (pipeline identity), checked before reuse.
     pub identity: String,
@@ -36,7 +40,14 @@ impl Codebook {
                 centers_t[d * words + w] = v;
             }
         }
-        Codebook { words, dim, centers, centers_t, norms, identity }
+        let tiles = words.div_ceil(TILE);
+        let mut centers_p = vec![0.0; tiles * dim * TILE];
+        for (w, c) in centers.chunks(dim).enumerate() {
+            for (d, &v) in c.iter().enumerate() {
+                centers_p[((w / TILE) * dim + d) * TILE + w % TILE] = v;
+            }
+        }
+        Codebook { words, dim, centers, centers_t, centers_p, norms, identity }
     }
 
     /// Descriptor length: `words * dim`.
@@ -72,30 +83,92 @@ impl Codebook {
     }
 
     /// Nearest codeword of each row of `rows` (`n x dim`), Euclidean, lowest index on
-    /// ties. `dots` is scratch of `n * words`.
+    /// ties.
     ///
-    /// On several threads each takes a share of the rows, its product (the `gemm`
-    /// crate's, single-threaded: the same sums as one product over all rows) and its
+    /// On several threads each takes a share of the rows, its dot products and its
     /// rows' nearest words, so the threads meet once instead of inside the product and
-    /// again for the search (600 rows of 672: 0.95x the time on two threads).
-    pub fn assign(&self, rows: &[f32], dots: &mut Vec<f32>, out: &mut Vec<u32>) {
+    /// again for the search (600 rows of 672: 0.95x the time on two threads). A share
+    /// of dense rows takes its dot products from one product (the `gemm` crate's,
+    /// single-threaded); a share of sparse rows from [`Codebook::sparse_dots`].
+    pub fn assign(&self, rows: &[f32], scratch: &mut AssignScratch, out: &mut Vec<u32>) {
         let n = rows.len() / self.dim;
-        dots.resize(n * self.words, 0.0);
-        out.resize(n, 0);
         let threads = rayon::current_num_threads();
-        let run = |(rows, (dots, out)): (&[f32], (&mut [f32], &mut [u32]))| {
-            crate::gemm::sgemm(out.len(), self.words, self.dim, rows, &self.centers_t, dots, 1);
-            for ((row, d), best) in rows.chunks_exact(self.dim).zip(dots.chunks_exact_mut(self.words)).zip(out) {
-                *best = self.nearest(row, d);
-            }
-        };
         // Shares of at least 32 rows, so that a thread's work outweighs its hand-over.
         let per = n.div_ceil(threads).max(32);
-        if threads > 1 && n > per {
-            let (rows, dots) = (rows.par_chunks(per * self.dim), dots.par_chunks_mut(per * self.words));
-            rows.zip(dots.zip(out.par_chunks_mut(per))).for_each(run);
+        let shares = n.div_ceil(per);
+        scratch.dots.resize(n * self.words, 0.0);
+        scratch.panels.resize_with(shares, Panel::default);
+        out.resize(n, 0);
+        let (dots, panels) = (&mut scratch.dots, &mut scratch.panels);
+        if shares > 1 {
+            let rows = rows.par_chunks(per * self.dim).zip(panels.par_iter_mut());
+            let dots = dots.par_chunks_mut(per * self.words).zip(out.par_chunks_mut(per));
+            rows.zip(dots).for_each(|((rows, panel), (dots, out))| self.assign_share(rows, panel, dots, out));
         } else if n > 0 {
-            run((rows, (&mut dots[..], &mut out[..])));
+            self.assign_share(rows, &mut panels[0], dots, out);
+        }
+    }
+
+    /// [`Codebook::assign`] on one thread's share of the rows.
+    fn assign_share(&self, rows: &[f32], panel: &mut Panel, dots: &mut [f32], out: &mut [u32]) {
+        let nonzero = rows.iter().filter(|&&v| v != 0.0).count();
+        if nonzero * 100 < rows.len() * SPARSE_PERCENT {
+            let (rows, dots) = (rows.chunks(PANEL * self.dim), dots.chunks_mut(PANEL * self.words));
+            rows.zip(dots).for_each(|(rows, dots)| self.sparse_dots(rows, panel, dots));
+        } else {
+            crate::gemm::sgemm(out.len(), self.words, self.dim, rows, &self.centers_t, dots, 1);
+        }
+        for ((row, d), best) in rows.chunks_exact(self.dim).zip(dots.chunks_exact_mut(self.words)).zip(out) {
+            *best = self.nearest(row, d);
+        }
+    }
+
+    /// The dot products `dots` of up to [`PANEL`] rows with every word, skipping the
+    /// dimensions where all the rows are zero.
+    ///
+    /// Regional descriptors are box sums of a few ReLU pixels: about 3 in 4 of their
+    /// values are zero, and about half of their dimensions are zero in all four rows
+    /// of a panel. Skipping single zeros row by row would skip more arithmetic, but
+    /// every value would then load a whole word row of the codebook for one row's use
+    /// (and the codebook does not fit in L1); in a panel each loaded 16 words serve
+    /// four rows, as in a dense product's kernel. Ordering the rows so that panels
+    /// share more zeros (0.40 of the dimensions live instead of 0.52) saved under 4%.
+    fn sparse_dots(&self, rows: &[f32], panel: &mut Panel, dots: &mut [f32]) {
+        let dim = self.dim;
+        let m = rows.len() / dim;
+        // A short last panel repeats its last row; those sums are not kept.
+        let rows: [&[f32]; PANEL] = std::array::from_fn(|r| &rows[r.min(m - 1) * dim..][..dim]);
+        panel.live.resize(dim, 0);
+        panel.flags.resize(dim, 0);
+        for (k, f) in panel.flags.iter_mut().enumerate() {
+            *f = rows.iter().fold(0, |any, row| any | (row[k] != 0.0) as u32);
+        }
+        // Branch-free: a branch per dimension would mispredict about as often as
+        // dimensions are live.
+        let mut live = 0;
+        for (k, &f) in panel.flags.iter().enumerate() {
+            panel.live[live] = k as u32;
+            live += f as usize;
+        }
+        let live = &panel.live[..live];
+        for j in (0..self.words).step_by(TILE) {
+            let mut acc = [[0f32; TILE]; PANEL];
+            let words = &self.centers_p[j * dim..][..dim * TILE];
+            #[cfg(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma"))]
+            if crate::cpu::simd() {
+                // SAFETY: every k in `live` is < dim, so each row's value k is inside
+                // the row and each read of TILE floats at k * TILE is inside `words`
+                // (dim x TILE); AVX2 and FMA are enabled at compile time.
+                unsafe { avx2::panel(live, rows.map(|r| r.as_ptr()), words.as_ptr(), &mut acc) };
+            } else {
+                panel_sums(live, rows, words, &mut acc);
+            }
+            #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma")))]
+            panel_sums(live, rows, words, &mut acc);
+            let width = TILE.min(self.words - j);
+            for (acc, d) in acc.iter().zip(dots.chunks_exact_mut(self.words)).take(m) {
+                d[j..j + width].copy_from_slice(&acc[..width]);
+            }
         }
     }
 
@@ -147,10 +220,109 @@ fn sq_dist_f64(a: &[f32], b: &[f32]) -> f64 {
     lanes.iter().sum::<f64>() + tail
 }
 
+/// Below this share of nonzero values (in percent) a share of rows takes its dot
+/// products from [`Codebook::sparse_dots`]; above it the dense product is faster.
+const SPARSE_PERCENT: usize = 40;
+/// Rows and words of [`Codebook::sparse_dots`]'s block of sums: 8 AVX registers.
+const PANEL: usize = 4;
+const TILE: usize = 16;
+
+/// The sums of a panel's rows with one tile of words, over the live dimensions:
+/// `acc[r][w] += rows[r][k] * words[k * TILE + w]`. The portable form of
+/// `avx2::panel`.
+fn panel_sums(live: &[u32], rows: [&[f32]; PANEL], words: &[f32], acc: &mut [[f32; TILE]; PANEL]) {
+    for &k in live {
+        let k = k as usize;
+        let c = &words[k * TILE..][..TILE];
+        for (acc, row) in acc.iter_mut().zip(rows) {
+            let x = row[k];
+            for (a, &c) in acc.iter_mut().zip(c) {
+                *a = madd(x, c, *a);
+            }
+        }
+    }
+}
+
+#[cfg(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma"))]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{PANEL, TILE};
+
+    /// [`super::panel_sums`] with its sums in eight AVX registers. Named, not in an
+    /// array: with an array, or six rows, the compiler keeps some sums in memory.
+    ///
+    /// # Safety
+    /// For every k in `live`, `rows[r] + k` must be readable and `words + k * TILE`
+    /// must have TILE readable floats.
+    #[inline]
+    pub(super) unsafe fn panel(
+        live: &[u32],
+        rows: [*const f32; PANEL],
+        words: *const f32,
+        out: &mut [[f32; TILE]; PANEL],
+    ) {
+        // SAFETY (whole body): the reads are those the caller guarantees; the stores
+        // go to `out`.
+        unsafe {
+            let z = _mm256_setzero_ps();
+            let (mut a0, mut b0, mut a1, mut b1, mut a2, mut b2, mut a3, mut b3) = (z, z, z, z, z, z, z, z);
+            let [r0, r1, r2, r3] = rows;
+            for &k in live {
+                let k = k as usize;
+                let c = words.add(k * TILE);
+                let (c0, c1) = (_mm256_loadu_ps(c), _mm256_loadu_ps(c.add(8)));
+                let x = _mm256_broadcast_ss(&*r0.add(k));
+                a0 = _mm256_fmadd_ps(x, c0, a0);
+                b0 = _mm256_fmadd_ps(x, c1, b0);
+                let x = _mm256_broadcast_ss(&*r1.add(k));
+                a1 = _mm256_fmadd_ps(x, c0, a1);
+                b1 = _mm256_fmadd_ps(x, c1, b1);
+                let x = _mm256_broadcast_ss(&*r2.add(k));
+                a2 = _mm256_fmadd_ps(x, c0, a2);
+                b2 = _mm256_fmadd_ps(x, c1, b2);
+                let x = _mm256_broadcast_ss(&*r3.add(k));
+                a3 = _mm256_fmadd_ps(x, c0, a3);
+                b3 = _mm256_fmadd_ps(x, c1, b3);
+            }
+            for ((a, b), out) in [(a0, b0), (a1, b1), (a2, b2), (a3, b3)].into_iter().zip(out) {
+                _mm256_storeu_ps(out.as_mut_ptr(), a);
+                _mm256_storeu_ps(out.as_mut_ptr().add(8), b);
+            }
+        }
+    }
+}
+
+/// `x * c + a`, fused where the CPU has the instruction (a call to a library routine
+/// where it does not).
+#[inline(always)]
+fn madd(x: f32, c: f32, a: f32) -> f32 {
+    if cfg!(any(target_feature = "fma", target_arch = "aarch64")) {
+        x.mul_add(c, a)
+    } else {
+        x * c + a
+    }
+}
+
+/// Reusable buffers for [`Codebook::assign`].
+#[derive(Debug, Default, Clone)]
+pub struct AssignScratch {
+    dots: Vec<f32>,
+    /// One per share of rows.
+    panels: Vec<Panel>,
+}
+
+/// A panel's live dimensions: those where any of its rows is nonzero.
+#[derive(Debug, Default, Clone)]
+struct Panel {
+    flags: Vec<u32>,
+    live: Vec<u32>,
+}
+
 /// Reusable buffers for VLAD encoding.
 #[derive(Debug, Default, Clone)]
 pub struct VladEncoder {
-    dots: Vec<f32>,
+    scratch: AssignScratch,
     assignment: Vec<u32>,
 }
 
@@ -163,7 +335,7 @@ impl VladEncoder {
     pub fn encode(&mut self, cb: &Codebook, rows: &[f32], out: &mut [f32]) {
         assert_eq!(out.len(), cb.descriptor_len());
         assert_eq!(rows.len() % cb.dim, 0);
-        cb.assign(rows, &mut self.dots, &mut self.assignment);
+        cb.assign(rows, &mut self.scratch, &mut self.assignment);
         out.fill(0.0);
         for (row, &a) in rows.chunks(cb.dim).zip(&self.assignment) {
             let a = a as usize;
@@ -300,14 +472,14 @@ impl KMeans {
         };
 
         let mut cb = Codebook::new(v, dim, centers, identity.clone());
-        let mut dots = Vec::new();
+        let mut scratch = AssignScratch::default();
         let mut assign = Vec::new();
         let mut report = KMeansReport { iterations: 0, inertia: 0.0, converged: false };
         for it in 0..self.max_iterations {
             if !progress(it) {
                 return Err(crate::Error::InterruptedBefore { doing: "training the codebook" });
             }
-            cb.assign(rows, &mut dots, &mut assign);
+            cb.assign(rows, &mut scratch, &mut assign);
             let mut sums = vec![0.0f64; v * dim];
             let mut counts = vec![0usize; v];
             for &a in &assign {
@@ -345,7 +517,7 @@ impl KMeans {
                 break;
             }
         }
-        cb.assign(rows, &mut dots, &mut assign);
+        cb.assign(rows, &mut scratch, &mut assign);
         report.inertia = assign
             .par_iter()
             .enumerate()
@@ -361,31 +533,42 @@ mod tests {
 
     #[test]
     fn assignments_are_the_exact_nearest_words_on_any_number_of_threads() {
-        // Enough rows for shares on several threads (and a last, shorter share), sparse
-        // like regional descriptors, and rows equidistant from two words (ties go to the
-        // lower index).
+        // Enough rows for shares on several threads (and a last, shorter share and
+        // panel), rows as dense as projected descriptors and as sparse as regional
+        // ones (the two ways to the dot products), words in one full and one partial
+        // tile, and rows equidistant from two words (ties go to the lower index).
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let (words, dim, n) = (16, 40, 301);
+        let (words, dim, n) = (21, 40, 301);
         let centers: Vec<f32> = (0..words * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let mut rows: Vec<f32> =
-            (0..n * dim).map(|_| if rng.random_bool(0.6) { 0.0 } else { rng.random_range(-1.0..1.0) }).collect();
-        for (d, v) in rows[..dim].iter_mut().enumerate() {
-            *v = (centers[d] + centers[dim + d]) / 2.0;
-        }
         let cb = Codebook::new(words, dim, centers.clone(), String::new());
-        let exact: Vec<u32> = rows
-            .chunks(dim)
-            .map(|r| {
-                let d: Vec<f64> = centers.chunks(dim).map(|c| sq_dist_f64(r, c)).collect();
-                let best = d.iter().cloned().fold(f64::INFINITY, f64::min);
-                d.iter().position(|&v| v == best).unwrap() as u32
-            })
-            .collect();
-        for threads in [1, 2, 3] {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            let (mut dots, mut got) = (Vec::new(), vec![99; 7]);
-            pool.install(|| cb.assign(&rows, &mut dots, &mut got));
-            assert_eq!(got, exact, "{threads} threads");
+        for zeros in [0.0, 0.5, 0.8, 0.95] {
+            let mut rows: Vec<f32> =
+                (0..n * dim).map(|_| if rng.random_bool(zeros) { 0.0 } else { rng.random_range(-1.0..1.0) }).collect();
+            for (d, v) in rows[..dim].iter_mut().enumerate() {
+                *v = (centers[d] + centers[dim + d]) / 2.0;
+            }
+            let exact: Vec<u32> = rows
+                .chunks(dim)
+                .map(|r| {
+                    let d: Vec<f64> = centers.chunks(dim).map(|c| sq_dist_f64(r, c)).collect();
+                    let best = d.iter().cloned().fold(f64::INFINITY, f64::min);
+                    d.iter().position(|&v| v == best).unwrap() as u32
+                })
+                .collect();
+            for threads in [1, 2, 3] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let (mut scratch, mut got) = (AssignScratch::default(), vec![99; 7]);
+                pool.install(|| cb.assign(&rows, &mut scratch, &mut got));
+                assert_eq!(got, exact, "{threads} threads, {zeros} of the values zero");
+                // The distances behind them (less |x|^2, the same for every word),
+                // against f64.
+                for (r, d) in rows.chunks(dim).zip(scratch.dots.chunks(words)) {
+                    for (c, &got) in centers.chunks(dim).zip(d) {
+                        let want: f64 = c.iter().zip(r).map(|(&c, &x)| c as f64 * (c as f64 - 2.0 * x as f64)).sum();
+                        assert!((got as f64 - want).abs() < 1e-4, "{zeros}: {got} against {want}");
+                    }
+                }
+            }
         }
     }
 }
