@@ -323,6 +323,8 @@ struct Panel {
 #[derive(Debug, Default, Clone)]
 pub struct VladEncoder {
     scratch: AssignScratch,
+    /// Squared norms of each thread's range of words, in lanes.
+    norms: Vec<[f64; 8]>,
     assignment: Vec<u32>,
 }
 
@@ -332,29 +334,47 @@ impl VladEncoder {
     }
 
     /// Encodes `rows` (`T x K`) into `out` (`V * K`), unit length (or all zero).
+    ///
+    /// On several threads each sums the residuals of its own range of words (and
+    /// takes their square roots and squared norm), so no two threads write one sum.
     pub fn encode(&mut self, cb: &Codebook, rows: &[f32], out: &mut [f32]) {
         assert_eq!(out.len(), cb.descriptor_len());
         assert_eq!(rows.len() % cb.dim, 0);
         cb.assign(rows, &mut self.scratch, &mut self.assignment);
-        out.fill(0.0);
-        for (row, &a) in rows.chunks(cb.dim).zip(&self.assignment) {
-            let a = a as usize;
-            let acc = &mut out[a * cb.dim..(a + 1) * cb.dim];
-            let c = &cb.centers[a * cb.dim..(a + 1) * cb.dim];
-            for ((o, x), c) in acc.iter_mut().zip(row).zip(c) {
-                *o += x - c;
+        let threads = rayon::current_num_threads();
+        let per = cb.words.div_ceil(threads).max(1);
+        self.norms.resize(cb.words.div_ceil(per), [0.0; 8]);
+        let assignment = &self.assignment;
+        let words = |(part, (sums, lanes)): (usize, (&mut [f32], &mut [f64; 8]))| {
+            sums.fill(0.0);
+            let first = part * per;
+            for (row, &a) in rows.chunks_exact(cb.dim).zip(assignment) {
+                let Some(w) = (a as usize).checked_sub(first).filter(|&w| w < per) else { continue };
+                let acc = &mut sums[w * cb.dim..(w + 1) * cb.dim];
+                let c = &cb.centers[(first + w) * cb.dim..(first + w + 1) * cb.dim];
+                for ((o, x), c) in acc.iter_mut().zip(row).zip(c) {
+                    *o += x - c;
+                }
             }
-        }
-        // Signed square root, and the squared norm in f64 over independent lanes (a
-        // single accumulator would serialise on its add latency).
-        let mut lanes = [0f64; 8];
-        for chunk in out.chunks_mut(8) {
-            for (v, l) in chunk.iter_mut().zip(&mut lanes) {
-                *v = v.signum() * v.abs().sqrt();
-                *l += (*v as f64) * (*v as f64);
+            // Signed square root, and the squared norm in f64 over independent lanes
+            // (a single accumulator would serialise on its add latency).
+            *lanes = [0.0; 8];
+            for chunk in sums.chunks_mut(8) {
+                for (v, l) in chunk.iter_mut().zip(lanes.iter_mut()) {
+                    *v = v.signum() * v.abs().sqrt();
+                    *l += (*v as f64) * (*v as f64);
+                }
             }
+        };
+        let parts = out.chunks_mut(per * cb.dim).zip(self.norms.iter_mut()).enumerate();
+        // A thread's range must outweigh its hand-over: a few rows do not.
+        if threads > 1 && rows.len() >= 64 * cb.dim {
+            let parts = out.par_chunks_mut(per * cb.dim).zip(self.norms.par_iter_mut()).enumerate();
+            parts.for_each(words);
+        } else {
+            parts.for_each(words);
         }
-        let norm: f64 = lanes.iter().sum();
+        let norm: f64 = self.norms.iter().flatten().sum();
         if norm > 0.0 {
             let inv = (1.0 / norm.sqrt()) as f32;
             out.iter_mut().for_each(|v| *v *= inv);
