@@ -268,22 +268,22 @@ mod avx2 {
             let z = _mm256_setzero_ps();
             let (mut a0, mut b0, mut a1, mut b1, mut a2, mut b2, mut a3, mut b3) = (z, z, z, z, z, z, z, z);
             let [r0, r1, r2, r3] = rows;
+            // One row's step: its value times the tile's two halves.
+            macro_rules! row {
+                ($row:ident, $k:ident, $c0:ident, $c1:ident, $a:ident, $b:ident) => {
+                    let x = _mm256_broadcast_ss(&*$row.add($k));
+                    $a = _mm256_fmadd_ps(x, $c0, $a);
+                    $b = _mm256_fmadd_ps(x, $c1, $b);
+                };
+            }
             for &k in live {
                 let k = k as usize;
                 let c = words.add(k * TILE);
                 let (c0, c1) = (_mm256_loadu_ps(c), _mm256_loadu_ps(c.add(8)));
-                let x = _mm256_broadcast_ss(&*r0.add(k));
-                a0 = _mm256_fmadd_ps(x, c0, a0);
-                b0 = _mm256_fmadd_ps(x, c1, b0);
-                let x = _mm256_broadcast_ss(&*r1.add(k));
-                a1 = _mm256_fmadd_ps(x, c0, a1);
-                b1 = _mm256_fmadd_ps(x, c1, b1);
-                let x = _mm256_broadcast_ss(&*r2.add(k));
-                a2 = _mm256_fmadd_ps(x, c0, a2);
-                b2 = _mm256_fmadd_ps(x, c1, b2);
-                let x = _mm256_broadcast_ss(&*r3.add(k));
-                a3 = _mm256_fmadd_ps(x, c0, a3);
-                b3 = _mm256_fmadd_ps(x, c1, b3);
+                row!(r0, k, c0, c1, a0, b0);
+                row!(r1, k, c0, c1, a1, b1);
+                row!(r2, k, c0, c1, a2, b2);
+                row!(r3, k, c0, c1, a3, b3);
             }
             for ((a, b), out) in [(a0, b0), (a1, b1), (a2, b2), (a3, b3)].into_iter().zip(out) {
                 _mm256_storeu_ps(out.as_mut_ptr(), a);
