@@ -293,8 +293,8 @@ mod avx2 {
     }
 }
 
-/// `x * c + a`, fused where the CPU has the instruction (a call to a library routine
-/// where it does not).
+/// `x * c + a`: fused where the CPU has the instruction, two operations where it does
+/// not (there `mul_add` would call a library routine for every value).
 #[inline(always)]
 fn madd(x: f32, c: f32, a: f32) -> f32 {
     if cfg!(any(target_feature = "fma", target_arch = "aarch64")) {
