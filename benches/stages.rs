@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use camal::cnn::Model;
 use camal::database::Database;
-use camal::encoder::EncoderSpec;
+use camal::encoder::EncoderNetwork;
 use camal::encoder::LayerSetting;
 use camal::regions::LayerRegions;
 use camal::source::{FrameSource, ImageFolder};
@@ -49,7 +49,7 @@ fn main() {
     let model = Model::embedded().expect("embedded model");
     let layers: Vec<LayerSetting> =
         ["b9.dw", "b10.dw"].iter().map(|n| LayerSetting { name: n.to_string(), scale: 30.0 }).collect();
-    let spec = Arc::new(EncoderSpec::new(&model, &layers, 300, None).expect("encoder"));
+    let spec = Arc::new(EncoderNetwork::new(&model, &layers, 300, None).expect("encoder"));
     let folder =
         ImageFolder::open(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs/query")).unwrap();
     let load = |index: usize| {

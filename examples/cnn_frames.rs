@@ -4,7 +4,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use camal::encoder::EncoderSpec;
+use camal::encoder::EncoderNetwork;
 use camal::encoder::LayerSetting;
 use camal::source::{FrameSource, ImageFolder};
 
@@ -13,7 +13,7 @@ fn main() {
     let model = camal::cnn::Model::embedded().unwrap();
     let layers: Vec<LayerSetting> =
         ["b9.dw", "b10.dw"].iter().map(|n| LayerSetting { name: n.to_string(), scale: 30.0 }).collect();
-    let spec = Arc::new(EncoderSpec::new(&model, &layers, 300, None).unwrap());
+    let spec = Arc::new(EncoderNetwork::new(&model, &layers, 300, None).unwrap());
     let folder =
         ImageFolder::open(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs/query")).unwrap();
     let mut frames = Vec::new();

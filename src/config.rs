@@ -1,11 +1,12 @@
 //! Pipeline files: the declarative TOML that `camal run` executes.
 //!
-//! Raw file contents ([`PipelineFile`]) are kept apart from the resolved [`Pipeline`]
-//! (paths made absolute relative to the file, overrides applied, values checked).
+//! Raw file contents ([`PipelineFile`]) are kept apart from the resolved [`PipelineSettings`]
+//! (paths relative to the file resolved, values checked); the command line's overrides
+//! are applied to it by [`crate::overrides`].
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::cnn::caffe::CaffeFiles;
 use crate::cnn::model::ModelRef;
@@ -113,19 +114,12 @@ impl Default for ModelSection {
 }
 
 impl ModelSection {
-    /// The model to load and the folder its relative paths start at: `--model` (from the
-    /// working directory, or `--model-dir`), the Caffe keys (from `dir` or `--model-dir`),
-    /// or `path` (from the pipeline's folder, or `--model-dir`).
-    fn resolve(&self, base: &Path, ov: &Overrides) -> std::result::Result<(ModelRef, PathBuf), String> {
-        if let Some(m) = &ov.model {
-            return Ok((ModelRef::Named(m.clone()), ov.model_dir.clone().unwrap_or_else(|| PathBuf::from("."))));
-        }
+    /// The model to load and the folder its relative paths start at: the Caffe keys
+    /// (from `dir`), or `path` (from the pipeline's folder).
+    fn resolve(&self, base: &Path) -> std::result::Result<(ModelRef, PathBuf), String> {
         let caffe = self.dir.is_some() || self.prototxt.is_some() || self.weights.is_some() || self.mean.is_some();
         if !caffe {
-            return Ok((
-                ModelRef::Named(self.path.clone()),
-                ov.model_dir.clone().unwrap_or_else(|| base.to_path_buf()),
-            ));
+            return Ok((ModelRef::Named(self.path.clone()), base.to_path_buf()));
         }
         if self.path != default_model() {
             return Err(
@@ -138,11 +132,10 @@ impl ModelSection {
         let mean = self.mean.clone().ok_or(
             "[model] mean is missing: a .npy or .binaryproto mean file (relative to [model] dir), or [B, G, R] values",
         )?;
-        let dir = match (&ov.model_dir, &self.dir) {
-            (Some(d), _) => d.clone(),
-            (None, Some(d)) if d.is_absolute() => d.clone(),
-            (None, Some(d)) => base.join(d),
-            (None, None) => base.to_path_buf(),
+        let dir = match &self.dir {
+            Some(d) if d.is_absolute() => d.clone(),
+            Some(d) => base.join(d),
+            None => base.to_path_buf(),
         };
         let prototxt = self.prototxt.clone().unwrap_or_else(|| PathBuf::from("deploy.prototxt"));
         Ok((ModelRef::Caffe(CaffeFiles { prototxt, weights: Some(weights), mean: Some(mean) }), dir))
@@ -366,7 +359,7 @@ fn yes() -> bool {
 }
 
 /// What to do with a single frame that cannot be decoded.
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum BadFrames {
     /// Stop with an error naming the frame (outputs so far are finalised).
@@ -399,39 +392,20 @@ pub struct RuntimeSection {
     pub bad_frames: BadFrames,
 }
 
-/// Command-line overrides of a pipeline file.
-#[derive(Debug, Clone, Default)]
-pub struct Overrides {
-    pub reference: Option<PathBuf>,
-    pub query: Option<PathBuf>,
-    pub ground_truth: Option<PathBuf>,
-    pub tolerance: Option<usize>,
-    pub output: Option<PathBuf>,
-    pub model: Option<String>,
-    /// The folder model files are read from (Caffe: prototxt, weights, mean).
-    pub model_dir: Option<PathBuf>,
-    pub topics: Vec<String>,
-    pub start: Option<f64>,
-    pub end: Option<f64>,
-    pub every: Option<usize>,
-    pub stamp: Option<StampSource>,
-    pub bad_frames: Option<BadFrames>,
-    pub cnn_mode: Option<CnnMode>,
-    pub copy_input: bool,
-    pub no_mcap: bool,
-    pub rerun_save: Option<PathBuf>,
-    pub rerun_connect: Option<String>,
-    pub rerun_spawn: bool,
-    pub no_rerun: bool,
-    /// Turn the sequence stage off (single-image answers only).
-    pub no_sequence: bool,
-    /// The sequence stage's lag instead of the pipeline's.
-    pub lag: Option<usize>,
+impl std::str::FromStr for BadFrames {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "fail" => Ok(BadFrames::Fail),
+            "skip" => Ok(BadFrames::Skip),
+            _ => Err(format!("{s:?} is not \"fail\" or \"skip\"")),
+        }
+    }
 }
 
 /// A resolved, checked pipeline.
 #[derive(Debug, Clone)]
-pub struct Pipeline {
+pub struct PipelineSettings {
     /// The file it came from (for messages), or a placeholder.
     pub source: PathBuf,
     pub reference: Option<PathBuf>,
@@ -459,6 +433,10 @@ pub struct Pipeline {
     pub output: PathBuf,
     pub selection: Selection,
     pub runtime: Options,
+    /// `[runtime] cnn_mode` and the workers the file sets (0: automatic), from which
+    /// `runtime` follows.
+    pub cnn_mode: CnnMode,
+    pub workers: [usize; 5],
     pub write_mcap: bool,
     pub attention: bool,
     pub copy_input: bool,
@@ -484,20 +462,20 @@ impl GroundTruthSpec {
     }
 }
 
-impl Pipeline {
+impl PipelineSettings {
     /// Reads and resolves a pipeline file.
-    pub fn load(path: &Path, ov: &Overrides) -> Result<Pipeline> {
+    pub fn load(path: &Path) -> Result<PipelineSettings> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let file: PipelineFile =
             toml::from_str(&text).map_err(|e| Error::Config { path: path.to_path_buf(), reason: e.to_string() })?;
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
         let base = if base.as_os_str().is_empty() { PathBuf::from(".") } else { base };
-        Self::resolve(file, path, &base, ov)
+        Self::resolve(file, path, &base)
     }
 
-    /// Resolves parsed contents: file paths relative to `base`, overrides as given
-    /// (relative to the working directory).
-    pub fn resolve(file: PipelineFile, source: &Path, base: &Path, ov: &Overrides) -> Result<Pipeline> {
+    /// Resolves parsed contents: file paths relative to `base`. The command line's
+    /// overrides are applied to the result ([`crate::overrides::Overrides::apply`]).
+    pub fn resolve(file: PipelineFile, source: &Path, base: &Path) -> Result<PipelineSettings> {
         let bad = |reason: String| Error::Config { path: source.to_path_buf(), reason };
         let rel = |p: &PathBuf| if p.is_absolute() { p.clone() } else { base.join(p) };
         if file.layers.is_empty() {
@@ -531,7 +509,7 @@ impl Pipeline {
                 )));
             }
         }
-        for (key, v) in [("start", ov.start.or(file.input.start)), ("end", ov.end.or(file.input.end))] {
+        for (key, v) in [("start", file.input.start), ("end", file.input.end)] {
             if let Some(v) = v.filter(|v| !v.is_finite() || *v < 0.0) {
                 return Err(bad(format!("[input] {key} must be a finite number of seconds, 0 or more, got {v}")));
             }
@@ -544,14 +522,12 @@ impl Pipeline {
                 return Err(bad(format!("[model] input_size {h}x{w} is outside 16..4096")));
             }
         }
-        let ground_truth = match (ov.ground_truth.as_ref(), ov.tolerance, &file.ground_truth) {
-            (Some(p), _, _) => Some(GroundTruthSpec::File(p.clone())),
-            (None, Some(t), _) => Some(GroundTruthSpec::Tolerance(t)),
-            (None, None, GroundTruthSection { file: Some(_), tolerance: Some(_) }) => {
+        let ground_truth = match &file.ground_truth {
+            GroundTruthSection { file: Some(_), tolerance: Some(_) } => {
                 return Err(bad("[ground_truth] has both file and tolerance; keep one".into()))
             }
-            (None, None, GroundTruthSection { file: Some(p), .. }) => Some(GroundTruthSpec::File(rel(p))),
-            (None, None, GroundTruthSection { tolerance: Some(t), .. }) => Some(GroundTruthSpec::Tolerance(*t)),
+            GroundTruthSection { file: Some(p), .. } => Some(GroundTruthSpec::File(rel(p))),
+            GroundTruthSection { tolerance: Some(t), .. } => Some(GroundTruthSpec::Tolerance(*t)),
             _ => None,
         };
         let codebook = match file.vlad.codebook.as_str() {
@@ -576,28 +552,24 @@ impl Pipeline {
                 return Err(bad("[index] nprobe, candidates and pq_bytes must be at least 1".into()));
             }
         }
-        let (model, model_base) = file.model.resolve(base, ov).map_err(bad)?;
-        let bad_frames = ov.bad_frames.unwrap_or(rt.bad_frames);
-        let runtime = Options::new(
-            ov.cnn_mode.unwrap_or(rt.cnn_mode),
-            [rt.decoders, rt.cnn, rt.regions, rt.vlad, rt.cnn_threads],
-            bad_frames == BadFrames::Skip,
-        );
-        let every = ov.every.or(file.input.every).unwrap_or(1);
+        let (model, model_base) = file.model.resolve(base).map_err(bad)?;
+        let workers = [rt.decoders, rt.cnn, rt.regions, rt.vlad, rt.cnn_threads];
+        let runtime = Options::new(rt.cnn_mode, workers, rt.bad_frames == BadFrames::Skip);
+        let every = file.input.every.unwrap_or(1);
         if every == 0 {
             return Err(bad("[input] every must be at least 1".into()));
         }
         let selection = Selection {
-            topics: if ov.topics.is_empty() { file.input.topics.clone() } else { ov.topics.clone() },
-            start_s: ov.start.or(file.input.start),
-            end_s: ov.end.or(file.input.end),
+            topics: file.input.topics.clone(),
+            start_s: file.input.start,
+            end_s: file.input.end,
             every,
-            stamp: ov.stamp.or(file.input.stamp).unwrap_or_default(),
+            stamp: file.input.stamp.unwrap_or_default(),
         };
-        Ok(Pipeline {
+        Ok(PipelineSettings {
             source: source.to_path_buf(),
-            reference: ov.reference.clone().or_else(|| file.input.reference.as_ref().map(rel)),
-            query: ov.query.clone().or_else(|| file.input.query.as_ref().map(rel)),
+            reference: file.input.reference.as_ref().map(rel),
+            query: file.input.query.as_ref().map(rel),
             model,
             base: model_base,
             input_size: file.model.input_size,
@@ -613,23 +585,18 @@ impl Pipeline {
             ground_truth,
             top_k: file.matching.top_k,
             storage: file.matching.storage,
-            output: ov
-                .output
-                .clone()
-                .or_else(|| file.output.dir.as_ref().map(rel))
-                .unwrap_or_else(|| base.join("camal-out")),
+            output: file.output.dir.as_ref().map(rel).unwrap_or_else(|| base.join("camal-out")),
             selection,
             runtime,
-            write_mcap: file.output.mcap && !ov.no_mcap,
+            cnn_mode: rt.cnn_mode,
+            workers,
+            write_mcap: file.output.mcap,
             attention: file.output.attention,
-            copy_input: file.output.copy_input || ov.copy_input,
-            rerun: rerun_targets(&file.rerun, ov, &rel),
-            sequence: match (ov.no_sequence, file.sequence) {
-                (true, _) | (false, None) => None,
-                (false, Some(mut s)) => {
-                    if let Some(lag) = ov.lag {
-                        s.lag = lag;
-                    }
+            copy_input: file.output.copy_input,
+            rerun: rerun_targets(&file.rerun, &rel),
+            sequence: match file.sequence {
+                None => None,
+                Some(s) => {
                     s.validate().map_err(bad)?;
                     Some(s)
                 }
@@ -638,25 +605,9 @@ impl Pipeline {
     }
 }
 
-/// The Rerun sinks: the command line's replace the file's.
-fn rerun_targets(section: &RerunSection, ov: &Overrides, rel: &dyn Fn(&PathBuf) -> PathBuf) -> Vec<RerunTarget> {
-    if ov.no_rerun {
-        return Vec::new();
-    }
+/// The file's Rerun sinks (the command line's replace them).
+fn rerun_targets(section: &RerunSection, rel: &dyn Fn(&PathBuf) -> PathBuf) -> Vec<RerunTarget> {
     let connect = |u: &str| RerunTarget::Connect((!u.is_empty()).then(|| u.to_string()));
-    let mut cli = Vec::new();
-    if let Some(p) = &ov.rerun_save {
-        cli.push(RerunTarget::Save(p.clone()));
-    }
-    if let Some(u) = &ov.rerun_connect {
-        cli.push(connect(u));
-    }
-    if ov.rerun_spawn {
-        cli.push(RerunTarget::Spawn);
-    }
-    if !cli.is_empty() {
-        return cli;
-    }
     let mut v = Vec::new();
     if let Some(p) = &section.save {
         v.push(RerunTarget::Save(rel(p)));

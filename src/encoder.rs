@@ -57,7 +57,7 @@ impl EncoderSettings<'_> {
 
 /// Everything encoders share: the built network and the region settings.
 #[derive(Debug)]
-pub struct EncoderSpec {
+pub struct EncoderNetwork {
     pub network: Network,
     pub input: InputSpec,
     pub layers: Vec<LayerSetting>,
@@ -70,14 +70,14 @@ pub struct EncoderSpec {
     pub model_identity: String,
 }
 
-impl EncoderSpec {
+impl EncoderNetwork {
     /// Builds the network for `layers` at `input_size` (the model's own if None).
     pub fn new(
         model: &Model,
         layers: &[LayerSetting],
         n: usize,
         input_size: Option<[usize; 2]>,
-    ) -> Result<EncoderSpec> {
+    ) -> Result<EncoderNetwork> {
         let mut input = model.spec.input.clone();
         if let Some([h, w]) = input_size {
             input.height = h;
@@ -95,7 +95,7 @@ impl EncoderSpec {
         layers: &[LayerSetting],
         n: usize,
         model_identity: String,
-    ) -> Result<EncoderSpec> {
+    ) -> Result<EncoderNetwork> {
         let layer_ids = layers.iter().map(|l| network.layer_id(&l.name)).collect::<Result<Vec<_>>>()?;
         let shapes: Vec<Shape> = layer_ids.iter().map(|&id| network.shape_of(id)).collect();
         let dim = shapes[0].c;
@@ -118,7 +118,7 @@ impl EncoderSpec {
                 )));
             }
         }
-        Ok(EncoderSpec { network, input, layers: layers.to_vec(), layer_ids, shapes, n, dim, model_identity })
+        Ok(EncoderNetwork { network, input, layers: layers.to_vec(), layer_ids, shapes, n, dim, model_identity })
     }
 
     /// Rows per frame: N per layer.
@@ -188,7 +188,7 @@ impl EncoderSpec {
         }
     }
 
-    /// The region layers' activations in `features` (as [`EncoderSpec::cnn`] fills
+    /// The region layers' activations in `features` (as [`EncoderNetwork::cnn`] fills
     /// it), one `channels x height x width` view per layer.
     pub fn layer_views<'a>(&self, features: &'a [f32]) -> Vec<ndarray::ArrayView3<'a, f32>> {
         let mut at = 0;
@@ -220,7 +220,7 @@ impl EncoderSpec {
 /// stage functions on separate workers.
 #[derive(Debug)]
 pub struct Encoder {
-    spec: Arc<EncoderSpec>,
+    spec: Arc<EncoderNetwork>,
     ws: Workspace,
     extractors: Vec<RegionExtractor>,
     features: Vec<f32>,
@@ -231,7 +231,7 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    pub fn new(spec: Arc<EncoderSpec>) -> Encoder {
+    pub fn new(spec: Arc<EncoderNetwork>) -> Encoder {
         let ws = spec.network.workspace();
         Encoder {
             spec,
@@ -250,7 +250,7 @@ impl Encoder {
         self.threads = threads.max(1);
     }
 
-    pub fn spec(&self) -> &EncoderSpec {
+    pub fn spec(&self) -> &EncoderNetwork {
         &self.spec
     }
 
@@ -331,7 +331,7 @@ mod tests {
         let net = Network::build(&hn, &mut zoo::RandomWeights::new(&hn, 3), 227, 227, &["conv4".to_string()]).unwrap();
         let layers =
             [LayerSetting { name: "conv3".into(), scale: 1.0 }, LayerSetting { name: "conv4".into(), scale: 1.0 }];
-        let spec = EncoderSpec::from_network(net, hn.input.clone(), &layers, 50, "random".into()).unwrap();
+        let spec = EncoderNetwork::from_network(net, hn.input.clone(), &layers, 50, "random".into()).unwrap();
         let rgb: Vec<u8> = (0..64 * 48 * 3).map(|i| ((i * 7919) % 251) as u8).collect();
         let mut ws = spec.network.workspace();
         let mut features = Vec::new();

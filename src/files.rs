@@ -9,6 +9,24 @@
 //! - [`DirLock`] is an exclusive lock on an output directory, so two runs cannot write
 //!   the same files at once.
 
+/// The names of the files camal writes in an output directory, in one place.
+pub mod names {
+    /// The reference database (the map) when none is named.
+    pub const DATABASE: &str = "reference.camaldb";
+    /// The extension of the IVF-PQ index beside a database.
+    pub const INDEX_EXTENSION: &str = "camalidx";
+    /// The codebook trained on the reference traverse, cached.
+    pub const CODEBOOK: &str = "codebook.safetensors";
+    /// The projection learned on the reference traverse, cached.
+    pub const PROJECTION: &str = "projection.safetensors";
+    /// Every query's answer, one row each.
+    pub const MATCHES: &str = "matches.csv";
+    /// The run's metrics and timing.
+    pub const SUMMARY: &str = "summary.json";
+    /// The answers, timing and heatmaps as an MCAP log.
+    pub const RESULTS: &str = "results.mcap";
+}
+
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};

@@ -235,6 +235,21 @@ pub struct Matched<'a, T> {
     pub ms: f64,
 }
 
+/// What a [`BlockMatcher`] scores its queries against: one of three modes.
+#[derive(Debug, Default)]
+pub enum Search {
+    /// Every reference of the database given to `push` and `flush`, exactly (one GEMM
+    /// per block of queries).
+    #[default]
+    Exact,
+    /// The candidates an approximate index finds, re-ranked exactly.
+    Index(Arc<Index>, SearchParams),
+    /// A map held as shards (the database given to `push` and `flush` then only names
+    /// the references: see [`Database::catalog`]): with `params`, searched by their
+    /// indexes ([`search_shards`]), else scored in full, shard by shard.
+    Shards { shards: Vec<Shard>, params: Option<SearchParams> },
+}
+
 /// The matcher stage of a stream: queries arrive one by one and are scored in blocks
 /// (GEMMs) against the database, then handed on in arrival order with their scores and
 /// top candidates. Buffers are reused from block to block.
@@ -245,11 +260,7 @@ pub struct BlockMatcher<T> {
     projection: Option<Arc<Projection>>,
     projected: Vec<f32>,
     scratch: Vec<f32>,
-    /// An approximate index: queries are scored against its candidates only.
-    index: Option<(Arc<Index>, SearchParams)>,
-    /// A map held as shards: scored shard by shard, answers merged.
-    shards: Vec<Shard>,
-    params: Option<SearchParams>,
+    search: Search,
     found: Vec<Vec<Candidate>>,
     top_k: usize,
     block: Vec<f32>,
@@ -268,9 +279,7 @@ impl<T> BlockMatcher<T> {
             projection: None,
             projected: Vec::new(),
             scratch: Vec::new(),
-            index: None,
-            shards: Vec::new(),
-            params: None,
+            search: Search::Exact,
             found: Vec::new(),
             top_k: top_k.max(1),
             block: Vec::new(),
@@ -288,20 +297,9 @@ impl<T> BlockMatcher<T> {
         self
     }
 
-    /// Queries are answered from the candidates `index` finds, re-ranked exactly,
-    /// instead of scored against every reference.
-    pub fn with_index(mut self, index: Option<(Arc<Index>, SearchParams)>) -> Self {
-        self.index = index;
-        self
-    }
-
-    /// The map is these shards (`db` given to `push` and `flush` then only names the
-    /// references: see [`Database::catalog`]); with `params`, they are searched by
-    /// their indexes ([`search_shards`]), else scored in full, shard by shard.
-    pub fn with_shards(mut self, shards: Vec<Shard>, params: Option<SearchParams>) -> Self {
-        self.index = None;
-        self.params = params;
-        self.shards = shards;
+    /// What queries are scored against (default: every reference, exactly).
+    pub fn with_search(mut self, search: Search) -> Self {
+        self.search = search;
         self
     }
 
@@ -345,20 +343,41 @@ impl<T> BlockMatcher<T> {
             None => &self.block,
         };
         let m = self.tags.len();
-        let sharded_search = !self.shards.is_empty() && self.params.is_some();
-        let searched = if sharded_search {
-            let (shards, params) = (&self.shards, self.params.unwrap_or_default());
-            Some(search_each(&mut self.found, queries, db.dim, m, &|q, scratch, cands, out| {
-                search_shards(shards, q, &params, scratch, cands, out)
-            }))
-        } else if let Some((index, params)) = &self.index {
-            Some(search_each(&mut self.found, queries, db.dim, m, &|q, scratch, cands, out| {
-                index.search(q, params, scratch, cands);
-                rerank(db, q, cands, out)
-            }))
-        } else {
-            None
+        let searched = match &self.search {
+            Search::Shards { shards, params: Some(params) } => {
+                Some(search_each(&mut self.found, queries, db.dim, m, &|q, scratch, cands, out| {
+                    search_shards(shards, q, params, scratch, cands, out)
+                }))
+            }
+            Search::Index(index, params) => {
+                Some(search_each(&mut self.found, queries, db.dim, m, &|q, scratch, cands, out| {
+                    index.search(q, params, scratch, cands);
+                    rerank(db, q, cands, out)
+                }))
+            }
+            Search::Shards { shards, params: None } => {
+                // Full rows, shard by shard into their columns: the same scores as one
+                // database of every row.
+                let total: usize = shards.iter().map(|s| s.db.len()).sum();
+                self.scores.resize(m * total, 0.0);
+                let mut part = Vec::new();
+                let mut col = 0;
+                for s in shards {
+                    score_many(&s.db, queries, &mut part);
+                    let n = s.db.len();
+                    for q in 0..m {
+                        self.scores[q * total + col..q * total + col + n].copy_from_slice(&part[q * n..(q + 1) * n]);
+                    }
+                    col += n;
+                }
+                None
+            }
+            Search::Exact => {
+                score_many(db, queries, &mut self.scores);
+                None
+            }
         };
+        let candidates_only = searched.is_some();
         if let Some(result) = searched {
             self.scores.clear();
             if let Err(e) = result {
@@ -366,23 +385,6 @@ impl<T> BlockMatcher<T> {
                 self.tags.clear();
                 return Err(e.into());
             }
-        } else if !self.shards.is_empty() {
-            // Full rows, shard by shard into their columns: the same scores as one
-            // database of every row.
-            let total: usize = self.shards.iter().map(|s| s.db.len()).sum();
-            self.scores.resize(m * total, 0.0);
-            let mut part = Vec::new();
-            let mut col = 0;
-            for s in &self.shards {
-                score_many(&s.db, queries, &mut part);
-                let n = s.db.len();
-                for q in 0..m {
-                    self.scores[q * total + col..q * total + col + n].copy_from_slice(&part[q * n..(q + 1) * n]);
-                }
-                col += n;
-            }
-        } else {
-            score_many(db, queries, &mut self.scores);
         }
         let ms = t.elapsed().as_secs_f64() * 1e3 / m as f64;
         self.block.clear();
@@ -392,7 +394,7 @@ impl<T> BlockMatcher<T> {
             if first_error.is_some() {
                 continue;
             }
-            let result = if self.index.is_some() || sharded_search {
+            let result = if candidates_only {
                 let c = &self.found[i];
                 done(Matched { tag, scores: &[], candidates: c, top: &c[..self.top_k.min(c.len())], ms })
             } else {

@@ -5,13 +5,13 @@
 //! source -> decode xD -> cnn xC -> regions xR -> vlad xV -> re-order -> sink
 //! ```
 //!
-//! One [`Item`] per frame carries everything the stages fill in (pixels, activations,
+//! One [`EncodedFrame`] per frame carries everything the stages fill in (pixels, activations,
 //! regions, descriptor, times); items are recycled through a pool, so in steady state
 //! no stage allocates. Bounded channels give backpressure: memory stays flat whatever
 //! the length of the log. The first error (or an interrupt) stops the source; what is
 //! in flight drains; the sink receives every frame before the failing one, and the
 //! error comes back after them. Matching, the sequence stage and the outputs run on
-//! the caller's thread, in the sink (see `commands::match_`).
+//! the caller's thread, in the sink (see `matching`).
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -21,7 +21,7 @@ use std::time::Instant;
 use crossbeam_channel::{bounded, Receiver, Sender};
 
 use crate::cnn::Workspace;
-use crate::encoder::EncoderSpec;
+use crate::encoder::EncoderNetwork;
 use crate::error::{Error, Result};
 use crate::regions::{LayerRegions, RegionExtractor};
 use crate::source::{decode, Frame, FrameSource, RawFrame};
@@ -52,7 +52,7 @@ pub enum Product {
 
 /// One frame on its way through the stages; delivered to the sink in input order.
 #[derive(Debug, Default)]
-pub struct Item {
+pub struct EncodedFrame {
     /// Position among the frames the source emitted (0-based).
     pub seq: usize,
     pub frame: Frame,
@@ -88,7 +88,7 @@ pub struct Options {
 }
 
 /// How the CNN stage spends the cores.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum CnnMode {
     /// One single-threaded CNN worker per core, each on its own frame: the most frames
@@ -100,6 +100,17 @@ pub enum CnnMode {
     /// One CNN worker whose convolutions use every core: each frame's features come
     /// soonest (one frame's latency, as for a live robot), at fewer frames per second.
     Latency,
+}
+
+impl std::str::FromStr for CnnMode {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "throughput" => Ok(CnnMode::Throughput),
+            "latency" => Ok(CnnMode::Latency),
+            _ => Err(format!("{s:?} is not \"throughput\" or \"latency\"")),
+        }
+    }
 }
 
 impl Default for Options {
@@ -133,11 +144,11 @@ impl Options {
 }
 
 /// What a pass runs over and what it produces.
-pub struct Pass<'a> {
+pub struct EncodePass<'a> {
     pub source: &'a dyn FrameSource,
     /// Which of the source's frames to read, by index.
     pub keep: &'a (dyn Fn(usize) -> bool + Sync),
-    pub spec: Arc<EncoderSpec>,
+    pub spec: Arc<EncoderNetwork>,
     pub product: Product,
 }
 
@@ -157,7 +168,7 @@ pub struct Stats {
     pub wall_s: f64,
 }
 
-fn waited(item: &mut Item) {
+fn waited(item: &mut EncodedFrame) {
     if let Some(t) = item.sent.take() {
         item.times.queued += ms(t);
     }
@@ -168,13 +179,13 @@ fn waited(item: &mut Item) {
 fn stage<'s, S, I, W>(
     s: &'s std::thread::Scope<'s, '_>,
     workers: usize,
-    rx: Receiver<Item>,
-    tx: Sender<Item>,
+    rx: Receiver<EncodedFrame>,
+    tx: Sender<EncodedFrame>,
     init: I,
     work: W,
 ) where
     I: Fn() -> S + Sync + Send + 's,
-    W: Fn(&mut S, &mut Item) -> Result<()> + Sync + Send + 's,
+    W: Fn(&mut S, &mut EncodedFrame) -> Result<()> + Sync + Send + 's,
     S: 's,
 {
     let init = Arc::new(init);
@@ -204,12 +215,12 @@ fn stage<'s, S, I, W>(
 /// Returns after every delivered frame; a source, stage or sink error (or an
 /// interrupt) comes back then.
 pub fn run(
-    pass: Pass<'_>,
+    pass: EncodePass<'_>,
     opts: &Options,
-    mut sink: impl FnMut(&Item) -> Result<()>,
+    mut sink: impl FnMut(&EncodedFrame) -> Result<()>,
     events: &mut dyn FnMut(Event<'_>),
 ) -> Result<Stats> {
-    let Pass { source, keep, spec, product } = pass;
+    let EncodePass { source, keep, spec, product } = pass;
     let interrupt = opts.interrupt;
     let start = Instant::now();
     let stop = AtomicBool::new(false);
@@ -218,12 +229,12 @@ pub fn run(
     // rows: megabytes), so the channels hold about one item per worker downstream: enough
     // to keep each stage fed, and memory flat.
     let depth = (opts.decoders + opts.cnn + opts.regions + opts.vlad).max(2);
-    let (pool_tx, pool_rx) = bounded::<Item>(4 * depth);
-    let (job_tx, job_rx) = bounded::<Item>(depth);
-    let (dec_tx, dec_rx) = bounded::<Item>(depth);
-    let (cnn_tx, cnn_rx) = bounded::<Item>(depth);
-    let (reg_tx, reg_rx) = bounded::<Item>(depth);
-    let (out_tx, out_rx) = bounded::<Item>(depth);
+    let (pool_tx, pool_rx) = bounded::<EncodedFrame>(4 * depth);
+    let (job_tx, job_rx) = bounded::<EncodedFrame>(depth);
+    let (dec_tx, dec_rx) = bounded::<EncodedFrame>(depth);
+    let (cnn_tx, cnn_rx) = bounded::<EncodedFrame>(depth);
+    let (reg_tx, reg_rx) = bounded::<EncodedFrame>(depth);
+    let (out_tx, out_rx) = bounded::<EncodedFrame>(depth);
 
     let mut first_error: Option<Error> = None;
     let mut delivered = 0usize;
@@ -259,7 +270,7 @@ pub fn run(
             job_rx,
             dec_tx,
             || (),
-            |_, item: &mut Item| {
+            |_, item: &mut EncodedFrame| {
                 let t = Instant::now();
                 let raw = item.raw.take().expect("source sets raw");
                 decode(&raw, &mut item.frame)?;
@@ -272,7 +283,7 @@ pub fn run(
         let threads = opts.cnn_threads.max(1);
         stage(s, opts.cnn, dec_rx, cnn_tx, move || spec_c.network.workspace(), {
             let spec = spec.clone();
-            move |ws: &mut Workspace, item: &mut Item| {
+            move |ws: &mut Workspace, item: &mut EncodedFrame| {
                 let t = Instant::now();
                 let f = &item.frame;
                 spec.cnn(ws, &f.rgb, f.width, f.height, threads, &mut item.features);
@@ -283,7 +294,7 @@ pub fn run(
 
         stage(s, opts.regions, cnn_rx, reg_tx, Vec::new, {
             let spec = spec.clone();
-            move |ex: &mut Vec<RegionExtractor>, item: &mut Item| {
+            move |ex: &mut Vec<RegionExtractor>, item: &mut EncodedFrame| {
                 let t = Instant::now();
                 spec.regions(ex, &item.features, &mut item.layers, &mut item.rows);
                 item.times.regions = ms(t);
@@ -293,7 +304,7 @@ pub fn run(
 
         stage(s, opts.vlad, reg_rx, out_tx, VladEncoder::new, {
             let product = product.clone();
-            move |enc: &mut VladEncoder, item: &mut Item| {
+            move |enc: &mut VladEncoder, item: &mut EncodedFrame| {
                 if let Product::Descriptor(cb) = &product {
                     let t = Instant::now();
                     item.descriptor.resize(cb.descriptor_len(), 0.0);
@@ -306,7 +317,7 @@ pub fn run(
 
         // The sink: re-order, deliver, recycle.
         let fatal = |e: &Error| !(opts.skip_bad_frames && matches!(e, Error::Image { .. } | Error::Message { .. }));
-        let mut pending: BTreeMap<usize, Item> = BTreeMap::new();
+        let mut pending: BTreeMap<usize, EncodedFrame> = BTreeMap::new();
         let mut next = 0usize;
         for mut item in out_rx {
             waited(&mut item);
@@ -382,7 +393,7 @@ mod tests {
         }
     }
 
-    fn spec() -> Arc<EncoderSpec> {
+    fn spec() -> Arc<EncoderNetwork> {
         let input = InputSpec {
             height: 16,
             width: 16,
@@ -410,7 +421,7 @@ mod tests {
         };
         let network = Network::build(&net, &mut Ones, 16, 16, &["c".to_string()]).unwrap();
         let layers = [LayerSetting { name: "c".into(), scale: 1.0 }];
-        Arc::new(EncoderSpec::from_network(network, input, &layers, 5, "tiny".into()).unwrap())
+        Arc::new(EncoderNetwork::from_network(network, input, &layers, 5, "tiny".into()).unwrap())
     }
 
     /// `n` frames as files in a temporary folder; those in `bad` are not images.
@@ -482,11 +493,11 @@ mod tests {
     fn run_pass(
         src: &Frames,
         opts: &Options,
-        mut on_item: impl FnMut(&Item) -> Result<()>,
+        mut on_item: impl FnMut(&EncodedFrame) -> Result<()>,
     ) -> (Vec<usize>, usize, Result<Stats>) {
         let mut seen = Vec::new();
         let mut skipped = 0;
-        let pass = Pass { source: src, keep: &|_| true, spec: spec(), product: Product::Rows };
+        let pass = EncodePass { source: src, keep: &|_| true, spec: spec(), product: Product::Rows };
         let res = run(
             pass,
             opts,

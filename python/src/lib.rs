@@ -11,9 +11,9 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use camal::commands::match_::{match_encoded, match_log, EncodedFrame};
-use camal::commands::Job;
-use camal::config::Overrides;
+use camal::job::Job;
+use camal::matching::{match_encoded, match_log, EncodedElsewhere};
+use camal::overrides::Overrides;
 use camal::database::{Database as Db, Storage};
 use camal::encoder::Encoder as StageEncoder;
 use camal::eval::{evaluate as eval_metrics, GroundTruth};
@@ -36,39 +36,23 @@ fn err(e: camal::Error) -> PyErr {
     CamalError::new_err(e.to_string())
 }
 
-/// The pipeline-file overrides the CLI takes, as keyword arguments.
-fn overrides(kw: Option<&Bound<'_, PyDict>>) -> PyResult<Overrides> {
-    let mut ov = Overrides::default();
-    let Some(kw) = kw else { return Ok(ov) };
-    for (k, v) in kw.iter() {
-        let key: String = k.extract()?;
-        match key.as_str() {
-            "reference" => ov.reference = Some(v.extract::<PathBuf>()?),
-            "query" => ov.query = Some(v.extract::<PathBuf>()?),
-            "ground_truth" => ov.ground_truth = Some(v.extract::<PathBuf>()?),
-            "tolerance" => ov.tolerance = Some(v.extract()?),
-            "output" => ov.output = Some(v.extract::<PathBuf>()?),
-            "model" => ov.model = Some(v.extract()?),
-            "topics" => ov.topics = v.extract()?,
-            "start" => ov.start = Some(v.extract()?),
-            "end" => ov.end = Some(v.extract()?),
-            "every" => ov.every = Some(v.extract()?),
-            "stamp" => {
-                ov.stamp = Some(match v.extract::<String>()?.as_str() {
-                    "log-time" | "log_time" => StampSource::LogTime,
-                    "header" => StampSource::Header,
-                    s => return Err(PyValueError::new_err(format!("stamp must be \"log-time\" or \"header\", not {s:?}"))),
-                })
-            }
-            "no_sequence" => ov.no_sequence = v.extract()?,
-            "lag" => ov.lag = Some(v.extract()?),
-            other => {
-                return Err(PyTypeError::new_err(format!(
-                    "unknown override {other:?} (reference, query, ground_truth, tolerance, output, model, topics, start, end, every, stamp, no_sequence, lag)"
-                )))
-            }
+/// The pipeline-file overrides the CLI takes, as keyword arguments: the same
+/// [`Overrides`] type, through serde (paths may be `str` or `os.PathLike`).
+fn overrides(py: Python<'_>, kw: Option<&Bound<'_, PyDict>>) -> PyResult<Overrides> {
+    let mut ov = match kw {
+        None => Overrides::default(),
+        Some(kw) => {
+            let fspath = py.import("os")?.getattr("fspath")?;
+            let args = pyo3::types::PyDict::new(py);
+            args.set_item("default", fspath)?;
+            let json: String = py.import("json")?.call_method("dumps", (kw,), Some(&args))?.extract()?;
+            serde_json::from_str(&json).map_err(|e| {
+                let e = e.to_string();
+                let what = if e.starts_with("unknown field") { "unknown override" } else { "override" };
+                PyTypeError::new_err(format!("{what}: {e}"))
+            })?
         }
-    }
+    };
     // A library call never records to Rerun.
     ov.no_rerun = true;
     Ok(ov)
@@ -126,7 +110,7 @@ impl Pipeline {
     #[staticmethod]
     #[pyo3(signature = (path, **overrides_))]
     fn load(py: Python<'_>, path: PathBuf, overrides_: Option<&Bound<'_, PyDict>>) -> PyResult<Pipeline> {
-        let ov = overrides(overrides_)?;
+        let ov = overrides(py, overrides_)?;
         let job = py.allow_threads(|| Job::open(&path, &ov)).map_err(err)?;
         Ok(Pipeline { job: Arc::new(job), path, overrides: ov })
     }
@@ -168,7 +152,7 @@ impl Pipeline {
         let job = job.with_output(dir);
         py.allow_threads(|| {
             job.output_dir()?;
-            camal::commands::index::write_map(&job, &mut db, &path, shards)
+            camal::map::write_map(&job, &mut db, &path, shards)
         })
         .map_err(err)
     }
@@ -193,7 +177,7 @@ impl Pipeline {
             let rt = &mut job.pipeline.runtime;
             (rt.cnn, rt.cnn_threads, rt.decoders, rt.regions, rt.vlad) = (1, c.max(1), 1, 1, 1);
         }
-        let paths = databases.unwrap_or_else(|| vec![job.pipeline.output.join("reference.camaldb")]);
+        let paths = databases.unwrap_or_else(|| vec![camal::map::default_database(&job.pipeline.output)]);
         let outcome = py.allow_threads(|| match_log(job, &paths, &results)).map_err(err)?;
         summary_of(py, outcome)
     }
@@ -235,8 +219,8 @@ impl Pipeline {
                 return Err(PyValueError::new_err(format!("times must be ({n}, 3), got {:?}", t.dim())));
             }
         }
-        let frames: Vec<EncodedFrame> = (0..n)
-            .map(|i| EncodedFrame {
+        let frames: Vec<EncodedElsewhere> = (0..n)
+            .map(|i| EncodedElsewhere {
                 index: frame_indices.as_ref().map_or(i, |f| f[i]),
                 stamp_ns: stamps_ns[i],
                 name: names.as_ref().map_or(String::new(), |v| v[i].clone()),
@@ -251,7 +235,7 @@ impl Pipeline {
             .collect();
         let flat: Vec<f32> = descriptors.as_array().iter().copied().collect();
         let job = py.allow_threads(|| self.job(|ov| ov.query = Some(query.clone()))).map_err(err)?;
-        let paths = databases.unwrap_or_else(|| vec![job.pipeline.output.join("reference.camaldb")]);
+        let paths = databases.unwrap_or_else(|| vec![camal::map::default_database(&job.pipeline.output)]);
         let outcome = py.allow_threads(|| match_encoded(job, &paths, &results, &frames, &flat)).map_err(err)?;
         summary_of(py, outcome)
     }

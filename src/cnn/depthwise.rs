@@ -12,12 +12,10 @@
 
 use rayon::prelude::*;
 
-use super::ops::{Conv, Shape};
+use super::conv::{Conv, OutPtr, Shape};
 use super::spec::Activation;
-use super::OutPtr;
 
-/// Channels per block: one AVX register of f32.
-pub const LANES: usize = 8;
+pub use super::conv::LANES;
 
 /// The most threads a depthwise layer uses (each needs its own buffer).
 const MAX_THREADS: usize = 16;
@@ -157,7 +155,7 @@ fn block(
 }
 
 /// The tallest kernel (rows) of the direct kernel.
-pub(super) const MAX_K: usize = super::ops::MAX_TAPS;
+pub(super) const MAX_K: usize = super::conv::MAX_TAPS;
 
 /// A depthwise convolution's weights and bias as vectors over blocks of 8 channels,
 /// packed once when the network is built: per block, one vector per tap, then the

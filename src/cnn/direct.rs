@@ -24,9 +24,8 @@
 
 use rayon::prelude::*;
 
-use super::ops::{Conv, Shape};
+use super::conv::{Conv, Direct, OutPtr, Shape};
 use super::spec::Activation;
-use super::OutPtr;
 
 /// Input channels per block of the blocked layout: one AVX register of f32.
 const LANES: usize = 8;
@@ -52,21 +51,6 @@ pub fn available() -> bool {
     }
     #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma")))]
     false
-}
-
-/// A convolution prepared for the direct kernel, for the input shape it was built for.
-#[derive(Debug, Clone)]
-pub(crate) struct Direct {
-    input: Shape,
-    blocked: bool,
-    /// The padded input's rows and columns.
-    rows: usize,
-    cols: usize,
-    /// The tap offsets (floats from a tile's first position in its group's padded
-    /// input), in the order the weights are packed.
-    taps: Vec<u32>,
-    /// Per tile of 16 output channels, per tap, the 16 weights.
-    weights: Vec<f32>,
 }
 
 /// The direct kernel's form of `conv` for input `x`, where it applies: the kernel is

@@ -21,10 +21,9 @@
 
 use rayon::prelude::*;
 
+use super::conv::{Conv, OutPtr, Shape};
 use super::depthwise::{self, LANES, MAX_K};
-use super::ops::{Conv, Shape};
 use super::spec::Activation;
-use super::OutPtr;
 
 /// Expanded channels per microkernel tile: two vectors, two depthwise blocks.
 const GROUP: usize = 2 * LANES;

@@ -7,6 +7,7 @@
 //! buffers on, so a pass works in a few buffers that stay in cache.
 
 pub mod caffe;
+mod conv;
 mod depthwise;
 pub mod direct;
 mod fused;
@@ -19,8 +20,8 @@ pub mod zoo;
 
 use std::collections::HashMap;
 
+pub use conv::Shape;
 pub use model::Model;
-pub use ops::Shape;
 pub use spec::{Activation, NetworkSpec};
 
 use crate::error::{Error, Result};
@@ -683,9 +684,3 @@ fn assign_buffers(input: Shape, nodes: &[Node], kept: Option<&Vec<ValueId>>) -> 
     }
     (slots, buffers)
 }
-
-/// A layer's output, written by several threads at once at disjoint places (their
-/// rows, channels or positions), each kernel justifying its writes where it makes them.
-pub(crate) struct OutPtr(pub(crate) *mut f32);
-// SAFETY: only used for disjoint writes, justified where they are made.
-unsafe impl Sync for OutPtr {}

@@ -7,74 +7,9 @@ use rayon::prelude::*;
 
 use super::spec::Activation;
 
-/// A CHW shape.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
-pub struct Shape {
-    pub c: usize,
-    pub h: usize,
-    pub w: usize,
-}
-
-impl Shape {
-    pub fn len(&self) -> usize {
-        self.c * self.h * self.w
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    pub fn plane(&self) -> usize {
-        self.h * self.w
-    }
-}
-
-impl std::fmt::Display for Shape {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}x{}x{}", self.c, self.h, self.w)
-    }
-}
-
-/// A convolution with its (batch-norm folded) weights.
-#[derive(Debug, Clone)]
-pub struct Conv {
-    pub in_c: usize,
-    pub out_c: usize,
-    pub kh: usize,
-    pub kw: usize,
-    pub sh: usize,
-    pub sw: usize,
-    /// top, left, bottom, right
-    pub pad: [usize; 4],
-    pub groups: usize,
-    /// `[out_c, in_c / groups, kh, kw]`, row-major: each output channel's filter is one
-    /// GEMM row.
-    pub weight: Vec<f32>,
-    pub bias: Vec<f32>,
-    pub act: Activation,
-    /// Depthwise only: the weights and bias as vectors over blocks of 8 channels
-    /// (`depthwise::pack_taps`), packed once at build.
-    pub(crate) taps: Vec<[f32; super::depthwise::LANES]>,
-    /// Where the direct kernel runs it: its taps and weights, packed once at build for
-    /// the input shape the network was built for.
-    pub(crate) direct: Option<Box<super::direct::Direct>>,
-}
+pub use super::conv::{Conv, Shape, MAX_TAPS};
 
 impl Conv {
-    pub fn out_shape(&self, x: Shape) -> Shape {
-        Shape {
-            c: self.out_c,
-            h: (x.h + self.pad[0] + self.pad[2] - self.kh) / self.sh + 1,
-            w: (x.w + self.pad[1] + self.pad[3] - self.kw) / self.sw + 1,
-        }
-    }
-
-    pub(crate) fn is_depthwise(&self) -> bool {
-        self.groups > 1 && self.groups == self.in_c && self.groups == self.out_c && self.kh * self.kw <= MAX_TAPS
-    }
-
-    pub(crate) fn is_pointwise(&self) -> bool {
-        self.kh == 1 && self.kw == 1 && self.sh == 1 && self.sw == 1 && self.pad == [0; 4]
-    }
-
     /// The kernel that runs this convolution: `depthwise` (channel blocks, direct),
     /// `direct` (register tiles over a padded copy of the input), `GEMM` (1x1), or
     /// `im2col + GEMM`.
@@ -322,10 +257,6 @@ unsafe impl Sync for SendPtr {}
 const EPILOGUE_FLOATS: usize = 1 << 16;
 /// Output planes below this many positions are split over the threads by columns.
 const SMALL_PLANE: usize = 512;
-
-/// The largest depthwise kernel (taps) the direct kernel ([`super::depthwise`])
-/// handles; larger ones go through im2col and GEMM.
-pub const MAX_TAPS: usize = 49;
 
 /// The output columns `lo..hi` whose input column `ox * stride + off` lies in `0..w`.
 fn valid_range(ow: usize, stride: usize, off: isize, w: usize) -> (usize, usize) {

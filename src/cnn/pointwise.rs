@@ -16,10 +16,9 @@
 
 use rayon::prelude::*;
 
+use super::conv::{Conv, OutPtr, Shape};
 use super::depthwise::LANES;
-use super::ops::{Conv, Shape};
 use super::spec::Activation;
-use super::OutPtr;
 
 /// The most positions per chunk: a multiple of both tiles' widths.
 const CHUNK: usize = 96;

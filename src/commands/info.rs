@@ -63,7 +63,7 @@ struct IndexInfo {
 /// Describes a database (and the index beside it), checking every row.
 fn map_info(args: &InfoArgs) -> Result<()> {
     let db = crate::database::Database::load(&args.log)?;
-    let ip = super::index::index_path(&args.log);
+    let ip = crate::map::index_path(&args.log);
     let index = if ip.exists() {
         let ix = crate::index::Index::load(&ip)?;
         Some(IndexInfo {

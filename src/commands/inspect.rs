@@ -6,13 +6,13 @@ use crate::cli::{ExportBenchArgs, InspectArgs};
 use crate::cnn::caffe;
 use crate::cnn::model::ModelRef;
 use crate::cnn::Model;
-use crate::config::{Overrides, Pipeline};
+use crate::config::PipelineSettings;
 use crate::error::{Error, Result};
 
 /// The model to list: a Caffe model's files, the named model, or (for the default name
 /// with `--pipeline`) the pipeline's model, as architecture only when its Caffe weights
 /// are not there.
-fn model(args: &InspectArgs, pipeline: Option<&Pipeline>) -> Result<Model> {
+fn model(args: &InspectArgs, pipeline: Option<&PipelineSettings>) -> Result<Model> {
     if let Some(files) = caffe::inspect_files(&args.model, args.prototxt.as_deref())? {
         return Model::caffe(&files, Path::new(""));
     }
@@ -34,7 +34,7 @@ fn model(args: &InspectArgs, pipeline: Option<&Pipeline>) -> Result<Model> {
 
 /// Runs the command.
 pub fn run(args: &InspectArgs) -> Result<()> {
-    let pipeline = args.pipeline.as_ref().map(|p| Pipeline::load(p, &Overrides::default())).transpose()?;
+    let pipeline = args.pipeline.as_ref().map(|p| PipelineSettings::load(p)).transpose()?;
     let model = model(args, pipeline.as_ref())?;
     let (mut h, mut w) = (model.spec.input.height, model.spec.input.width);
     if let Some(s) = &args.input_size {

@@ -1,12 +1,12 @@
 //! `camal vocab`: train a codebook and save it.
 
-use super::Job;
 use crate::cli::VocabArgs;
 use crate::error::Result;
+use crate::job::Job;
 
 /// Runs the command.
 pub fn run(args: &VocabArgs) -> Result<()> {
-    let job = Job::open(&args.pipeline, &args.overrides.to_config())?;
+    let job = Job::open(&args.pipeline, &args.overrides)?;
     let images = match &args.images {
         Some(p) => crate::source::open(p, &job.pipeline.selection)?,
         None => job.reference()?,

@@ -5,7 +5,7 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use super::QueryResult;
+use super::{Answer, References};
 use crate::error::{Error, Result};
 use crate::files::AtomicFile;
 
@@ -27,18 +27,17 @@ impl MatchesCsv {
     }
 
     /// Writes one query's row.
-    pub fn write(&mut self, r: &QueryResult, reference_stamps: &[i64]) -> Result<()> {
+    pub fn write(&mut self, r: &Answer, references: &References<'_>) -> Result<()> {
         let (best, image) = (r.best(), r.image_best());
         let refs: Vec<String> = r.top().iter().map(|c| c.reference.to_string()).collect();
         let scores: Vec<String> = r.top().iter().map(|c| format!("{:.6}", c.score)).collect();
-        let stamp = |i: usize| reference_stamps.get(i).copied().unwrap_or(-1);
         writeln!(
             self.w,
             "{},{},{},{},{:.6},{},{},{},{:.6}",
             r.query_index,
             r.query_stamp_ns,
             best.reference,
-            stamp(best.reference),
+            references.stamp(best.reference),
             best.score,
             refs.join(";"),
             scores.join(";"),

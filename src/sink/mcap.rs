@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use base64::Engine;
 use serde::Serialize;
 
+use super::{Answer, References};
 use crate::error::{Error, Result};
 use crate::source::McapLog;
 use crate::timing::FrameTimes;
@@ -129,6 +130,37 @@ impl McapSink {
     pub fn write_match(&mut self, m: &MatchMessage<'_>, log_time: u64) -> Result<()> {
         self.encode(m)?;
         self.write(self.match_ch, log_time)
+    }
+
+    /// Writes a query's answer (`/camal/match`) and its stage times (`/camal/timing`)
+    /// at the query frame's time; `correct` when there is ground truth.
+    pub fn write_answer(&mut self, a: &Answer, references: &References<'_>, correct: Option<bool>) -> Result<()> {
+        let log_time = a.query_stamp_ns.max(0) as u64;
+        let (best, image) = (a.best(), a.image_best());
+        let msg = MatchMessage {
+            query_index: a.query_index,
+            query_stamp_ns: a.query_stamp_ns,
+            source_topic: &a.source,
+            reference_index: best.reference,
+            reference_stamp_ns: references.stamp(best.reference),
+            reference_name: references.name(best.reference),
+            score: best.score,
+            top: a
+                .top()
+                .iter()
+                .map(|c| TopEntry {
+                    reference_index: c.reference,
+                    reference_stamp_ns: references.stamp(c.reference),
+                    score: c.score,
+                })
+                .collect(),
+            correct,
+            image_reference_index: image.reference,
+            image_score: image.score,
+            confidence: a.sequence.as_ref().map(|s| s.confidence),
+        };
+        self.write_match(&msg, log_time)?;
+        self.write_timing(&TimingMessage { query_index: a.query_index, times: &a.times }, log_time)
     }
 
     /// Writes a frame's stage times.

@@ -3,8 +3,10 @@
 //! with attention heatmaps from [`attention`]), the Rerun recordings ([`review`]),
 //! then evaluates and writes `summary.json` ([`summary`]) when the stream ends.
 //!
-//! The types shared by the writers live here: [`QueryResult`] (one query's answer),
-//! [`MatchView`] (what the review shows of it) and [`RerunTarget`].
+//! Every writer takes the same [`Answer`] (the matcher's, completed by the sequence
+//! stage) through [`Outputs::answer`], and makes its own record of it. The types
+//! shared by the writers live here: [`QueryFrame`] (a query's pictures),
+//! [`MatchView`] (what the review shows of an answer) and [`RerunTarget`].
 
 pub mod attention;
 pub mod csv;
@@ -18,10 +20,33 @@ pub mod summary;
 use std::path::PathBuf;
 
 pub use outputs::{Outcome, OutputPaths, Outputs, RunFacts};
+
+use crate::database::Database;
+use crate::eval::GroundTruth;
 pub use summary::{Quality, Summary};
 
+pub use crate::answer::{Answer, SequenceAnswer};
 use crate::matcher::Candidate;
+use crate::regions::LayerRegions;
+use crate::source::Frame;
 use crate::timing::FrameTimes;
+
+/// A query frame's pictures as it leaves the encoder: the image and its regions, for
+/// the review and the heatmaps.
+#[derive(Debug, Clone, Copy)]
+pub struct QueryFrame<'a> {
+    /// Position in the stream (the `frame` timeline).
+    pub seq: usize,
+    pub frame: &'a Frame,
+    /// The selected regions of each layer.
+    pub layers: &'a [LayerRegions],
+}
+
+/// Frames a second whose pictures a live recording gets.
+pub const LIVE_FPS: f64 = 15.0;
+
+/// Candidates shown in the strip under the images.
+pub const STRIP: usize = 5;
 
 /// Where a Rerun recording goes.
 #[derive(Debug, Clone, PartialEq)]
@@ -32,58 +57,6 @@ pub enum RerunTarget {
     Connect(Option<String>),
     /// Start the `rerun` viewer found on PATH and stream to it.
     Spawn,
-}
-
-/// The sequence stage's answer for one query.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SequenceAnswer {
-    /// The reference the robot is at.
-    pub reference: usize,
-    /// The probability that `reference` is right, in 0..1 (0.5 or more: confident).
-    pub confidence: f32,
-    /// Candidates ranked by the sequence belief, best first (scores are posterior
-    /// probabilities).
-    pub top: Vec<Candidate>,
-}
-
-/// One query's answer, as the outputs write it.
-#[derive(Debug, Clone, Default)]
-pub struct QueryResult {
-    /// Position in the stream (the `frame` timeline).
-    pub seq: usize,
-    /// The frame's index in its traverse.
-    pub query_index: usize,
-    pub query_stamp_ns: i64,
-    /// Topic or file name.
-    pub source: String,
-    pub times: FrameTimes,
-    /// The single-image candidates, best first (cosine scores).
-    pub image_top: Vec<Candidate>,
-    /// The sequence stage's answer, when it is on.
-    pub sequence: Option<SequenceAnswer>,
-}
-
-impl QueryResult {
-    /// The final answer's candidates: the sequence stage's when on, else the image's.
-    pub fn top(&self) -> &[Candidate] {
-        match &self.sequence {
-            Some(s) => &s.top,
-            None => &self.image_top,
-        }
-    }
-
-    /// The final answer and its score (the confidence with the sequence stage on).
-    pub fn best(&self) -> Candidate {
-        match &self.sequence {
-            Some(s) => Candidate { reference: s.reference, score: s.confidence },
-            None => self.image_top.first().copied().unwrap_or(Candidate { reference: 0, score: f32::NAN }),
-        }
-    }
-
-    /// The single-image best match.
-    pub fn image_best(&self) -> Candidate {
-        self.image_top.first().copied().unwrap_or(Candidate { reference: 0, score: f32::NAN })
-    }
 }
 
 /// One query's match, as the review shows it.
@@ -111,4 +84,59 @@ pub struct MatchView {
     /// right (when there is ground truth).
     pub top: Vec<(Candidate, Option<bool>)>,
     pub times: FrameTimes,
+}
+
+impl MatchView {
+    /// What the review shows of an answer (`references`: the reference traverse's
+    /// length, for the ground truth's middle reference).
+    pub fn of(a: &Answer, gt: Option<&GroundTruth>, references: usize) -> MatchView {
+        let best = a.best();
+        let top = a.top();
+        let right = |r: usize| gt.map(|g| g.is_correct(a.query_index, r));
+        MatchView {
+            seq: a.seq,
+            query_index: a.query_index,
+            stamp_ns: a.query_stamp_ns,
+            best: best.reference,
+            score: best.score,
+            runner_up: top.get(1).map_or(f32::NAN, |c| c.score),
+            correct: right(best.reference),
+            confidence: a.sequence.as_ref().map(|s| s.confidence),
+            truth: gt.and_then(|g| g.truth(a.query_index, references)),
+            image_best: a.sequence.as_ref().map(|_| a.image_best().reference),
+            top: top.iter().take(STRIP).map(|c| (*c, right(c.reference))).collect(),
+            times: a.times,
+        }
+    }
+}
+
+/// The reference traverse as the writers name its frames: stamp and name by position
+/// in the traverse (a skipped frame has stamp -1 and no name).
+pub struct References<'a> {
+    db: &'a Database,
+    stamps: Vec<i64>,
+    rows: Vec<Option<usize>>,
+}
+
+impl<'a> References<'a> {
+    /// The references of a map.
+    pub fn of(db: &'a Database) -> References<'a> {
+        let mut stamps = vec![-1; db.traverse_len()];
+        let mut rows = vec![None; db.traverse_len()];
+        for row in 0..db.len() {
+            stamps[db.frame_index(row)] = db.stamps_ns[row];
+            rows[db.frame_index(row)] = Some(row);
+        }
+        References { db, stamps, rows }
+    }
+
+    /// The stamp of the reference at position `i` (-1: none).
+    pub fn stamp(&self, i: usize) -> i64 {
+        self.stamps.get(i).copied().unwrap_or(-1)
+    }
+
+    /// The name (topic or file) of the reference at position `i` ("" : none).
+    pub fn name(&self, i: usize) -> &str {
+        self.rows.get(i).copied().flatten().and_then(|row| self.db.names.get(row)).map_or("", String::as_str)
+    }
 }

@@ -6,14 +6,15 @@ use std::path::{Path, PathBuf};
 
 use super::attention::AttentionRenderer;
 use super::csv::MatchesCsv;
-use super::mcap::{MatchMessage, McapSink, TimingMessage, TopEntry};
-use super::review::Review;
-use super::{MatchView, Quality, QueryResult, Summary};
+use super::mcap::McapSink;
+use super::review::RerunRecordings;
+use super::{Answer, MatchView, Quality, QueryFrame, References, Summary};
 use crate::cnn::Shape;
 use crate::database::Database;
 use crate::error::{Error, Result};
 use crate::eval::{evaluate, GroundTruth, Metrics};
-use crate::pipeline::{Item, Stats};
+use crate::files::names;
+use crate::pipeline::Stats;
 use crate::source::McapLog;
 use crate::timing::Times;
 
@@ -68,20 +69,29 @@ struct Scored {
     image_best: f64,
 }
 
+impl Scored {
+    fn of(a: &Answer) -> Scored {
+        Scored {
+            query_index: a.query_index,
+            top: a.top().iter().map(|c| c.reference).collect(),
+            best: a.best().score as f64,
+            image_top: a.image_top.iter().map(|c| c.reference).collect(),
+            image_best: a.image_best().score as f64,
+        }
+    }
+}
+
 /// Every writer of a matching run. Answers arrive in frame order through
-/// [`Outputs::push`]; [`Outputs::finish`] evaluates and closes everything.
+/// [`Outputs::answer`]; [`Outputs::finish`] evaluates and closes everything.
 pub struct Outputs<'a> {
     db: &'a Database,
-    /// Reference stamps by position in the reference traverse (-1: a skipped frame).
-    stamps: Vec<i64>,
-    /// Database row by position in the reference traverse (None: a skipped frame).
-    rows: Vec<Option<usize>>,
+    references: References<'a>,
     gt: Option<GroundTruth>,
     dir: PathBuf,
     csv: MatchesCsv,
     mcap: Option<McapSink>,
     copy_input: Option<(PathBuf, Vec<String>)>,
-    review: Review,
+    review: RerunRecordings,
     attention: Option<(AttentionRenderer, Vec<u8>, Vec<Shape>)>,
     scored: Vec<Scored>,
     sequence_on: bool,
@@ -96,25 +106,18 @@ impl<'a> Outputs<'a> {
         db: &'a Database,
         gt: Option<GroundTruth>,
         shapes: &[Shape],
-        review: Review,
+        review: RerunRecordings,
     ) -> Result<Outputs<'a>> {
-        let csv = MatchesCsv::create(&paths.dir.join("matches.csv"))?;
+        let csv = MatchesCsv::create(&paths.dir.join(names::MATCHES))?;
         let mcap = match paths.mcap_metadata {
-            Some(meta) => Some(McapSink::create(&paths.dir.join("results.mcap"), meta)?),
+            Some(meta) => Some(McapSink::create(&paths.dir.join(names::RESULTS), meta)?),
             None => None,
         };
         let attention =
             (paths.attention && mcap.is_some()).then(|| (AttentionRenderer::new(), Vec::new(), shapes.to_vec()));
-        let mut stamps = vec![-1; db.traverse_len()];
-        let mut rows = vec![None; db.traverse_len()];
-        for row in 0..db.len() {
-            stamps[db.frame_index(row)] = db.stamps_ns[row];
-            rows[db.frame_index(row)] = Some(row);
-        }
         Ok(Outputs {
             db,
-            stamps,
-            rows,
+            references: References::of(db),
             gt,
             dir: paths.dir,
             csv,
@@ -129,12 +132,12 @@ impl<'a> Outputs<'a> {
     }
 
     /// A query frame as it leaves the pipeline: its image and attention.
-    pub fn query(&mut self, item: &Item) -> Result<()> {
-        self.review.query(item);
+    pub fn query(&mut self, q: &QueryFrame<'_>) -> Result<()> {
+        self.review.query(q);
         if let (Some((renderer, jpeg, shapes)), Some(m)) = (&mut self.attention, &mut self.mcap) {
-            let layers: Vec<_> = item.layers.iter().collect();
-            renderer.render_jpeg(&item.frame, &layers, shapes, jpeg)?;
-            m.write_attention(jpeg, item.frame.stamp_ns, "camera")?;
+            let layers: Vec<_> = q.layers.iter().collect();
+            renderer.render_jpeg(q.frame, &layers, shapes, jpeg)?;
+            m.write_attention(jpeg, q.frame.stamp_ns, "camera")?;
         }
         Ok(())
     }
@@ -159,80 +162,20 @@ impl<'a> Outputs<'a> {
         self.review.candidates(seq, candidates);
     }
 
-    /// A query's final answer (in frame order).
-    pub fn push(&mut self, r: &QueryResult) -> Result<()> {
-        let db = self.db;
-        self.csv.write(r, &self.stamps)?;
-        let best = r.best();
-        let image = r.image_best();
-        let correct = self.gt.as_ref().map(|g| g.is_correct(r.query_index, best.reference));
-        let stamps = &self.stamps;
-        let stamp = |i: usize| stamps.get(i).copied().unwrap_or(-1);
+    /// A query's final answer (in frame order): each writer makes its own record of it.
+    pub fn answer(&mut self, a: &Answer) -> Result<()> {
+        let gt = self.gt.as_ref();
+        let correct = gt.map(|g| g.is_correct(a.query_index, a.best().reference));
+        self.csv.write(a, &self.references)?;
         if let Some(m) = &mut self.mcap {
-            let log_time = r.query_stamp_ns.max(0) as u64;
-            let msg = MatchMessage {
-                query_index: r.query_index,
-                query_stamp_ns: r.query_stamp_ns,
-                source_topic: &r.source,
-                reference_index: best.reference,
-                reference_stamp_ns: stamp(best.reference),
-                reference_name: self
-                    .rows
-                    .get(best.reference)
-                    .copied()
-                    .flatten()
-                    .and_then(|row| db.names.get(row))
-                    .map_or("", String::as_str),
-                score: best.score,
-                top: r
-                    .top()
-                    .iter()
-                    .map(|c| TopEntry {
-                        reference_index: c.reference,
-                        reference_stamp_ns: stamp(c.reference),
-                        score: c.score,
-                    })
-                    .collect(),
-                correct,
-                image_reference_index: image.reference,
-                image_score: image.score,
-                confidence: r.sequence.as_ref().map(|s| s.confidence),
-            };
-            m.write_match(&msg, log_time)?;
-            m.write_timing(&TimingMessage { query_index: r.query_index, times: &r.times }, log_time)?;
+            m.write_answer(a, &self.references, correct)?;
         }
         if self.review.is_active() {
-            let gt = self.gt.as_ref();
-            let view = MatchView {
-                seq: r.seq,
-                query_index: r.query_index,
-                stamp_ns: r.query_stamp_ns,
-                best: best.reference,
-                score: best.score,
-                runner_up: r.top().get(1).map(|c| c.score).unwrap_or(f32::NAN),
-                correct,
-                confidence: r.sequence.as_ref().map(|s| s.confidence),
-                truth: gt.and_then(|g| g.truth(r.query_index, db.traverse_len())),
-                image_best: r.sequence.as_ref().map(|_| image.reference),
-                top: r
-                    .top()
-                    .iter()
-                    .take(super::review::STRIP)
-                    .map(|c| (*c, gt.map(|g| g.is_correct(r.query_index, c.reference))))
-                    .collect(),
-                times: r.times,
-            };
-            self.review.matched(&view);
+            self.review.matched(&MatchView::of(a, gt, self.db.traverse_len()));
         }
-        self.sequence_on |= r.sequence.is_some();
-        self.scored.push(Scored {
-            query_index: r.query_index,
-            top: r.top().iter().map(|c| c.reference).collect(),
-            best: best.score as f64,
-            image_top: r.image_top.iter().map(|c| c.reference).collect(),
-            image_best: image.score as f64,
-        });
-        self.times.push(&r.times);
+        self.sequence_on |= a.sequence.is_some();
+        self.scored.push(Scored::of(a));
+        self.times.push(&a.times);
         Ok(())
     }
 
@@ -296,7 +239,7 @@ impl<'a> Outputs<'a> {
             curves.push(("single images", &m.curve, m.auc_pr));
         }
         let review_done = std::mem::take(&mut self.review).finish(&curves, &summary.markdown());
-        summary.write(&self.dir.join("summary.json"))?;
+        summary.write(&self.dir.join(names::SUMMARY))?;
         review_done?;
         csv_done?;
         mcap_done?;

@@ -16,12 +16,13 @@ use std::sync::Arc;
 #[cfg(feature = "rerun")]
 use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 
-use super::{MatchView, RerunTarget};
+#[cfg(feature = "rerun")]
+use super::LIVE_FPS;
+use super::{MatchView, QueryFrame, RerunTarget};
 use crate::cnn::Shape;
 use crate::error::Result;
 use crate::eval::PrCurve;
 use crate::matcher::Candidate;
-use crate::pipeline::Item;
 #[cfg(feature = "rerun")]
 use crate::source;
 use crate::source::FrameSource;
@@ -29,14 +30,8 @@ use crate::source::FrameSource;
 #[cfg(feature = "rerun")]
 use super::rerun::{AttentionView, QueryView, References, RerunSink, Setup};
 
-/// Frames a second whose pictures a live recording gets.
-pub const LIVE_FPS: f64 = 15.0;
-
-/// Candidates shown in the strip under the images.
-pub const STRIP: usize = 5;
-
 /// What the review needs to know about a run before it starts.
-pub struct ReviewSetup<'a> {
+pub struct RecordingSetup<'a> {
     pub layer_names: &'a [String],
     pub shapes: &'a [Shape],
     /// About how many queries the drive has.
@@ -49,7 +44,7 @@ pub struct ReviewSetup<'a> {
 
 /// Zero or more open recordings.
 #[derive(Default)]
-pub struct Review {
+pub struct RerunRecordings {
     #[cfg(feature = "rerun")]
     workers: Vec<Worker>,
     #[cfg(feature = "rerun")]
@@ -124,7 +119,7 @@ impl Worker {
 
 #[cfg(feature = "rerun")]
 impl Drop for Worker {
-    /// A run that stopped without [`Review::finish`] still closes its recordings.
+    /// A run that stopped without [`RerunRecordings::finish`] still closes its recordings.
     fn drop(&mut self) {
         if let Some(Err(e)) = self.close() {
             eprintln!("warning: {e}");
@@ -186,12 +181,16 @@ fn run(
     Ok(thinned)
 }
 
-impl Review {
+impl RerunRecordings {
     /// Opens a recording per target, each on its own thread; reads the reference
     /// traverse once for the pictures of matched references.
-    pub fn open(targets: &[RerunTarget], reference: &dyn FrameSource, setup: ReviewSetup<'_>) -> Result<Review> {
+    pub fn open(
+        targets: &[RerunTarget],
+        reference: &dyn FrameSource,
+        setup: RecordingSetup<'_>,
+    ) -> Result<RerunRecordings> {
         if targets.is_empty() {
-            return Ok(Review::default());
+            return Ok(RerunRecordings::default());
         }
         #[cfg(feature = "rerun")]
         {
@@ -258,7 +257,7 @@ impl Review {
                     handle: Some(handle),
                 });
             }
-            Ok(Review {
+            Ok(RerunRecordings {
                 workers,
                 shapes: setup.shapes.to_vec(),
                 references: refs.len(),
@@ -275,7 +274,7 @@ impl Review {
             eprintln!(
                 "warning: no Rerun recording: this camal was built without the `rerun` feature (rebuild with default features)"
             );
-            Ok(Review::default())
+            Ok(RerunRecordings::default())
         }
     }
 
@@ -288,7 +287,7 @@ impl Review {
     }
 
     /// A query frame as it leaves the pipeline: its picture and attention.
-    pub fn query(&mut self, item: &Item) {
+    pub fn query(&mut self, item: &QueryFrame<'_>) {
         #[cfg(feature = "rerun")]
         if !self.workers.is_empty() {
             self.frames += 1;
@@ -321,8 +320,8 @@ impl Review {
     }
 
     #[cfg(feature = "rerun")]
-    fn fill(&mut self, item: &Item, q: &mut QueryView) {
-        let f = &item.frame;
+    fn fill(&mut self, item: &QueryFrame<'_>, q: &mut QueryView) {
+        let f = item.frame;
         q.seq = item.seq;
         q.index = f.index;
         q.stamp_ns = f.stamp_ns;

@@ -22,9 +22,21 @@ use crate::error::{Error, Result};
 pub enum StampSource {
     /// The message's log time.
     #[default]
+    #[serde(alias = "log-time")]
     LogTime,
     /// The image header's stamp (log time when the message has none).
     Header,
+}
+
+impl std::str::FromStr for StampSource {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "log-time" | "log_time" => Ok(StampSource::LogTime),
+            "header" => Ok(StampSource::Header),
+            _ => Err(format!("{s:?} is not \"log-time\" or \"header\"")),
+        }
+    }
 }
 
 /// Which messages of a log make the traverse.

@@ -23,7 +23,7 @@ use serde::Serialize;
 use crate::cli::BenchArgs;
 use crate::cnn::{zoo, Model, Network};
 use crate::database::Database;
-use crate::encoder::EncoderSpec;
+use crate::encoder::EncoderNetwork;
 use crate::encoder::LayerSetting;
 use crate::error::Result;
 use crate::pipeline::{CnnMode, Options};
@@ -147,7 +147,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     };
     eprintln!("default model ...");
     let model = Model::embedded()?;
-    let spec = Arc::new(EncoderSpec::new(&model, &layers(&["b9.dw", "b10.dw"], 30.0), 300, None)?);
+    let spec = Arc::new(EncoderNetwork::new(&model, &layers(&["b9.dw", "b10.dw"], 30.0), 300, None)?);
     let setup = Setup { frames: &frames, words: 128, peak, bandwidth, quick };
     models.push(bench_model("camal default (EfficientNet-Lite0 b9.dw + b10.dw)", spec.clone(), &setup)?);
 
@@ -155,7 +155,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let hn = zoo::hybridnet();
     let net =
         Network::build(&hn, &mut zoo::RandomWeights::new(&hn, zoo::BENCH_SEED), 227, 227, &["conv4".to_string()])?;
-    let hspec = Arc::new(EncoderSpec::from_network(
+    let hspec = Arc::new(EncoderNetwork::from_network(
         net,
         hn.input.clone(),
         &layers(&["conv3", "conv4"], 1.0),

@@ -12,7 +12,7 @@ use super::machine::{core_round_trip_ns, cpu_seconds};
 use super::{random_database, time_ms, Stat};
 use crate::cnn::preprocess::rgb_to_tensor;
 use crate::database::Storage;
-use crate::encoder::{Encoder, EncoderSpec};
+use crate::encoder::{Encoder, EncoderNetwork};
 use crate::error::{Error, Result};
 use crate::matcher;
 use crate::source::{self, Frame};
@@ -96,7 +96,7 @@ pub(super) struct Setup<'a> {
     pub(super) quick: bool,
 }
 
-pub(super) fn bench_model(name: &str, spec: Arc<EncoderSpec>, setup: &Setup) -> Result<ModelBench> {
+pub(super) fn bench_model(name: &str, spec: Arc<EncoderNetwork>, setup: &Setup) -> Result<ModelBench> {
     let Setup { frames, words, peak, bandwidth, quick } = *setup;
     let mut enc = Encoder::new(spec.clone());
     let cores = crate::pipeline::cores();

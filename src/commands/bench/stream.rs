@@ -7,10 +7,10 @@ use std::sync::Arc;
 use serde::Serialize;
 
 use super::random_database;
-use crate::encoder::EncoderSpec;
+use crate::encoder::EncoderNetwork;
 use crate::error::{Error, Result};
 use crate::matcher::{self, BlockMatcher, Matched};
-use crate::pipeline::{self, CnnMode, Options, Pass, Product};
+use crate::pipeline::{self, CnnMode, EncodePass, Options, Product};
 use crate::source::{self, Selection};
 use crate::timing::{FrameTimes, Times};
 use crate::vlad::Codebook;
@@ -36,7 +36,7 @@ pub struct StreamBench {
 
 pub(super) fn bench_stream(
     path: &Path,
-    spec: Arc<EncoderSpec>,
+    spec: Arc<EncoderNetwork>,
     mode: CnnMode,
     opts: Options,
     words: usize,
@@ -45,7 +45,7 @@ pub(super) fn bench_stream(
     // A codebook from the first frames' features, then the whole log through the
     // pipeline, matched in blocks against a database of the reference log's size.
     let mut rows = Vec::new();
-    let pass = Pass { source: &*log, keep: &|i| i < 8, spec: spec.clone(), product: Product::Rows };
+    let pass = EncodePass { source: &*log, keep: &|i| i < 8, spec: spec.clone(), product: Product::Rows };
     pipeline::run(
         pass,
         &opts,
@@ -75,7 +75,7 @@ pub(super) fn bench_stream(
         times.push(&t);
         Ok(())
     };
-    let pass = Pass { source: &*log, keep: &|_| true, spec: spec.clone(), product: Product::Descriptor(cb) };
+    let pass = EncodePass { source: &*log, keep: &|_| true, spec: spec.clone(), product: Product::Descriptor(cb) };
     let stats =
         pipeline::run(pass, &opts, |it| matcher.push(&db, &it.descriptor, it.times, &mut matched), &mut |_| {})?;
     matcher.flush(&db, &mut matched)?;

@@ -27,8 +27,7 @@ use rerun::{Color, RecordingStream};
 pub use plots::{pool_candidates, pool_row, SimMatrix};
 
 use super::attention::encode_jpeg;
-use super::review::STRIP;
-use super::{MatchView, RerunTarget as Target};
+use super::{MatchView, RerunTarget as Target, STRIP};
 use crate::cnn::Shape;
 use crate::error::{Error, Result};
 use crate::eval::PrCurve;
@@ -564,7 +563,7 @@ impl RerunSink {
             md += &format!(
                 "\n\n**{thinned} of {} frames were recorded without their pictures**, to keep up with the pipeline (a live recording gets pictures for at most {} frames a second). Scores, matches, failures and timing are complete.\n",
                 self.outcomes.len(),
-                super::review::LIVE_FPS
+                super::LIVE_FPS
             );
         }
         self.rec.log_static("eval/summary", &rerun::TextDocument::from_markdown(md)).map_err(rr_err)?;

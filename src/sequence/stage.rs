@@ -1,0 +1,81 @@
+//! The sequence stage in the query chain: each [`Answer`] from the matcher waits here
+//! until the filter's result for its frame is final (`lag` frames later), is completed
+//! with the stage's match, confidence and candidates, and goes on in frame order.
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use super::{Observation, SequenceMatcher, SequenceParams, SequenceResult};
+use crate::answer::{Answer, SequenceAnswer};
+use crate::error::Result;
+use crate::matcher::Candidate;
+
+/// The [`SequenceMatcher`] with the answers it has not completed yet.
+pub struct SequenceStage {
+    filter: SequenceMatcher,
+    waiting: VecDeque<Answer>,
+    results: Vec<SequenceResult>,
+    /// An index's candidates as the filter takes them.
+    sparse: Vec<(usize, f32)>,
+}
+
+impl SequenceStage {
+    /// The stage over `references` database rows, keeping `top_k` candidates;
+    /// `queue` answers may wait at once (the lag and a matcher block).
+    pub fn new(params: &SequenceParams, references: usize, top_k: usize, queue: usize) -> SequenceStage {
+        SequenceStage {
+            filter: SequenceMatcher::new(params, references, top_k),
+            waiting: VecDeque::with_capacity(params.lag + queue + 1),
+            results: Vec::new(),
+            sparse: Vec::new(),
+        }
+    }
+
+    /// A query's answer from the matcher, with its evidence: `scores` against every
+    /// database row, or (when empty) an index's `candidates`. Completed answers go to
+    /// `out` in frame order; `position` turns a database row into its position in the
+    /// reference traverse.
+    pub fn push(
+        &mut self,
+        mut answer: Answer,
+        scores: &[f32],
+        candidates: &[Candidate],
+        position: &dyn Fn(usize) -> usize,
+        out: &mut dyn FnMut(Answer) -> Result<()>,
+    ) -> Result<()> {
+        let t = Instant::now();
+        if scores.is_empty() {
+            self.sparse.clear();
+            self.sparse.extend(candidates.iter().map(|c| (c.reference, c.score)));
+            self.filter.push(Observation::Candidates(&self.sparse), &mut self.results);
+        } else {
+            self.filter.push(Observation::Row(scores), &mut self.results);
+        }
+        answer.times.sequence = crate::timing::ms_since(t);
+        self.waiting.push_back(answer);
+        self.emit(position, out)
+    }
+
+    /// The end of the stream: the last `lag` answers.
+    pub fn finish(
+        &mut self,
+        position: &dyn Fn(usize) -> usize,
+        out: &mut dyn FnMut(Answer) -> Result<()>,
+    ) -> Result<()> {
+        self.filter.finish(&mut self.results);
+        self.emit(position, out)
+    }
+
+    fn emit(&mut self, position: &dyn Fn(usize) -> usize, out: &mut dyn FnMut(Answer) -> Result<()>) -> Result<()> {
+        for r in self.results.drain(..) {
+            let Some(mut a) = self.waiting.pop_front() else { break };
+            a.sequence = Some(SequenceAnswer {
+                reference: position(r.reference),
+                confidence: r.confidence,
+                top: r.top.iter().map(|&(row, score)| Candidate { reference: position(row), score }).collect(),
+            });
+            out(a)?;
+        }
+        Ok(())
+    }
+}
