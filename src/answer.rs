@@ -3,8 +3,23 @@
 //! (its match, confidence and candidates), and every output writes it
 //! ([`crate::sink::Outputs::answer`]).
 
+use crate::error::Result;
 use crate::matcher::Candidate;
 use crate::timing::FrameTimes;
+
+/// Where a matching run's answers go, one per query in frame order: the outputs
+/// ([`crate::sink::Outputs`], every writer), or anything a library user collects
+/// them into (a closure). The sequence stage hands on each answer it completes to one.
+pub trait AnswerSink {
+    /// A query's final answer.
+    fn answer(&mut self, answer: &Answer) -> Result<()>;
+}
+
+impl<F: FnMut(&Answer) -> Result<()>> AnswerSink for F {
+    fn answer(&mut self, answer: &Answer) -> Result<()> {
+        self(answer)
+    }
+}
 
 /// The sequence stage's answer for one query.
 #[derive(Debug, Clone, PartialEq)]

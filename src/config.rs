@@ -293,14 +293,15 @@ pub struct IndexSection {
     pub candidates: usize,
 }
 
+// The defaults are the index's own, written once there.
 fn default_pq_bytes() -> usize {
-    64
+    crate::index::IndexParams::default().pq_bytes
 }
 fn default_nprobe() -> usize {
-    32
+    crate::index::SearchParams::default().nprobe
 }
 fn default_candidates() -> usize {
-    256
+    crate::index::SearchParams::default().candidates
 }
 
 #[derive(Debug, Clone, Deserialize, Default)]

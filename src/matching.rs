@@ -23,7 +23,7 @@ use crate::pipeline::Product;
 use crate::projection::Projection;
 use crate::sequence::SequenceStage;
 use crate::sink::review::{RecordingSetup, RerunRecordings};
-use crate::sink::{Answer, Outcome, OutputPaths, Outputs, QueryFrame, RunFacts};
+use crate::sink::{Answer, AnswerSink, Outcome, OutputPaths, Outputs, QueryFrame, RunFacts};
 use crate::timing::FrameTimes;
 use crate::vlad::Codebook;
 
@@ -296,7 +296,7 @@ impl AnswerChain<'_> {
         let outputs = &mut self.outputs;
         match &mut self.sequence {
             None => outputs.answer(&answer),
-            Some(s) => s.push(answer, scores, candidates, &|row| db.frame_index(row), &mut |a| outputs.answer(&a)),
+            Some(s) => s.push(answer, scores, candidates, &|row| db.frame_index(row), outputs),
         }
     }
 
@@ -306,7 +306,7 @@ impl AnswerChain<'_> {
         let outputs = &mut self.outputs;
         match &mut self.sequence {
             None => Ok(()),
-            Some(s) => s.finish(&|row| db.frame_index(row), &mut |a| outputs.answer(&a)),
+            Some(s) => s.finish(&|row| db.frame_index(row), outputs),
         }
     }
 }

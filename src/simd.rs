@@ -5,7 +5,7 @@
 
 /// Dot product.
 #[inline]
-pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut acc = [0f32; 8];
@@ -25,7 +25,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 
 /// Squared Euclidean distance.
 #[inline]
-pub fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut acc = [0f32; 8];
@@ -48,7 +48,7 @@ pub fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
 /// `src` is `rows x cols` row-major; `dst` becomes its transpose. 8x8 tiles
 /// transposed in AVX registers where the CPU has them (compilers do not vectorise a
 /// transpose), plain copies for the edges.
-pub fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+pub(crate) fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
     assert!(src.len() >= rows * cols && dst.len() >= rows * cols);
     #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
     let (r8, c8) = if crate::cpu::simd() { (rows / 8 * 8, cols / 8 * 8) } else { (0, 0) };

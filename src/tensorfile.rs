@@ -43,7 +43,7 @@ impl<T: bytemuck::Pod> std::ops::Deref for Slab<T> {
 
 impl<T: bytemuck::Pod> Slab<T> {
     /// The elements as a vector to change (a mapped slab is copied first).
-    pub fn to_mut(&mut self) -> &mut Vec<T> {
+    pub(crate) fn to_mut(&mut self) -> &mut Vec<T> {
         if let Slab::Mapped { .. } = self {
             *self = Slab::Owned(self.to_vec());
         }
@@ -54,14 +54,15 @@ impl<T: bytemuck::Pod> Slab<T> {
     }
 
     /// Whether the elements live in a mapped file.
-    pub fn is_mapped(&self) -> bool {
+    #[cfg(test)]
+    pub(crate) fn is_mapped(&self) -> bool {
         matches!(self, Slab::Mapped { .. })
     }
 }
 
 /// A slab over `len` elements at `offset` of `map`, or an owned copy where the file
 /// does not align them for `T`.
-pub fn slab<T: bytemuck::Pod>(map: &Arc<memmap2::Mmap>, offset: usize, len: usize) -> Slab<T> {
+pub(crate) fn slab<T: bytemuck::Pod>(map: &Arc<memmap2::Mmap>, offset: usize, len: usize) -> Slab<T> {
     let size = std::mem::size_of::<T>();
     match bytemuck::try_cast_slice::<u8, T>(&map[offset..offset + len * size]) {
         Ok(_) => Slab::Mapped { map: map.clone(), offset, len, of: PhantomData },
@@ -71,7 +72,7 @@ pub fn slab<T: bytemuck::Pod>(map: &Arc<memmap2::Mmap>, offset: usize, len: usiz
 
 /// An owned tensor read from, or to be written to, a tensor file.
 #[derive(Debug, Clone, PartialEq)]
-pub enum Tensor {
+pub(crate) enum Tensor {
     F32 {
         shape: Vec<usize>,
         data: Vec<f32>,
@@ -97,7 +98,7 @@ pub enum Tensor {
 
 impl Tensor {
     /// The tensor's shape.
-    pub fn shape(&self) -> &[usize] {
+    pub(crate) fn shape(&self) -> &[usize] {
         match self {
             Tensor::F32 { shape, .. }
             | Tensor::F16 { shape, .. }
@@ -129,7 +130,7 @@ impl Tensor {
 
 /// The contents of one tensor file: tensors by name plus string metadata.
 #[derive(Debug, Default, Clone)]
-pub struct TensorFile {
+pub(crate) struct TensorFile {
     pub tensors: HashMap<String, Tensor>,
     pub metadata: HashMap<String, String>,
 }
@@ -137,7 +138,7 @@ pub struct TensorFile {
 /// Which kind of file is being read, so errors say "not a valid codebook" rather than
 /// a generic parse failure.
 #[derive(Debug, Clone, Copy)]
-pub enum Kind {
+pub(crate) enum Kind {
     Model,
     Codebook,
     Projection,
@@ -149,7 +150,7 @@ pub enum Kind {
 
 impl Kind {
     /// Builds the error variant for this kind of file.
-    pub fn error(self, path: &Path, reason: impl Into<String>) -> Error {
+    pub(crate) fn error(self, path: &Path, reason: impl Into<String>) -> Error {
         let path = path.to_path_buf();
         let reason = reason.into();
         match self {
@@ -164,13 +165,13 @@ impl Kind {
 
 impl TensorFile {
     /// Reads a tensor file from disk.
-    pub fn read(path: &Path, kind: Kind) -> Result<Self> {
+    pub(crate) fn read(path: &Path, kind: Kind) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         Self::from_bytes(&bytes, path, kind)
     }
 
     /// Parses a tensor file already in memory; `path` names it in errors.
-    pub fn from_bytes(bytes: &[u8], path: &Path, kind: Kind) -> Result<Self> {
+    pub(crate) fn from_bytes(bytes: &[u8], path: &Path, kind: Kind) -> Result<Self> {
         let st = SafeTensors::deserialize(bytes).map_err(|e| kind.error(path, e.to_string()))?;
         let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| kind.error(path, e.to_string()))?;
         let mut tensors = HashMap::new();
@@ -191,7 +192,7 @@ impl TensorFile {
     }
 
     /// Serialises to safetensors bytes.
-    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+    pub(crate) fn to_bytes(&self) -> Result<Vec<u8>> {
         let mut views = Vec::with_capacity(self.tensors.len());
         for (name, t) in &self.tensors {
             let view = TensorView::new(t.dtype(), t.shape().to_vec(), t.bytes())
@@ -204,12 +205,12 @@ impl TensorFile {
 
     /// Writes atomically (temporary file then rename), so an interrupted write never
     /// leaves a half-written database that a later run would trust.
-    pub fn write(&self, path: &Path) -> Result<()> {
+    pub(crate) fn write(&self, path: &Path) -> Result<()> {
         crate::files::write_atomic(path, &self.to_bytes()?)
     }
 
     /// Takes an f32 tensor out, checking its rank.
-    pub fn take_f32(&mut self, name: &str, rank: usize, path: &Path, kind: Kind) -> Result<(Vec<usize>, Vec<f32>)> {
+    pub(crate) fn take_f32(&mut self, name: &str, rank: usize, path: &Path, kind: Kind) -> Result<(Vec<usize>, Vec<f32>)> {
         match self.tensors.remove(name) {
             Some(Tensor::F32 { shape, data }) if shape.len() == rank => Ok((shape, data)),
             Some(t) => {
@@ -221,7 +222,7 @@ impl TensorFile {
     }
 
     /// Takes an i64 tensor out.
-    pub fn take_i64(&mut self, name: &str, path: &Path, kind: Kind) -> Result<Vec<i64>> {
+    pub(crate) fn take_i64(&mut self, name: &str, path: &Path, kind: Kind) -> Result<Vec<i64>> {
         match self.tensors.remove(name) {
             Some(Tensor::I64 { data, .. }) => Ok(data),
             Some(t) => Err(kind.error(path, format!("tensor {name:?} should be i64, found shape {:?}", t.shape()))),
@@ -230,7 +231,7 @@ impl TensorFile {
     }
 
     /// A metadata value, or an error naming the missing key.
-    pub fn meta(&self, key: &str, path: &Path, kind: Kind) -> Result<&str> {
+    pub(crate) fn meta(&self, key: &str, path: &Path, kind: Kind) -> Result<&str> {
         self.metadata
             .get(key)
             .map(String::as_str)

@@ -15,18 +15,21 @@ use camal::job::Job;
 use camal::matching::{match_encoded, match_log, EncodedElsewhere};
 use camal::overrides::Overrides;
 use camal::database::{Database as Db, Storage};
+use camal::matcher::Candidate;
 use camal::encoder::Encoder as StageEncoder;
 use camal::eval::{evaluate as eval_metrics, GroundTruth};
 use camal::projection::Projection;
 use camal::sink::attention::AttentionRenderer;
 use camal::source::messages::{classify, decode};
-use camal::source::{Frame, StampSource};
+use camal::source::Frame;
 use camal::timing::FrameTimes;
 use camal::vlad::Codebook;
 use pyo3::pybacked::PyBackedBytes;
+use pyo3_stub_gen::derive::{gen_stub_pyclass, gen_stub_pyfunction, gen_stub_pymethods};
+use pyo3_stub_gen::{define_stub_info_gatherer, module_variable};
 
-pyo3::create_exception!(
-    _camal,
+pyo3_stub_gen::create_exception!(
+    camal._camal,
     CamalError,
     pyo3::exceptions::PyException,
     "An error of camal, with the CLI's message."
@@ -38,7 +41,7 @@ fn err(e: camal::Error) -> PyErr {
 
 /// The pipeline-file overrides the CLI takes, as keyword arguments: the same
 /// [`Overrides`] type, through serde (paths may be `str` or `os.PathLike`).
-fn overrides(py: Python<'_>, kw: Option<&Bound<'_, PyDict>>) -> PyResult<Overrides> {
+fn parse_overrides(py: Python<'_>, kw: Option<&Bound<'_, PyDict>>) -> PyResult<Overrides> {
     let mut ov = match kw {
         None => Overrides::default(),
         Some(kw) => {
@@ -59,7 +62,8 @@ fn overrides(py: Python<'_>, kw: Option<&Bound<'_, PyDict>>) -> PyResult<Overrid
 }
 
 /// A pipeline file, resolved with overrides, with its model loaded.
-#[pyclass(module = "camal", frozen)]
+#[gen_stub_pyclass]
+#[pyclass(module = "camal._camal", frozen)]
 struct Pipeline {
     job: Arc<Job>,
     /// What it was loaded from, for the jobs of its own that writing calls open.
@@ -102,15 +106,19 @@ fn check_len(what: &str, len: Option<usize>, n: usize) -> PyResult<()> {
     }
 }
 
+#[gen_stub_pymethods]
 #[pymethods]
 impl Pipeline {
-    /// Loads a pipeline file; keyword arguments override it as the CLI's options do
-    /// (reference, query, ground_truth, tolerance, output, model, topics, start, end,
-    /// every, stamp, no_sequence, lag).
+    /// Loads a pipeline file; keyword arguments override it as the CLI's options do,
+    /// through the same type (`camal::Overrides`): reference, query, ground_truth,
+    /// tolerance, output, model, model_dir, topics, start, end, every, stamp
+    /// ("log-time" or "header"), bad_frames ("fail" or "skip"), cnn_mode ("throughput"
+    /// or "latency"), copy_input, no_mcap, no_sequence, lag. A library call never
+    /// records to Rerun.
     #[staticmethod]
-    #[pyo3(signature = (path, **overrides_))]
-    fn load(py: Python<'_>, path: PathBuf, overrides_: Option<&Bound<'_, PyDict>>) -> PyResult<Pipeline> {
-        let ov = overrides(py, overrides_)?;
+    #[pyo3(signature = (path, **overrides))]
+    fn load(py: Python<'_>, path: PathBuf, overrides: Option<&Bound<'_, PyDict>>) -> PyResult<Pipeline> {
+        let ov = parse_overrides(py, overrides)?;
         let job = py.allow_threads(|| Job::open(&path, &ov)).map_err(err)?;
         Ok(Pipeline { job: Arc::new(job), path, overrides: ov })
     }
@@ -339,7 +347,8 @@ impl EncoderState {
 
 /// A pipeline's encoder: images in, descriptors out, with the CLI's stages and
 /// numerics.
-#[pyclass(module = "camal")]
+#[gen_stub_pyclass]
+#[pyclass(module = "camal._camal")]
 struct Encoder {
     inner: std::sync::Mutex<EncoderState>,
 }
@@ -356,6 +365,7 @@ fn frame_of(view: ArrayView3<'_, u8>) -> PyResult<Frame> {
     Ok(Frame { width: w, height: h, rgb, ..Frame::default() })
 }
 
+#[gen_stub_pymethods]
 #[pymethods]
 impl Encoder {
     /// Encodes images: a uint8 array `(N, H, W, 3)`, or a list of `(H, W, 3)` arrays of
@@ -420,6 +430,7 @@ impl Encoder {
 /// ROS 1 and ROS 2 `sensor_msgs` Image and CompressedImage, Foxglove RawImage and
 /// CompressedImage in protobuf or JSON. `schema_encoding` defaults to the one that goes
 /// with `message_encoding` (cdr: ros2msg, ros1: ros1msg, protobuf, json: jsonschema).
+#[gen_stub_pyfunction]
 #[pyfunction]
 #[pyo3(signature = (schema_name, message_encoding, data, schema_encoding=None))]
 fn decode_image<'py>(
@@ -452,6 +463,7 @@ fn decode_image<'py>(
 /// Decodes an image file's bytes (PNG or JPEG, as in an image folder) to RGB8
 /// `(H, W, 3)` with the decoder the CLI uses (EXIF orientation applied); `name` names
 /// the file in errors.
+#[gen_stub_pyfunction]
 #[pyfunction]
 #[pyo3(signature = (data, name="image"))]
 fn decode_image_file<'py>(py: Python<'py>, data: &[u8], name: &str) -> PyResult<Bound<'py, PyArray3<u8>>> {
@@ -468,11 +480,13 @@ type SearchResult<'py> = (Bound<'py, PyArray2<i64>>, Bound<'py, PyArray2<f32>>);
 
 /// A reference database (a map): descriptors of reference frames with their stamps and
 /// names. Opened files are memory-mapped; rows are checked before they are searched.
-#[pyclass(module = "camal", frozen)]
+#[gen_stub_pyclass]
+#[pyclass(module = "camal._camal", frozen)]
 struct Database {
     db: Arc<Db>,
 }
 
+#[gen_stub_pymethods]
 #[pymethods]
 impl Database {
     /// Opens a database file written by `camal index` (or `Database.save`),
@@ -607,6 +621,7 @@ impl Database {
 /// references, and the ground truth as a `tolerance` (frames either side) or `truth`
 /// (per query, its correct references). Returns a dict: `recall_at` {1, 5, 10},
 /// `auc_pr`, `extended_precision`, and the curve (`precision`, `recall`).
+#[gen_stub_pyfunction]
 #[pyfunction]
 #[pyo3(signature = (top, best_scores, references, tolerance=None, truth=None))]
 fn evaluate<'py>(
@@ -641,6 +656,65 @@ fn evaluate<'py>(
     Ok(d)
 }
 
+/// The order in which `camal` reads frames known only by their stamps (ns; -1 for an
+/// image folder's) and names (topics or file names), such as the rows a distributed
+/// reader returned in no particular order: by log time, ties by name (a folder: by
+/// file name). Returns the frames' positions in that order.
+#[gen_stub_pyfunction]
+#[pyfunction]
+fn frame_order(stamps_ns: Vec<i64>, names: Vec<String>) -> PyResult<Vec<usize>> {
+    check_len("names", Some(names.len()), stamps_ns.len())?;
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
+    Ok(camal::source::frame_order(&stamps_ns, &names))
+}
+
+/// Each query's `k` best references over the shards of one map (written by
+/// `Pipeline.write_map(..., shards=N)`), merged exactly: the same indices and scores as
+/// one database holding every shard's rows (ties to the lower reference), as
+/// `camal match` merges them.
+#[gen_stub_pyfunction]
+#[pyfunction]
+#[pyo3(signature = (shards, queries, k=10))]
+fn search_shards<'py>(
+    py: Python<'py>,
+    shards: Vec<PyRef<'py, Database>>,
+    queries: PyReadonlyArray2<'py, f32>,
+    k: usize,
+) -> PyResult<SearchResult<'py>> {
+    let q = queries.as_array();
+    let (m, dim) = q.dim();
+    if let Some(s) = shards.iter().find(|s| s.db.dim != dim) {
+        return Err(PyValueError::new_err(format!("queries have {dim} dimensions, a shard {}", s.db.dim)));
+    }
+    let dbs: Vec<Arc<Db>> = shards.iter().map(|s| s.db.clone()).collect();
+    let k = k.min(dbs.iter().map(|d| d.len()).sum());
+    let flat: Vec<f32> = q.iter().copied().collect();
+    let merged = py.allow_threads(|| {
+        let found: Vec<Vec<Vec<Candidate>>> = dbs
+            .iter()
+            .map(|db| {
+                let mut f = camal::matcher::match_all(db, &flat, k.min(db.len()));
+                for c in f.iter_mut().flatten() {
+                    c.reference = db.frame_index(c.reference);
+                }
+                f
+            })
+            .collect();
+        (0..m)
+            .map(|i| camal::matcher::merge(&found.iter().map(|f| &f[i][..]).collect::<Vec<_>>(), k))
+            .collect::<Vec<_>>()
+    });
+    let mut idx = Array2::<i64>::from_elem((m, k), -1);
+    let mut sc = Array2::<f32>::from_elem((m, k), f32::NAN);
+    for (i, cands) in merged.iter().enumerate() {
+        for (j, c) in cands.iter().enumerate().take(k) {
+            idx[[i, j]] = c.reference as i64;
+            sc[[i, j]] = c.score;
+        }
+    }
+    Ok((idx.into_pyarray(py), sc.into_pyarray(py)))
+}
+
 #[pymodule]
 fn _camal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     // Keeps camal's CPU check (it runs when the module is loaded) linked in.
@@ -652,6 +726,23 @@ fn _camal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(decode_image, m)?)?;
     m.add_function(wrap_pyfunction!(decode_image_file, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(frame_order, m)?)?;
+    m.add_function(wrap_pyfunction!(search_shards, m)?)?;
+    // What `camal.ray` reads, as the CLI reads it.
+    m.add("IMAGE_SCHEMAS", camal::source::IMAGE_SCHEMAS.to_vec())?;
+    let extensions: Vec<String> = camal::source::IMAGE_EXTENSIONS
+        .iter()
+        .flat_map(|e| [e.to_string(), e.to_ascii_uppercase()])
+        .collect();
+    m.add("IMAGE_EXTENSIONS", extensions)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
+
+module_variable!("camal._camal", "IMAGE_SCHEMAS", Vec<String>);
+module_variable!("camal._camal", "IMAGE_EXTENSIONS", Vec<String>);
+module_variable!("camal._camal", "__version__", String);
+
+// The type stubs (`python/camal/_camal.pyi`) are generated from these signatures and
+// doc comments: `cargo run -p camal-python --bin stub_gen`.
+define_stub_info_gatherer!(stub_info);

@@ -35,14 +35,14 @@ fn per_thread(conv: &Conv, x: Shape) -> usize {
 }
 
 /// Scratch floats a depthwise layer needs.
-pub fn scratch_len(conv: &Conv, x: Shape) -> usize {
+pub(crate) fn scratch_len(conv: &Conv, x: Shape) -> usize {
     per_thread(conv, x) * conv.out_shape(x).h.min(MAX_THREADS)
 }
 
 /// Where a layer's input comes from and its output goes: CHW, or blocked
 /// (`[block][position][8]`, see [`super::pointwise`]).
 #[derive(Clone, Copy, Debug, Default)]
-pub struct BlockedIo {
+pub(crate) struct BlockedIo {
     pub input: bool,
     pub output: bool,
 }
@@ -57,7 +57,7 @@ pub struct BlockedIo {
 /// projection after reads the band's positions where they were written. On two cores
 /// that the host keeps apart, every value one thread writes and the other reads crosses
 /// between them.
-pub fn forward(
+pub(crate) fn forward(
     conv: &Conv,
     x: &[f32],
     xs: Shape,

@@ -31,7 +31,7 @@ const GROUP: usize = 2 * LANES;
 const TILE: usize = 6;
 /// The deepest expansion fused: the `gemm` crate sums deeper products in blocks, whose
 /// order this kernel would have to follow.
-pub const MAX_DEPTH: usize = 512;
+pub(crate) const MAX_DEPTH: usize = 512;
 /// Floats of all ring buffers together (512 KiB: this machine's L2).
 const RING_FLOATS: usize = 1 << 17;
 /// The largest two padded planes computed group by group (32 KiB: L1).
@@ -44,7 +44,7 @@ const MAX_THREADS: usize = 16;
 /// A pointwise convolution's weights packed for the microkernel: `[group][k][16]`
 /// (zero past the channels), and its bias padded to whole groups.
 #[derive(Debug, Clone)]
-pub struct Expansion {
+pub(crate) struct Expansion {
     channels: usize,
     k: usize,
     weight: Vec<f32>,
@@ -55,7 +55,7 @@ pub struct Expansion {
 impl Expansion {
     /// Packs pointwise `conv` for fusion, where this CPU runs the microkernel and the
     /// depth is within [`MAX_DEPTH`]; None otherwise.
-    pub fn new(conv: &Conv) -> Option<Expansion> {
+    pub(crate) fn new(conv: &Conv) -> Option<Expansion> {
         if !available() || !conv.is_pointwise() || conv.groups != 1 || conv.in_c > MAX_DEPTH || conv.in_c == 0 {
             return None;
         }
@@ -115,7 +115,7 @@ fn per_thread(e: &Expansion, dw: &Conv, es: Shape) -> usize {
 /// Scratch floats of the fused layer for expansion `e` of shape `es`: every block's
 /// ring (one set per thread where threads may split the rows, [`row_split`]), and each
 /// thread's own buffers.
-pub fn scratch_len(e: &Expansion, dw: &Conv, es: Shape) -> usize {
+pub(crate) fn scratch_len(e: &Expansion, dw: &Conv, es: Shape) -> usize {
     let (_, ring, by_group) = rings(e, dw, es);
     let (_, cols) = depthwise::padded(dw, es, dw.out_shape(es));
     let groups = es.c.div_ceil(GROUP);
@@ -139,7 +139,7 @@ fn row_split(os: Shape, threads: usize, by_group: bool) -> Option<usize> {
 /// Depthwise `dw` of the expansion `e` of CHW `x` (shape `xs`) into `out`: CHW, or
 /// blocked (`[block][position][8]`, for [`super::pointwise`]) when `blocked`.
 #[allow(clippy::too_many_arguments)]
-pub fn forward(
+pub(crate) fn forward(
     e: &Expansion,
     dw: &Conv,
     x: &[f32],

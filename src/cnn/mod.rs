@@ -9,9 +9,12 @@
 pub mod caffe;
 mod conv;
 mod depthwise;
+// The kernels are public only for the numerics tests and benchmarks.
+#[doc(hidden)]
 pub mod direct;
 mod fused;
 pub mod model;
+#[doc(hidden)]
 pub mod ops;
 mod pointwise;
 pub mod preprocess;

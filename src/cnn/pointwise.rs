@@ -30,7 +30,7 @@ const MAX_THREADS: usize = 16;
 /// A pointwise convolution's weights packed for the tiles: per tile of 16 (or 8)
 /// output channels, `[k][16]` (or `[k][8]`), and its bias padded to whole blocks.
 #[derive(Debug, Clone)]
-pub struct Blocked {
+pub(crate) struct Blocked {
     m: usize,
     k: usize,
     /// Tiles: (first output channel, vectors of 8 channels: 2 or 1).
@@ -43,7 +43,7 @@ pub struct Blocked {
 impl Blocked {
     /// Packs pointwise `conv` for a blocked input, where this CPU runs the tiles, the
     /// channels come in whole blocks of 8 and the depth is within the fused one's.
-    pub fn new(conv: &Conv) -> Option<Blocked> {
+    pub(crate) fn new(conv: &Conv) -> Option<Blocked> {
         if !super::fused::available()
             || !conv.is_pointwise()
             || conv.groups != 1
@@ -65,7 +65,7 @@ impl Blocked {
     }
 
     /// Scratch floats: per thread, a chunk's sums and a short tile's input.
-    pub fn scratch_len(&self) -> usize {
+    pub(crate) fn scratch_len(&self) -> usize {
         MAX_THREADS * self.own()
     }
 
@@ -77,7 +77,7 @@ impl Blocked {
 
 /// `p` of blocked `x` (shape `xs`, channels in whole blocks of 8) into CHW `out`, plus
 /// CHW `residual` where given (a residual sum fused into the projection).
-pub fn forward(
+pub(crate) fn forward(
     p: &Blocked,
     x: &[f32],
     xs: Shape,

@@ -108,7 +108,7 @@ impl RandomWeights {
 impl RandomWeights {
     /// A camal model file holding `spec` and these weights, so other tools (the peer
     /// benchmark) can run the very network `camal bench` times.
-    pub fn model_file(&self, spec: &NetworkSpec, provenance: &str) -> crate::tensorfile::TensorFile {
+    pub(crate) fn model_file(&self, spec: &NetworkSpec, provenance: &str) -> crate::tensorfile::TensorFile {
         let mut f = crate::tensorfile::TensorFile::default();
         for (name, (shape, data)) in &self.tensors {
             f.tensors.insert(name.clone(), crate::tensorfile::Tensor::F32 { shape: shape.clone(), data: data.clone() });

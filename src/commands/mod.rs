@@ -12,7 +12,7 @@ pub mod run;
 pub mod vocab;
 
 /// Prints the report, or the summary as JSON.
-pub fn print_summary(s: &crate::sink::Summary, json: bool) {
+pub(crate) fn print_summary(s: &crate::sink::Summary, json: bool) {
     if json {
         println!("{}", serde_json::to_string_pretty(s).unwrap_or_default());
     } else {

@@ -6,7 +6,7 @@ use std::collections::VecDeque;
 use std::time::Instant;
 
 use super::{Observation, SequenceMatcher, SequenceParams, SequenceResult};
-use crate::answer::{Answer, SequenceAnswer};
+use crate::answer::{Answer, AnswerSink, SequenceAnswer};
 use crate::error::Result;
 use crate::matcher::Candidate;
 
@@ -41,7 +41,7 @@ impl SequenceStage {
         scores: &[f32],
         candidates: &[Candidate],
         position: &dyn Fn(usize) -> usize,
-        out: &mut dyn FnMut(Answer) -> Result<()>,
+        out: &mut dyn AnswerSink,
     ) -> Result<()> {
         let t = Instant::now();
         if scores.is_empty() {
@@ -60,13 +60,13 @@ impl SequenceStage {
     pub fn finish(
         &mut self,
         position: &dyn Fn(usize) -> usize,
-        out: &mut dyn FnMut(Answer) -> Result<()>,
+        out: &mut dyn AnswerSink,
     ) -> Result<()> {
         self.filter.finish(&mut self.results);
         self.emit(position, out)
     }
 
-    fn emit(&mut self, position: &dyn Fn(usize) -> usize, out: &mut dyn FnMut(Answer) -> Result<()>) -> Result<()> {
+    fn emit(&mut self, position: &dyn Fn(usize) -> usize, out: &mut dyn AnswerSink) -> Result<()> {
         for r in self.results.drain(..) {
             let Some(mut a) = self.waiting.pop_front() else { break };
             a.sequence = Some(SequenceAnswer {
@@ -74,7 +74,7 @@ impl SequenceStage {
                 confidence: r.confidence,
                 top: r.top.iter().map(|&(row, score)| Candidate { reference: position(row), score }).collect(),
             });
-            out(a)?;
+            out.answer(&a)?;
         }
         Ok(())
     }

@@ -4,7 +4,7 @@
 //! then evaluates and writes `summary.json` ([`summary`]) when the stream ends.
 //!
 //! Every writer takes the same [`Answer`] (the matcher's, completed by the sequence
-//! stage) through [`Outputs::answer`], and makes its own record of it. The types
+//! stage) through [`AnswerSink::answer`], and makes its own record of it. The types
 //! shared by the writers live here: [`QueryFrame`] (a query's pictures),
 //! [`MatchView`] (what the review shows of an answer) and [`RerunTarget`].
 
@@ -25,7 +25,7 @@ use crate::database::Database;
 use crate::eval::GroundTruth;
 pub use summary::{Quality, Summary};
 
-pub use crate::answer::{Answer, SequenceAnswer};
+pub use crate::answer::{Answer, AnswerSink, SequenceAnswer};
 use crate::matcher::Candidate;
 use crate::regions::LayerRegions;
 use crate::source::Frame;

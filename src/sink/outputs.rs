@@ -8,7 +8,7 @@ use super::attention::AttentionRenderer;
 use super::csv::MatchesCsv;
 use super::mcap::McapSink;
 use super::review::RerunRecordings;
-use super::{Answer, MatchView, Quality, QueryFrame, References, Summary};
+use super::{Answer, AnswerSink, MatchView, Quality, QueryFrame, References, Summary};
 use crate::cnn::Shape;
 use crate::database::Database;
 use crate::error::{Error, Result};
@@ -162,23 +162,6 @@ impl<'a> Outputs<'a> {
         self.review.candidates(seq, candidates);
     }
 
-    /// A query's final answer (in frame order): each writer makes its own record of it.
-    pub fn answer(&mut self, a: &Answer) -> Result<()> {
-        let gt = self.gt.as_ref();
-        let correct = gt.map(|g| g.is_correct(a.query_index, a.best().reference));
-        self.csv.write(a, &self.references)?;
-        if let Some(m) = &mut self.mcap {
-            m.write_answer(a, &self.references, correct)?;
-        }
-        if self.review.is_active() {
-            self.review.matched(&MatchView::of(a, gt, self.db.traverse_len()));
-        }
-        self.sequence_on |= a.sequence.is_some();
-        self.scored.push(Scored::of(a));
-        self.times.push(&a.times);
-        Ok(())
-    }
-
     /// Answers written so far.
     pub fn len(&self) -> usize {
         self.scored.len()
@@ -244,6 +227,25 @@ impl<'a> Outputs<'a> {
         csv_done?;
         mcap_done?;
         Ok(Outcome { summary, stopped })
+    }
+}
+
+impl AnswerSink for Outputs<'_> {
+    /// A query's final answer (in frame order): each writer makes its own record of it.
+    fn answer(&mut self, a: &Answer) -> Result<()> {
+        let gt = self.gt.as_ref();
+        let correct = gt.map(|g| g.is_correct(a.query_index, a.best().reference));
+        self.csv.write(a, &self.references)?;
+        if let Some(m) = &mut self.mcap {
+            m.write_answer(a, &self.references, correct)?;
+        }
+        if self.review.is_active() {
+            self.review.matched(&MatchView::of(a, gt, self.db.traverse_len()));
+        }
+        self.sequence_on |= a.sequence.is_some();
+        self.scored.push(Scored::of(a));
+        self.times.push(&a.times);
+        Ok(())
     }
 }
 

@@ -11,7 +11,8 @@ pub mod messages;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-pub use images::ImageFolder;
+pub use images::{ImageFolder, IMAGE_EXTENSIONS};
+pub use messages::IMAGE_SCHEMAS;
 pub use mcap::{McapLog, Selection, StampSource};
 
 use crate::error::{Error, Result};
@@ -71,6 +72,17 @@ pub trait FrameSource: Sync {
     fn damage(&self) -> Vec<String> {
         Vec::new()
     }
+}
+
+/// The order in which the CLI reads frames known only by their stamps and names (rows
+/// that a distributed reader returned in no particular order): by log time, ties by
+/// name, as a log written in time order streams them; an image folder's frames (no
+/// clock: every stamp the same) by file name, as [`ImageFolder`] lists them. Returns
+/// the positions of the frames in that order.
+pub fn frame_order(stamps: &[i64], names: &[&str]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..stamps.len().min(names.len())).collect();
+    order.sort_by(|&a, &b| stamps[a].cmp(&stamps[b]).then_with(|| names[a].cmp(names[b])));
+    order
 }
 
 /// Feeds a file's identity for cache checks into `h`: its canonical path (so the same
@@ -147,5 +159,16 @@ pub fn open(path: &Path, selection: &Selection) -> Result<Box<dyn FrameSource>> 
         Ok(Box::new(McapLog::open(path, selection)?))
     } else {
         Err(Error::Input { path: path.to_path_buf(), reason: "does not exist".into() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn frames_known_by_stamp_and_name_come_in_log_time_then_name_order() {
+        let order = super::frame_order(&[30, 10, 20, 10], &["d", "b", "c", "a"]);
+        assert_eq!(order, [3, 1, 2, 0]);
+        // A folder: no clock, file names decide.
+        assert_eq!(super::frame_order(&[-1, -1, -1], &["f2.png", "f10.png", "f1.png"]), [2, 1, 0]);
     }
 }

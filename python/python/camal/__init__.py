@@ -16,6 +16,32 @@ image file's); `Pipeline.write_map` and `Pipeline.match_encoded` are `camal inde
 metrics on any score source. Errors are `camal.CamalError`, with the CLI's messages.
 """
 
-from ._camal import CamalError, Database, Encoder, Pipeline, __version__, decode_image, decode_image_file, evaluate
+from ._camal import (
+    IMAGE_EXTENSIONS,
+    IMAGE_SCHEMAS,
+    CamalError,
+    Database,
+    Encoder,
+    Pipeline,
+    __version__,
+    decode_image,
+    decode_image_file,
+    evaluate,
+    frame_order,
+    search_shards,
+)
 
-__all__ = ["CamalError", "Database", "Encoder", "Pipeline", "decode_image", "decode_image_file", "evaluate", "__version__"]
+__all__ = [
+    "CamalError",
+    "Database",
+    "Encoder",
+    "IMAGE_EXTENSIONS",
+    "IMAGE_SCHEMAS",
+    "Pipeline",
+    "decode_image",
+    "decode_image_file",
+    "evaluate",
+    "frame_order",
+    "search_shards",
+    "__version__",
+]

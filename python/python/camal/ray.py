@@ -36,20 +36,12 @@ import camal
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-#: The image message types camal decodes (schema names as MCAP logs give them).
-IMAGE_SCHEMAS = frozenset(
-    {
-        "sensor_msgs/msg/Image",
-        "sensor_msgs/Image",
-        "sensor_msgs/msg/CompressedImage",
-        "sensor_msgs/CompressedImage",
-        "foxglove.RawImage",
-        "foxglove.CompressedImage",
-    }
-)
+#: The image message types camal decodes (schema names as MCAP logs give them), from
+#: the Rust library.
+IMAGE_SCHEMAS = frozenset(camal.IMAGE_SCHEMAS)
 
-#: The file types of an image folder (as the CLI lists them).
-IMAGE_EXTENSIONS = ["png", "jpg", "jpeg", "PNG", "JPG", "JPEG"]
+#: The file types of an image folder (as the CLI lists them), from the Rust library.
+IMAGE_EXTENSIONS = list(camal.IMAGE_EXTENSIONS)
 
 # A folder's rows carry this schema name, so the actors tell them from messages.
 _FILE = "camal/image-file"
@@ -237,7 +229,7 @@ def encode_logs(
 def _sorted_log(rows: dict) -> EncodedLog:
     """One log's rows in the CLI's frame order: log time (a folder: file name)."""
     topics = [str(t) for t in rows["topic"]]
-    order = sorted(range(len(topics)), key=lambda i: (int(rows["log_time"][i]), topics[i]))
+    order = camal.frame_order([int(t) for t in rows["log_time"]], topics)
     folder = len(order) > 0 and int(np.min(rows["log_time"])) < 0
     times = np.arange(len(order), dtype=np.int64) if folder else np.asarray(rows["log_time"], np.int64)[order]
     return EncodedLog(
@@ -371,13 +363,8 @@ def index(
 def search_shards(shards: Sequence["camal.Database"], queries: np.ndarray, k: int = 10):
     """Each query's `k` best references over the shards of one map, merged exactly:
     the same indices and scores as one database holding every shard's rows (ties go to
-    the lower reference index, as in one database)."""
-    found = [db.search(queries, k=k) for db in shards]
-    idx = np.concatenate([f[0] for f in found], axis=1)
-    sc = np.concatenate([f[1] for f in found], axis=1)
-    k = min(k, idx.shape[1])
-    order = np.lexsort((idx, -sc), axis=1)[:, :k]
-    return np.take_along_axis(idx, order, axis=1), np.take_along_axis(sc, order, axis=1)
+    the lower reference index, as in one database). `camal.search_shards`."""
+    return camal.search_shards(list(shards), np.ascontiguousarray(queries, np.float32), k)
 
 
 def _results_dirs(logs: Sequence[str], output: str) -> Dict[str, str]:

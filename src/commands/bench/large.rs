@@ -60,7 +60,7 @@ const SETTINGS: [(usize, usize); 3] = [(16, 256), (32, 256), (64, 512)];
 
 /// One index search setting at one map size.
 #[derive(Debug, Serialize)]
-pub struct IvfBench {
+pub(crate) struct IvfBench {
     pub nprobe: usize,
     pub candidates: usize,
     /// Search plus exact re-rank of the candidates, one query at a time on one thread.
@@ -71,7 +71,7 @@ pub struct IvfBench {
 
 /// Everything measured at one synthetic map size.
 #[derive(Debug, Serialize)]
-pub struct LargeMapBench {
+pub(crate) struct LargeMapBench {
     pub references: usize,
     pub dim: usize,
     /// Real rows the map was grown from, and the noise scale used.

@@ -17,7 +17,7 @@ pub(super) fn cpu_seconds() -> f64 {
 }
 
 /// Peak resident memory of this process in MiB (VmHWM).
-pub fn peak_rss_mib() -> f64 {
+pub(crate) fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
@@ -74,7 +74,7 @@ pub(super) fn read_bandwidth(bytes: usize) -> f64 {
 /// other reads crosses between them), and about 30 ns when it makes them two hardware
 /// threads of one core (a 2-thread pass then gains almost nothing). None with fewer
 /// than two CPUs.
-pub fn core_round_trip_ns() -> Option<f64> {
+pub(crate) fn core_round_trip_ns() -> Option<f64> {
     use std::sync::atomic::{AtomicU64, Ordering};
     let cpus = allowed_cpus();
     if cpus.len() < 2 {

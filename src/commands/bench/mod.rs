@@ -31,16 +31,16 @@ use machine::{cpu_model, read_bandwidth, sgemm_gflops};
 use model::{bench_model, sample_frames, Setup};
 use stream::bench_stream;
 
-pub use large::{IvfBench, LargeMapBench};
-pub use machine::peak_rss_mib;
-pub use model::ModelBench;
-pub use report::table;
-pub use sequence::SequenceBench;
-pub use stream::StreamBench;
+pub(crate) use large::LargeMapBench;
+pub(crate) use machine::peak_rss_mib;
+pub(crate) use model::ModelBench;
+pub(crate) use report::table;
+pub(crate) use sequence::SequenceBench;
+pub(crate) use stream::StreamBench;
 
 /// Median, min and max of a sample, in milliseconds.
 #[derive(Debug, Clone, Copy, Serialize, Default)]
-pub struct Stat {
+pub(crate) struct Stat {
     pub median: f64,
     pub min: f64,
     pub max: f64,
@@ -99,7 +99,7 @@ fn random_database(r: usize, dim: usize, seed: u64) -> Database {
 
 /// Everything `camal bench` measures.
 #[derive(Debug, Serialize)]
-pub struct Bench {
+pub(crate) struct Bench {
     pub cpu: String,
     pub cores: usize,
     /// Which of camal's own kernels ran ([`crate::cpu::kernels`]).

@@ -21,7 +21,7 @@ use crate::vlad::Codebook;
 
 /// The figures of one network configuration.
 #[derive(Debug, Serialize)]
-pub struct ModelBench {
+pub(crate) struct ModelBench {
     pub name: String,
     pub input: String,
     pub layers: Vec<String>,

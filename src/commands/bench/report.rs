@@ -4,7 +4,7 @@
 use super::Bench;
 
 /// The report, laid out like the paper's Table II.
-pub fn table(b: &Bench) -> String {
+pub(crate) fn table(b: &Bench) -> String {
     let mut s = format!(
         "camal bench on {} ({} cores; camal's kernels: {}); SGEMM peak {:.0} GFLOP/s ({:.0} on one thread); memory read {:.1} GB/s\n\n",
         b.cpu, b.cores, b.kernels, b.sgemm_gflops, b.sgemm_gflops_one_thread, b.memory_read_gb_s

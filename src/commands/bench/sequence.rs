@@ -8,7 +8,7 @@ use crate::sequence::{Observation, SequenceMatcher, SequenceParams};
 
 /// M_s at one map size.
 #[derive(Debug, Serialize)]
-pub struct SequenceBench {
+pub(crate) struct SequenceBench {
     pub references: usize,
     pub lag: usize,
     /// Per query, full score rows.

@@ -17,7 +17,7 @@ use crate::vlad::Codebook;
 
 /// The streaming pipeline's throughput.
 #[derive(Debug, Serialize)]
-pub struct StreamBench {
+pub(crate) struct StreamBench {
     pub mode: CnnMode,
     pub log: String,
     pub frames: usize,

@@ -27,6 +27,17 @@ use compressed::to_rgb8_in_place;
 /// refusing it keeps a bad width or height from asking for gigabytes.
 const MAX_PIXELS: usize = 1 << 28;
 
+/// The schema names of the image messages camal reads (as MCAP logs name them), in
+/// every encoding [`classify`] takes for them.
+pub const IMAGE_SCHEMAS: [&str; 6] = [
+    "sensor_msgs/msg/Image",
+    "sensor_msgs/Image",
+    "sensor_msgs/msg/CompressedImage",
+    "sensor_msgs/CompressedImage",
+    "foxglove.RawImage",
+    "foxglove.CompressedImage",
+];
+
 /// The image message kinds camal reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ImageKind {

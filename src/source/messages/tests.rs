@@ -55,3 +55,15 @@ fn yuv_reference_colours() {
         assert!(o.abs_diff(w) <= 2, "{out:?}");
     }
 }
+
+#[test]
+fn the_listed_image_schemas_are_exactly_those_classify_reads() {
+    let encodings = [("ros2msg", "cdr"), ("ros1msg", "ros1"), ("protobuf", "protobuf"), ("jsonschema", "json")];
+    let read = |name: &str| encodings.iter().any(|(s, m)| classify(name, s, m).is_some());
+    for name in IMAGE_SCHEMAS {
+        assert!(read(name), "{name} is listed but not read");
+    }
+    for name in ["sensor_msgs/msg/PointCloud2", "foxglove.LocationFix", "std_msgs/String", "sensor_msgs/msg/image"] {
+        assert!(!read(name), "{name} is read but not listed");
+    }
+}
