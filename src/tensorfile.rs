@@ -210,7 +210,13 @@ impl TensorFile {
     }
 
     /// Takes an f32 tensor out, checking its rank.
-    pub(crate) fn take_f32(&mut self, name: &str, rank: usize, path: &Path, kind: Kind) -> Result<(Vec<usize>, Vec<f32>)> {
+    pub(crate) fn take_f32(
+        &mut self,
+        name: &str,
+        rank: usize,
+        path: &Path,
+        kind: Kind,
+    ) -> Result<(Vec<usize>, Vec<f32>)> {
         match self.tensors.remove(name) {
             Some(Tensor::F32 { shape, data }) if shape.len() == rank => Ok((shape, data)),
             Some(t) => {

@@ -89,7 +89,7 @@ impl Codebook {
     /// rows' nearest words, so the threads meet once instead of inside the product and
     /// again for the search (600 rows of 672: 0.95x the time on two threads). A share
     /// of dense rows takes its dot products from one product (the `gemm` crate's,
-    /// single-threaded); a share of sparse rows from [`Codebook::sparse_dots`].
+    /// single-threaded); a share of sparse rows from `Codebook::sparse_dots`.
     pub fn assign(&self, rows: &[f32], scratch: &mut AssignScratch, out: &mut Vec<u32>) {
         let n = rows.len() / self.dim;
         let threads = rayon::current_num_threads();

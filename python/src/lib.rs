@@ -11,13 +11,13 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use camal::job::Job;
-use camal::matching::{match_encoded, match_log, EncodedElsewhere};
-use camal::overrides::Overrides;
 use camal::database::{Database as Db, Storage};
-use camal::matcher::Candidate;
 use camal::encoder::Encoder as StageEncoder;
 use camal::eval::{evaluate as eval_metrics, GroundTruth};
+use camal::job::Job;
+use camal::matcher::Candidate;
+use camal::matching::{match_encoded, match_log, EncodedElsewhere};
+use camal::overrides::Overrides;
 use camal::projection::Projection;
 use camal::sink::attention::AttentionRenderer;
 use camal::source::messages::{classify, decode};
@@ -437,7 +437,7 @@ fn decode_image<'py>(
     py: Python<'py>,
     schema_name: &str,
     message_encoding: &str,
-    data: &[u8],
+    data: PyBackedBytes,
     schema_encoding: Option<&str>,
 ) -> PyResult<Bound<'py, PyArray3<u8>>> {
     let schema_encoding = schema_encoding.unwrap_or(match message_encoding {
@@ -453,7 +453,7 @@ fn decode_image<'py>(
         ))
     })?;
     let mut frame = Frame::default();
-    py.allow_threads(|| decode(kind, data, &mut frame))
+    py.allow_threads(|| decode(kind, &data, &mut frame))
         .map_err(|e| CamalError::new_err(format!("{schema_name} message: {e}")))?;
     let arr = numpy::ndarray::Array3::from_shape_vec((frame.height, frame.width, 3), frame.rgb)
         .map_err(|e| PyValueError::new_err(e.to_string()))?;
@@ -466,9 +466,9 @@ fn decode_image<'py>(
 #[gen_stub_pyfunction]
 #[pyfunction]
 #[pyo3(signature = (data, name="image"))]
-fn decode_image_file<'py>(py: Python<'py>, data: &[u8], name: &str) -> PyResult<Bound<'py, PyArray3<u8>>> {
+fn decode_image_file<'py>(py: Python<'py>, data: PyBackedBytes, name: &str) -> PyResult<Bound<'py, PyArray3<u8>>> {
     let mut frame = Frame::default();
-    py.allow_threads(|| camal::source::images::decode_into(data, std::path::Path::new(name), &mut frame))
+    py.allow_threads(|| camal::source::images::decode_into(&data, std::path::Path::new(name), &mut frame))
         .map_err(err)?;
     let arr = numpy::ndarray::Array3::from_shape_vec((frame.height, frame.width, 3), frame.rgb)
         .map_err(|e| PyValueError::new_err(e.to_string()))?;
@@ -730,10 +730,8 @@ fn _camal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(search_shards, m)?)?;
     // What `camal.ray` reads, as the CLI reads it.
     m.add("IMAGE_SCHEMAS", camal::source::IMAGE_SCHEMAS.to_vec())?;
-    let extensions: Vec<String> = camal::source::IMAGE_EXTENSIONS
-        .iter()
-        .flat_map(|e| [e.to_string(), e.to_ascii_uppercase()])
-        .collect();
+    let extensions: Vec<String> =
+        camal::source::IMAGE_EXTENSIONS.iter().flat_map(|e| [e.to_string(), e.to_ascii_uppercase()]).collect();
     m.add("IMAGE_EXTENSIONS", extensions)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

@@ -8,7 +8,7 @@ use super::spec::Activation;
 /// Channels per block: one AVX register of f32.
 pub const LANES: usize = 8;
 
-/// The largest depthwise kernel (taps) the direct kernel ([`super::depthwise`])
+/// The largest depthwise kernel (taps) the direct kernel (`depthwise`)
 /// handles; larger ones go through im2col and GEMM.
 pub const MAX_TAPS: usize = 49;
 

@@ -1,5 +1,5 @@
 //! The numeric kernels: convolution (register tiles in [`super::direct`] where the CPU has
-//! them, im2col + GEMM otherwise and for the rest; depthwise ones in [`super::depthwise`]),
+//! them, im2col + GEMM otherwise and for the rest; depthwise ones in `depthwise`),
 //! pooling, LRN, activations. All work on one CHW image and write into buffers the
 //! caller owns, so a forward pass allocates nothing.
 

@@ -57,11 +57,7 @@ impl SequenceStage {
     }
 
     /// The end of the stream: the last `lag` answers.
-    pub fn finish(
-        &mut self,
-        position: &dyn Fn(usize) -> usize,
-        out: &mut dyn AnswerSink,
-    ) -> Result<()> {
+    pub fn finish(&mut self, position: &dyn Fn(usize) -> usize, out: &mut dyn AnswerSink) -> Result<()> {
         self.filter.finish(&mut self.results);
         self.emit(position, out)
     }

@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 pub use images::{ImageFolder, IMAGE_EXTENSIONS};
-pub use messages::IMAGE_SCHEMAS;
 pub use mcap::{McapLog, Selection, StampSource};
+pub use messages::IMAGE_SCHEMAS;
 
 use crate::error::{Error, Result};
 use messages::ImageKind;
