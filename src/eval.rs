@@ -1,7 +1,8 @@
 //! Evaluation (METHOD.md 2, as VPR-Bench computes it): Recall@N, the precision-recall
 //! curve of the best matches, AUC-PR and extended precision.
 
-use std::path::Path;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 
@@ -10,8 +11,40 @@ use crate::error::{Error, Result};
 pub enum GroundTruth {
     /// Query i matches reference j when |i - j| <= tolerance (aligned traverses).
     Tolerance(usize),
-    /// Explicit lists, one per query.
-    Lists(Vec<Vec<usize>>),
+    /// Explicit lists: the correct references of each query a file (or caller) names.
+    Lists(TruthRows),
+}
+
+/// The rows of a ground-truth file, by query index. Held sparse: memory follows the
+/// rows the file has, never the numbers written in them. A query without a row has no
+/// true match (off the map, as an empty row says).
+#[derive(Debug, Clone, Default)]
+pub struct TruthRows {
+    rows: BTreeMap<usize, Vec<usize>>,
+    /// The file and the line of each query's row, for messages (none for lists a
+    /// caller gives).
+    source: Option<PathBuf>,
+    lines: BTreeMap<usize, usize>,
+}
+
+impl TruthRows {
+    /// Query `i`'s correct references are `lists[i]`.
+    pub fn from_lists(lists: Vec<Vec<usize>>) -> TruthRows {
+        TruthRows { rows: lists.into_iter().enumerate().collect(), ..TruthRows::default() }
+    }
+
+    /// Query `q`'s correct references (empty: none).
+    pub fn get(&self, q: usize) -> &[usize] {
+        self.rows.get(&q).map_or(&[], Vec::as_slice)
+    }
+
+    /// Where query `q`'s row is, for a message: "FILE line N" or "query q".
+    fn place(&self, q: usize) -> String {
+        match (&self.source, self.lines.get(&q)) {
+            (Some(p), Some(l)) => format!("{} line {l}", p.display()),
+            _ => format!("query {q}"),
+        }
+    }
 }
 
 impl GroundTruth {
@@ -22,12 +55,19 @@ impl GroundTruth {
             path: path.to_path_buf(),
             reason: format!("line {line}: {reason}"),
         };
+        // Spreadsheets save CSV with a byte-order mark.
+        let text = text.strip_prefix('\u{feff}').unwrap_or(&text);
         let mut lines = text.lines().enumerate();
         match lines.next() {
             Some((_, h)) if h.trim() == "query_index,reference_indices" => {}
-            _ => return Err(bad(1, "the header must be `query_index,reference_indices`".into())),
+            Some((_, h)) => {
+                return Err(bad(1, format!("the header must be `query_index,reference_indices`, not {:?}", h.trim())))
+            }
+            None => {
+                return Err(bad(1, "the file is empty: the header `query_index,reference_indices` is missing".into()))
+            }
         }
-        let mut lists: Vec<Option<Vec<usize>>> = Vec::new();
+        let mut truth = TruthRows { source: Some(path.to_path_buf()), ..TruthRows::default() };
         for (i, line) in lines {
             let line = line.trim();
             if line.is_empty() {
@@ -46,22 +86,26 @@ impl GroundTruth {
                         .map_err(|_| bad(i + 1, format!("reference index {s:?} is not a non-negative integer")))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            if lists.len() <= q {
-                lists.resize(q + 1, None);
+            if let Some(first) = truth.lines.get(&q) {
+                return Err(bad(i + 1, format!("query {q} is listed twice (first on line {first})")));
             }
-            if lists[q].is_some() {
-                return Err(bad(i + 1, format!("query {q} is listed twice")));
-            }
-            lists[q] = Some(refs);
+            truth.lines.insert(q, i + 1);
+            truth.rows.insert(q, refs);
         }
-        Ok(GroundTruth::Lists(lists.into_iter().map(Option::unwrap_or_default).collect()))
+        if truth.rows.is_empty() {
+            return Err(Error::GroundTruth {
+                path: path.to_path_buf(),
+                reason: "it has a header but no rows: every query would count as off the map".into(),
+            });
+        }
+        Ok(GroundTruth::Lists(truth))
     }
 
     /// Whether reference `r` is correct for query `q`.
     pub fn is_correct(&self, q: usize, r: usize) -> bool {
         match self {
             GroundTruth::Tolerance(t) => q.abs_diff(r) <= *t,
-            GroundTruth::Lists(l) => l.get(q).is_some_and(|v| v.contains(&r)),
+            GroundTruth::Lists(l) => l.get(q).contains(&r),
         }
     }
 
@@ -69,28 +113,47 @@ impl GroundTruth {
     pub fn truth(&self, q: usize, references: usize) -> Option<usize> {
         match self {
             GroundTruth::Tolerance(_) => (q < references).then_some(q),
-            GroundTruth::Lists(l) => l.get(q).and_then(|v| v.get(v.len() / 2)).copied(),
+            GroundTruth::Lists(l) => l.get(q).get(l.get(q).len() / 2).copied(),
         }
     }
 
-    /// Checks the ground truth covers these counts (lists may not name a reference
-    /// index past the database).
-    pub fn check(&self, queries: usize, references: usize, path: &Path) -> Result<()> {
-        if let GroundTruth::Lists(l) = self {
-            if l.len() > queries {
-                return Err(Error::GroundTruth {
-                    path: path.to_path_buf(),
-                    reason: format!("names query {} but there are only {queries} queries", l.len() - 1),
-                });
-            }
-            if let Some(r) = l.iter().flatten().find(|&&r| r >= references) {
-                return Err(Error::GroundTruth {
-                    path: path.to_path_buf(),
-                    reason: format!("names reference {r} but there are only {references} references"),
-                });
-            }
+    /// Checks the lists against the traverses: a reference index past the reference
+    /// traverse is an error naming its line. When the query traverse's length is known
+    /// (`queries`), rows for queries it does not have and queries without a row are
+    /// returned as warnings (a run on part of a drive uses part of its ground truth).
+    pub fn check(&self, queries: Option<usize>, references: usize, path: &Path) -> Result<Vec<String>> {
+        let GroundTruth::Lists(l) = self else { return Ok(Vec::new()) };
+        if let Some((q, r)) = l.rows.iter().find_map(|(q, v)| v.iter().find(|&&r| r >= references).map(|r| (*q, *r))) {
+            return Err(Error::GroundTruth {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{}: names reference {r}, but the reference traverse has {references} frames",
+                    l.place(q)
+                ),
+            });
         }
-        Ok(())
+        let mut warnings = Vec::new();
+        let Some(queries) = queries else { return Ok(warnings) };
+        let beyond = l.rows.range(queries..);
+        if let Some((&q, _)) = beyond.clone().next() {
+            let n = beyond.count();
+            warnings.push(format!(
+                "{}: {n} row(s) name queries the query traverse does not have (it has {queries} frames), from query \
+                 {q} ({}); they are not used",
+                path.display(),
+                l.place(q)
+            ));
+        }
+        let missing = (0..queries).filter(|q| !l.rows.contains_key(q)).count();
+        if missing > 0 {
+            let first = (0..queries).find(|q| !l.rows.contains_key(q)).unwrap_or(0);
+            warnings.push(format!(
+                "{}: {missing} of the {queries} queries have no row (the first: query {first}); they count as off \
+                 the map (no true match)",
+                path.display()
+            ));
+        }
+        Ok(warnings)
     }
 }
 

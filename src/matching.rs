@@ -145,7 +145,13 @@ fn stream_and_report(
                 crate::config::GroundTruthSpec::File(p) => p.clone(),
                 _ => job.pipeline.source.clone(),
             };
-            gt.check(usize::MAX, db.traverse_len(), &path)?;
+            let queries = match &feed {
+                Feed::Log => query.as_ref().and_then(|q| q.len_hint()),
+                Feed::Encoded { frames, .. } => frames.iter().map(|f| f.index + 1).max(),
+            };
+            for w in gt.check(queries, db.traverse_len(), &path)? {
+                eprintln!("warning: {w}");
+            }
             Some(gt)
         }
         None => None,

@@ -190,6 +190,52 @@ fn bad_ground_truth_is_named() {
     assert!(err.contains("gt.csv") && err.contains("reference 99"), "{err}");
 }
 
+/// Issue 32, item 7: a row for an absurd query index panicked (an index out of bounds
+/// after `q + 1` wrapped) or asked for terabytes (the rows were held densely up to the
+/// largest index); a BOM broke the header; a header-only file was taken as "every query
+/// off the map".
+#[test]
+fn ground_truth_rows_past_the_traverse_or_missing_are_reported_and_memory_follows_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().join("gt.csv");
+    let read = |text: &str| {
+        std::fs::write(&gt, text).unwrap();
+        camal::GroundTruth::from_csv(&gt)
+    };
+    // Held sparse: these read at once, in a few bytes each.
+    for q in ["18446744073709551615", "1000000000000", "100000000"] {
+        let truth = read(&format!("query_index,reference_indices\n0,0\n{q},1\n")).unwrap();
+        assert!(truth.is_correct(0, 0) && !truth.is_correct(1, 1));
+        let warnings = truth.check(Some(4), 4, &gt).unwrap();
+        assert!(warnings.iter().any(|w| w.contains("gt.csv") && w.contains("line 3") && w.contains(q)), "{warnings:?}");
+        assert!(warnings.iter().any(|w| w.contains("3 of the 4 queries have no row")), "{warnings:?}");
+    }
+    // A byte-order mark before the header (as spreadsheets save CSV).
+    assert!(read("\u{feff}query_index,reference_indices\n0,0;1\n").unwrap().is_correct(0, 1));
+    let e = read("query_index,reference_indices\n").unwrap_err().to_string();
+    assert!(e.contains("gt.csv") && e.contains("no rows"), "{e}");
+    let e = read("").unwrap_err().to_string();
+    assert!(e.contains("gt.csv") && e.contains("empty"), "{e}");
+    let e = read("query_index,reference_indices\n0,1\n0,2\n").unwrap_err().to_string();
+    assert!(e.contains("line 3") && e.contains("listed twice") && e.contains("line 2"), "{e}");
+    let e = read("query_index,reference_indices\n0,1\n1,7\n").unwrap().check(None, 4, &gt).unwrap_err().to_string();
+    assert!(e.contains("gt.csv line 3") && e.contains("reference 7"), "{e}");
+
+    // Through the CLI: the run ends with its results and says what it did not use.
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let gt = root.join("gt.csv");
+    std::fs::write(&gt, "\u{feff}query_index,reference_indices\n0,0\n1,1\n18446744073709551615,1\n").unwrap();
+    let out = camal()
+        .args([os("run"), p.as_os_str(), os("--no-rerun"), os("--ground-truth"), gt.as_os_str()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && !err.contains("panicked"), "{err}");
+    assert!(err.contains("warning") && err.contains("18446744073709551615") && err.contains("line 4"), "{err}");
+    assert!(err.contains("2 of the 4 queries have no row"), "{err}");
+}
+
 #[test]
 fn vocab_trains_a_codebook_that_a_pipeline_can_name() {
     let (_d, root) = workspace();

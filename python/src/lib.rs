@@ -634,7 +634,7 @@ fn evaluate<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let gt = match (tolerance, truth) {
         (Some(t), None) => GroundTruth::Tolerance(t),
-        (None, Some(l)) => GroundTruth::Lists(l),
+        (None, Some(l)) => GroundTruth::Lists(camal::eval::TruthRows::from_lists(l)),
         _ => return Err(PyValueError::new_err("give exactly one of tolerance= and truth=")),
     };
     if top.len() != best_scores.len() {

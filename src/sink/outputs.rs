@@ -12,7 +12,7 @@ use super::{Answer, AnswerSink, MatchView, Quality, QueryFrame, References, Summ
 use crate::cnn::Shape;
 use crate::database::Database;
 use crate::error::{Error, Result};
-use crate::eval::{evaluate, GroundTruth, Metrics};
+use crate::eval::{evaluate, GroundTruth, Metrics, TruthRows};
 use crate::files::names;
 use crate::pipeline::Stats;
 use crate::source::McapLog;
@@ -268,14 +268,16 @@ fn copy_input(m: &mut McapSink, log: &Path, topics: &[String]) {
 fn by_position(gt: &GroundTruth, scored: &[Scored]) -> GroundTruth {
     match gt {
         GroundTruth::Tolerance(_) if scored.iter().enumerate().all(|(i, s)| s.query_index == i) => gt.clone(),
-        _ => GroundTruth::Lists(
+        _ => GroundTruth::Lists(TruthRows::from_lists(
             scored
                 .iter()
                 .map(|s| match gt {
-                    GroundTruth::Tolerance(t) => (s.query_index.saturating_sub(*t)..=s.query_index + t).collect(),
-                    GroundTruth::Lists(l) => l.get(s.query_index).cloned().unwrap_or_default(),
+                    GroundTruth::Tolerance(t) => {
+                        (s.query_index.saturating_sub(*t)..=s.query_index.saturating_add(*t)).collect()
+                    }
+                    GroundTruth::Lists(l) => l.get(s.query_index).to_vec(),
                 })
                 .collect(),
-        ),
+        )),
     }
 }
