@@ -392,6 +392,7 @@ impl Job {
         let t = Instant::now();
         let mut p = Projection::learn_with(&kept, input, dims, self.pipeline.whitening)?;
         p.trained_on = self.projection_key(cb, images, dims);
+        p.codebook = cb.identity.clone();
         eprintln!(
             "projection: {input} -> {} dimensions (PCA, whitened) from {} frames in {:.1} s",
             p.dims(),
@@ -423,15 +424,35 @@ impl Job {
         let p = match &self.pipeline.projection {
             Some(path) => {
                 let p = Projection::load(path)?;
+                let refuse = |reason: String| Error::Projection { path: path.clone(), reason };
                 if p.input() != cb.descriptor_len() {
-                    return Err(Error::Projection {
-                        path: path.clone(),
-                        reason: format!(
-                            "it takes descriptors of {} floats but the pipeline makes {}",
-                            p.input(),
-                            cb.descriptor_len()
-                        ),
-                    });
+                    return Err(refuse(format!(
+                        "it takes descriptors of {} floats but the pipeline makes {}",
+                        p.input(),
+                        cb.descriptor_len()
+                    )));
+                }
+                if p.dims() != dims {
+                    return Err(refuse(format!(
+                        "it projects to {} dimensions but the pipeline's [descriptor] dims is {dims}: set dims = {} \
+                         or learn a projection to {dims} (`camal vocab --projection`)",
+                        p.dims(),
+                        p.dims()
+                    )));
+                }
+                if p.codebook.is_empty() {
+                    eprintln!(
+                        "warning: {} does not record the codebook it was learned with; it is used as if it were \
+                         this pipeline's ({})",
+                        path.display(),
+                        cb.identity
+                    );
+                } else if p.codebook != cb.identity {
+                    return Err(refuse(format!(
+                        "it was learned on the descriptors of another codebook ({}) than the pipeline's ({}): \
+                         learn it again with this codebook (`camal vocab --codebook FILE --projection FILE`)",
+                        p.codebook, cb.identity
+                    )));
                 }
                 p
             }

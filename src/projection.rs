@@ -67,6 +67,9 @@ pub struct Projection {
     /// What it was learned on (a key of inputs and settings), so a cached projection
     /// is reused only for the same reference and settings.
     pub trained_on: String,
+    /// The identity of the codebook whose descriptors it was learned on: projecting
+    /// another codebook's descriptors gives nonsense ("" in files that predate it).
+    pub codebook: String,
 }
 
 impl Projection {
@@ -184,7 +187,18 @@ impl Projection {
         h.update(bytemuck::cast_slice::<f16, u8>(&rows));
         h.update(bytemuck::cast_slice::<f32, u8>(&mean));
         let identity = format!("sha256:{:x}", h.finalize());
-        Projection { input, dims, mean, rows, bias, eigenvalues, whitening, identity, trained_on: String::new() }
+        Projection {
+            input,
+            dims,
+            mean,
+            rows,
+            bias,
+            eigenvalues,
+            whitening,
+            identity,
+            trained_on: String::new(),
+            codebook: String::new(),
+        }
     }
 
     /// Dimensions of the full descriptors it takes.
@@ -238,6 +252,7 @@ impl Projection {
         f.metadata.insert("camal.whitening".into(), self.whitening.to_string());
         f.metadata.insert("camal.identity".into(), self.identity.clone());
         f.metadata.insert("camal.trained_on".into(), self.trained_on.clone());
+        f.metadata.insert("camal.codebook".into(), self.codebook.clone());
         f.write(path)
     }
 
@@ -289,6 +304,7 @@ impl Projection {
             return Err(kind.error(path, "its contents do not match its identity (the file was modified or damaged)"));
         }
         p.trained_on = meta.get("camal.trained_on").cloned().unwrap_or_default();
+        p.codebook = meta.get("camal.codebook").cloned().unwrap_or_default();
         Ok(p)
     }
 }

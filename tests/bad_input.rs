@@ -236,6 +236,41 @@ fn ground_truth_rows_past_the_traverse_or_missing_are_reported_and_memory_follow
     assert!(err.contains("2 of the 4 queries have no row"), "{err}");
 }
 
+/// Issue 32, item 12: a projection learned with another codebook was used silently
+/// (R@1 0.97 -> 0.175 on the sample), and `dims = 1` with a 2-dimension projection file
+/// built a 2-dimension database.
+#[test]
+fn a_projection_of_another_codebook_or_size_is_refused_with_the_reason() {
+    let (_d, root) = workspace();
+    // Two codebooks (different seeds) and a 2-dimension projection learned with each.
+    for (seed, cb, pr) in [(1, "cb1.safetensors", "pr1.safetensors"), (2, "cb2.safetensors", "pr2.safetensors")] {
+        let p = pipeline(&root, &format!("seed = {seed}\n[descriptor]\ndims = 2"));
+        let out = camal()
+            .args([os("vocab"), p.as_os_str(), os("--codebook"), os(cb), os("--projection"), os(pr)])
+            .current_dir(&root)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let run = |extra: &str| {
+        let p = pipeline(&root, extra);
+        fails(&[os("run"), p.as_os_str(), os("--no-rerun")])
+    };
+    let (code, err) = run("codebook = \"cb1.safetensors\"\n[descriptor]\ndims = 2\nprojection = \"pr2.safetensors\"");
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("pr2.safetensors") && err.contains("another codebook"), "{err}");
+    let (code, err) = run("codebook = \"cb1.safetensors\"\n[descriptor]\ndims = 1\nprojection = \"pr1.safetensors\"");
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("pr1.safetensors") && err.contains("projects to 2 dimensions") && err.contains("dims is 1"),
+        "{err}"
+    );
+    // The matching pair runs.
+    let p = pipeline(&root, "codebook = \"cb1.safetensors\"\n[descriptor]\ndims = 2\nprojection = \"pr1.safetensors\"");
+    let out = camal().args([os("run"), p.as_os_str(), os("--no-rerun")]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
 #[test]
 fn vocab_trains_a_codebook_that_a_pipeline_can_name() {
     let (_d, root) = workspace();
