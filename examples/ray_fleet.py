@@ -2,7 +2,7 @@
 and shifted in time), matched on a local Ray cluster against a map in two shards, and
 the same logs through `camal match`, for the distribution's overhead.
 
-    pip install ./python "ray[data]" aiohttp mcap
+    pip install "./python[ray]"
     cargo build --release
     python examples/ray_fleet.py [--logs 12 --repeat 3] [--actors 2] [--split logs|frames]
 

@@ -194,3 +194,15 @@ def test_object_store_uris(cluster, sharded, tmp_path):
     assert (store / "results" / "query" / "matches.csv").read_bytes() == \
         (tmp_path / "local" / "query" / "matches.csv").read_bytes()
     assert got[f"{uri}/logs/query.mcap"]["recall_at"] == local[str(SAMPLE / "query.mcap")]["recall_at"]
+
+
+def test_the_ray_extra_brings_what_camal_ray_needs():
+    """`pip install "./python[ray]"` must be enough for camal.ray: Ray Data's MCAP reader
+    imports `mcap`, its path resolution `aiohttp` (issue 32, item 17: the extra lacked mcap,
+    and camal.ray failed at once in a fresh venv)."""
+    import importlib.metadata
+    import re
+
+    reqs = importlib.metadata.requires("camal") or []
+    ray_extra = {re.split(r"[ \[<>=;!~]", r, maxsplit=1)[0] for r in reqs if re.search(r"extra\s*==\s*.ray.", r)}
+    assert {"ray", "aiohttp", "mcap"} <= ray_extra, reqs

@@ -16,7 +16,7 @@ Folders are read as bytes and decoded by camal (`decode_image_file`), not by
 `ray.data.read_images`: Pillow's JPEG decoder does not give the CLI's pixels, and the
 descriptors must be the CLI's.
 
-Needs Ray Data (`pip install "ray[data]"`). Paths may be object-store URIs (`s3://...`,
+Needs Ray Data and the MCAP reader: install the package as `pip install "./python[ray]"`. Paths may be object-store URIs (`s3://...`,
 `gs://...`): logs are read in place, maps and results go through a local copy
 (`pyarrow.fs`). On a cluster, the pipeline file, its model and its codebook must be
 readable on every node (a shared file system, or a pipeline that names its codebook
@@ -52,7 +52,7 @@ def _ray():
         import ray
         import ray.data  # noqa: F401
     except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError('camal.ray needs Ray Data: pip install "ray[data]"') from e
+        raise ImportError('camal.ray needs Ray Data: install camal as pip install "camal[ray]" (from the repository: "./python[ray]")') from e
     return ray
 
 
