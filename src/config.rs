@@ -257,21 +257,32 @@ fn default_projection_frames() -> usize {
 }
 
 /// `dims = 512` or `dims = "full"`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(untagged)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Dims {
     #[default]
-    #[serde(deserialize_with = "full")]
     Full,
     Projected(usize),
 }
 
-fn full<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<(), D::Error> {
-    let s = String::deserialize(d)?;
-    if s == "full" {
-        Ok(())
-    } else {
-        Err(serde::de::Error::custom(format!("dims is a number or \"full\", not {s:?}")))
+impl<'de> Deserialize<'de> for Dims {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Dims, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(i64),
+            Text(String),
+            Other(toml::Value),
+        }
+        let bad = |what: String| {
+            serde::de::Error::custom(format!("dims must be a number of dimensions (1 or more) or \"full\", not {what}"))
+        };
+        match Raw::deserialize(d)? {
+            Raw::Number(n) if n >= 0 => Ok(Dims::Projected(n as usize)),
+            Raw::Text(s) if s == "full" => Ok(Dims::Full),
+            Raw::Number(n) => Err(bad(n.to_string())),
+            Raw::Text(s) => Err(bad(format!("{s:?}"))),
+            Raw::Other(v) => Err(bad(v.to_string())),
+        }
     }
 }
 

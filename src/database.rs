@@ -100,6 +100,29 @@ pub struct Database {
     checks: Checks,
 }
 
+/// Whether the file at `path` says it is a camal database (its safetensors header's
+/// `camal.kind`), whatever its name: reads the header only.
+pub fn is_database_file(path: &Path) -> bool {
+    use std::io::Read;
+    let Ok(mut f) = std::fs::File::open(path) else { return false };
+    let mut len = [0u8; 8];
+    if f.read_exact(&mut len).is_err() {
+        return false;
+    }
+    let len = u64::from_le_bytes(len);
+    if len == 0 || len > (16 << 20) {
+        return false;
+    }
+    let mut header = vec![0u8; len as usize];
+    if f.read_exact(&mut header).is_err() {
+        return false;
+    }
+    serde_json::from_slice::<serde_json::Value>(&header)
+        .ok()
+        .and_then(|h| h.get("__metadata__")?.get("camal.kind")?.as_str().map(|k| k == "database"))
+        .unwrap_or(false)
+}
+
 impl Database {
     /// An empty database for descriptors of `dim` floats.
     pub fn new(dim: usize, identity: String, settings: String) -> Self {
@@ -255,8 +278,14 @@ impl Database {
         let file = crate::files::AtomicFile::create(path)?;
         let (writer, tmp, dest) = file.into_parts();
         drop(writer);
+        // safetensors writes a temporary file of its own (mode 0600) and renames it onto
+        // ours: give the database the mode every other output gets (0666 less the umask).
+        let mode = std::fs::metadata(&tmp).map(|m| m.permissions());
         safetensors::serialize_to_file(views, Some(meta), &tmp)
             .map_err(|e| Error::Output { path: dest.clone(), reason: format!("cannot write the database: {e}") })?;
+        if let Ok(mode) = mode {
+            std::fs::set_permissions(&tmp, mode).map_err(|e| Error::io(&tmp, e))?;
+        }
         crate::files::commit_path(&tmp, &dest)
     }
 

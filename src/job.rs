@@ -172,6 +172,14 @@ impl Job {
     pub fn output_dir(&self) -> Result<PathBuf> {
         let d = &self.pipeline.output;
         if self.lock.get().is_none() {
+            if d.exists() && !d.is_dir() {
+                return Err(Error::Output {
+                    path: d.clone(),
+                    reason: "it is a file, not a directory: the output directory (-o) is where the outputs go, \
+                             created if missing"
+                        .into(),
+                });
+            }
             std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
             let lock = DirLock::take(d)?;
             let _ = self.lock.set(lock);

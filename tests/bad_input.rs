@@ -271,6 +271,41 @@ fn a_projection_of_another_codebook_or_size_is_refused_with_the_reason() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
+/// Issue 32, item 16 (part): messages that misled. `dims = -1` said "untagged enum
+/// Dims"; `-o` naming a file said "File exists"; `info` on a renamed database said "not
+/// a readable MCAP log"; databases were written mode 0600, every other output 0644.
+#[test]
+fn messages_say_what_is_wrong_and_databases_get_the_usual_mode() {
+    let (_d, root) = workspace();
+    for (dims, shown) in [("-1", "not -1"), ("1.5", "not 1.5"), ("\"all\"", "not \"all\"")] {
+        let p = pipeline(&root, &format!("[descriptor]\ndims = {dims}"));
+        let (code, err) = fails(&[os("run"), p.as_os_str()]);
+        assert_eq!(code, 1, "{err}");
+        assert!(err.contains("p.toml") && err.contains("dims must be a number") && err.contains(shown), "{err}");
+        assert!(!err.contains("untagged"), "{err}");
+    }
+    let p = pipeline(&root, "");
+    let file = root.join("not-a-dir");
+    std::fs::write(&file, b"").unwrap();
+    let (code, err) = fails(&[os("run"), p.as_os_str(), os("-o"), file.as_os_str()]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("not-a-dir") && err.contains("is a file, not a directory"), "{err}");
+    let out = camal().args([os("index"), p.as_os_str()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let db = root.join("out/reference.camaldb");
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&db), mode(&root.join("out/codebook.safetensors")), "the database's mode");
+    }
+    let renamed = root.join("map.bin");
+    std::fs::copy(&db, &renamed).unwrap();
+    let out = camal().args([os("info"), renamed.as_os_str()]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && text.contains("4 references"), "{text}{}", String::from_utf8_lossy(&out.stderr));
+}
+
 #[test]
 fn vocab_trains_a_codebook_that_a_pipeline_can_name() {
     let (_d, root) = workspace();

@@ -119,7 +119,8 @@ fn map_info(args: &InfoArgs) -> Result<()> {
 
 /// Runs the command.
 pub fn run(args: &InfoArgs) -> Result<()> {
-    if args.log.extension().is_some_and(|e| e == "camaldb") {
+    // A database by its name, or by its contents (a renamed one): not an MCAP log.
+    if args.log.extension().is_some_and(|e| e == "camaldb") || crate::database::is_database_file(&args.log) {
         return map_info(args);
     }
     let log = McapLog::open_all(&args.log)?;
