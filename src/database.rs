@@ -331,13 +331,25 @@ impl Database {
             return Err(kind.error(path, "not a camal reference database (metadata camal.kind is not \"database\")"));
         }
         if meta.get("camal.format").map(String::as_str) != Some(FORMAT) {
-            return Err(kind.error(
-                path,
+            let format = meta.get("camal.format").map_or("1", String::as_str);
+            let writer =
+                meta.get("camal.version").map_or_else(|| "an older camal".to_string(), |v| format!("camal {v}"));
+            let newer = format.parse::<u32>().ok().zip(FORMAT.parse::<u32>().ok()).is_some_and(|(f, ours)| f > ours);
+            let reason = if newer {
                 format!(
-                    "it is in database format {} but this camal reads format {FORMAT}: rebuild it with `camal index`",
-                    meta.get("camal.format").map_or("1", String::as_str)
-                ),
-            ));
+                    "it was written by {writer} in database format {format}, newer than this camal ({}) reads \
+                     (format {FORMAT}): open it with that camal or a newer one, or rebuild the map with this one \
+                     (`camal index`)",
+                    env!("CARGO_PKG_VERSION")
+                )
+            } else {
+                format!(
+                    "it was written by {writer} in database format {format}; this camal ({}) reads format \
+                     {FORMAT}: rebuild it with `camal index`",
+                    env!("CARGO_PKG_VERSION")
+                )
+            };
+            return Err(kind.error(path, reason));
         }
         let base = bytes.as_ptr() as usize;
         let mapped = |name: &str, dtype: Dtype, size: usize| -> Result<(Vec<usize>, usize, usize)> {

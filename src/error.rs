@@ -71,8 +71,9 @@ pub enum Error {
     Layer { layer: String, reason: String },
     #[error("{0}")]
     Layers(String),
-    #[error("cannot train a codebook: {0}")]
-    Training(String),
+    /// Training a codebook or a projection failed.
+    #[error("cannot train {what}: {reason}")]
+    Training { what: &'static str, reason: String },
 }
 
 /// The library's result alias.
@@ -82,5 +83,13 @@ impl Error {
     /// Wraps an I/O error with the path it happened on.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io { path: path.into(), source }
+    }
+
+    pub(crate) fn training_codebook(reason: String) -> Self {
+        Error::Training { what: "a codebook", reason }
+    }
+
+    pub(crate) fn training_projection(reason: String) -> Self {
+        Error::Training { what: "a projection", reason }
     }
 }

@@ -84,7 +84,7 @@ impl Projection {
     pub fn learn_with(descriptors: &[f16], input: usize, dims: usize, whitening: f64) -> Result<Projection> {
         let n = descriptors.len() / input.max(1);
         if n < 3 {
-            return Err(Error::Training(format!(
+            return Err(Error::training_projection(format!(
                 "a projection needs at least 3 reference frames to learn from, got {n}"
             )));
         }
@@ -100,14 +100,16 @@ impl Projection {
         let centred = faer::Mat::<f64>::from_fn(n, n, |i, j| gram[i * n + j] - m[i] - m[j] + mm);
         let evd = centred
             .self_adjoint_eigen(faer::Side::Lower)
-            .map_err(|e| Error::Training(format!("the Gram matrix's eigendecomposition failed: {e:?}")))?;
+            .map_err(|e| Error::training_projection(format!("the Gram matrix's eigendecomposition failed: {e:?}")))?;
         let (u, s) = (evd.U(), evd.S().column_vector());
         // Eigenvalues come in ascending order; take the largest `dims`.
         let order: Vec<usize> = (0..n).rev().take(dims).collect();
         let lambdas: Vec<f64> = order.iter().map(|&c| s[c].max(0.0)).collect();
         let mean_l = lambdas.iter().sum::<f64>() / dims as f64;
         if mean_l <= 0.0 {
-            return Err(Error::Training("the reference descriptors do not vary (all frames encode alike)".into()));
+            return Err(Error::training_projection(
+                "the reference descriptors do not vary (all frames encode alike)".into(),
+            ));
         }
 
         // Direction j (unnormalised): sum_i u_ij (x_i - mu) = X^T u_j - mu * sum_i u_ij.

@@ -445,7 +445,7 @@ impl KMeans {
         let n = rows.len() / dim;
         let v = self.words;
         if n < v {
-            return Err(crate::Error::Training(format!(
+            return Err(crate::Error::training_codebook(format!(
                 "k-means needs at least {v} training rows for {v} words, got {n} (use more images, or fewer words)"
             )));
         }

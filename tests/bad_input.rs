@@ -299,6 +299,23 @@ fn messages_say_what_is_wrong_and_databases_get_the_usual_mode() {
         let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
         assert_eq!(mode(&db), mode(&root.join("out/codebook.safetensors")), "the database's mode");
     }
+    // A database of a newer format names both versions instead of asking for a rebuild.
+    let newer = root.join("newer.camaldb");
+    let mut bytes = std::fs::read(&db).unwrap();
+    let at = bytes.windows(18).position(|w| w == b"\"camal.format\":\"2\"").expect("the format record");
+    bytes[at + 16] = b'9';
+    std::fs::write(&newer, bytes).unwrap();
+    let (code, err) = fails(&[os("info"), newer.as_os_str()]);
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("newer.camaldb") && err.contains("format 9") && err.contains("newer than this camal"),
+        "{err}"
+    );
+    assert!(err.contains(env!("CARGO_PKG_VERSION")) && err.contains("format 2"), "{err}");
+    // A projection that cannot be learned says so, not "cannot train a codebook".
+    let same = vec![half::f16::from_f32(0.5); 3 * 8];
+    let e = camal::Projection::learn_with(&same, 8, 2, 0.5).err().unwrap().to_string();
+    assert!(e.starts_with("cannot train a projection"), "{e}");
     let renamed = root.join("map.bin");
     std::fs::copy(&db, &renamed).unwrap();
     let out = camal().args([os("info"), renamed.as_os_str()]).output().unwrap();

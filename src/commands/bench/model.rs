@@ -111,7 +111,7 @@ pub(super) fn bench_model(name: &str, spec: Arc<EncoderNetwork>, setup: &Setup) 
     }
     let rows = pool.len() / spec.dim;
     if rows < words {
-        return Err(Error::Training(format!("{name}: only {rows} regional features for {words} words")));
+        return Err(Error::training_codebook(format!("{name}: only {rows} regional features for {words} words")));
     }
     let step = rows / words;
     let centers: Vec<f32> =
