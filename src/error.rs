@@ -40,6 +40,11 @@ pub enum Error {
         "{path}: log damaged after {frames} frames: {reason} (results for the frames before the damage were kept)"
     )]
     Damaged { path: PathBuf, frames: usize, reason: String },
+    /// The reference traverse is damaged: no map is made of part of a route.
+    #[error(
+        "{path}: damaged after {frames} frames: {reason}; nothing was written (a map must not miss part of the route)"
+    )]
+    DamagedReference { path: PathBuf, frames: usize, reason: String },
     #[error("interrupted after {frames} frames; the results for them were written")]
     Interrupted { frames: usize },
     #[error("interrupted while {doing}; nothing was written")]

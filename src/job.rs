@@ -146,16 +146,23 @@ impl Job {
         if let Some(g) = self.pipeline.ground_truth.as_ref().filter(|_| needs_query) {
             g.load()?;
         }
-        if let Some(r) = &self.pipeline.reference {
-            if !r.exists() {
-                return Err(Error::Input { path: r.clone(), reason: "the reference traverse does not exist".into() });
+        let check = |p: &Path, what: &str| match std::fs::metadata(p) {
+            Err(_) => {
+                Err(Error::Input { path: p.to_path_buf(), reason: format!("the {what} traverse does not exist") })
             }
+            Ok(m) if !m.is_dir() && !m.is_file() => Err(Error::Input {
+                path: p.to_path_buf(),
+                reason: format!(
+                    "the {what} traverse is neither a folder of images nor an MCAP log file (a FIFO, socket or device?)"
+                ),
+            }),
+            Ok(_) => Ok(()),
+        };
+        if let Some(r) = &self.pipeline.reference {
+            check(r, "reference")?;
         }
         if needs_query {
-            let q = self.query_path()?;
-            if !q.exists() {
-                return Err(Error::Input { path: q.to_path_buf(), reason: "the query traverse does not exist".into() });
-            }
+            check(self.query_path()?, "query")?;
         }
         Ok(())
     }
@@ -520,14 +527,17 @@ impl Job {
             Err(Error::Interrupted { .. }) => {
                 return Err(Error::InterruptedBefore { doing: "encoding the reference database" })
             }
+            Err(Error::Damaged { path, frames, reason }) => {
+                return Err(Error::DamagedReference { path, frames, reason })
+            }
             r => r?.wall_s,
         };
         let damage = reference.damage();
         if !damage.is_empty() {
-            return Err(Error::Damaged {
+            return Err(Error::DamagedReference {
                 path: reference.describe().into(),
                 frames: db.len(),
-                reason: format!("a map must not miss part of the route: {}", damage.join("; ")),
+                reason: damage.join("; "),
             });
         }
         if db.is_empty() {

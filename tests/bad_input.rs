@@ -323,6 +323,34 @@ fn messages_say_what_is_wrong_and_databases_get_the_usual_mode() {
     assert!(out.status.success() && text.contains("4 references"), "{text}{}", String::from_utf8_lossy(&out.stderr));
 }
 
+/// Issue 32, item 16 (part): a FIFO named as the query said "does not exist"; `index`
+/// on a truncated reference exited 3 saying results were kept, though nothing was written.
+#[test]
+fn a_fifo_traverse_and_a_damaged_reference_are_named_for_what_they_are() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    #[cfg(unix)]
+    {
+        let fifo = root.join("query.fifo");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        if made.is_ok_and(|s| s.success()) {
+            let (code, err) = fails(&[os("run"), p.as_os_str(), os("--query"), fifo.as_os_str()]);
+            assert_eq!(code, 1, "{err}");
+            assert!(err.contains("query.fifo") && err.contains("FIFO") && !err.contains("does not exist"), "{err}");
+        } else {
+            eprintln!("skipped the FIFO case: mkfifo is not available");
+        }
+    }
+    let log = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs/reference.mcap");
+    let bytes = std::fs::read(&log).unwrap();
+    let cut = root.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let (code, err) = fails(&[os("index"), p.as_os_str(), os("--reference"), cut.as_os_str()]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("cut.mcap") && err.contains("nothing was written") && !err.contains("were kept"), "{err}");
+    assert!(!root.join("out/reference.camaldb").exists(), "no database of part of a route");
+}
+
 #[test]
 fn vocab_trains_a_codebook_that_a_pipeline_can_name() {
     let (_d, root) = workspace();

@@ -157,6 +157,13 @@ pub fn open(path: &Path, selection: &Selection) -> Result<Box<dyn FrameSource>> 
         Ok(Box::new(folder))
     } else if path.is_file() {
         Ok(Box::new(McapLog::open(path, selection)?))
+    } else if path.exists() {
+        Err(Error::Input {
+            path: path.to_path_buf(),
+            reason: "is neither a folder of images nor an MCAP log file (a FIFO, socket or device?): camal reads a \
+                     traverse from a folder or a log file"
+                .into(),
+        })
     } else {
         Err(Error::Input { path: path.to_path_buf(), reason: "does not exist".into() })
     }
