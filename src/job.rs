@@ -557,6 +557,14 @@ impl Job {
                 eprintln!("database: reusing {} ({} references)", path.display(), db.len());
                 return Ok(db);
             }
+            if crate::map::is_appended(&db) {
+                return Err(Error::Usage(format!(
+                    "{} is a map of several drives (grown by `camal index --append`), not a cache of this \
+                     reference: `camal run` would replace it. Match against it with `camal match`, or give \
+                     `camal run` another output directory (-o)",
+                    path.display()
+                )));
+            }
         }
         let (db, times) = self.build_database(cb, projection)?;
         db.save(path)?;

@@ -68,7 +68,18 @@ pub fn appended(path: &Path, db: &Database) -> Result<Database> {
         });
     }
     old.extend(db);
+    // The map is no longer the cache of its first drive alone (`camal run` reuses a
+    // database only when its source is the reference it would encode).
+    old.source = format!("{}{APPENDED}{}", old.source, db.source);
     Ok(old)
+}
+
+/// Between the sources of a map's drives, in its `source`.
+const APPENDED: &str = " + ";
+
+/// Whether a database holds drives appended to its first one.
+pub fn is_appended(db: &Database) -> bool {
+    db.source.contains(APPENDED)
 }
 
 /// The search settings of a pipeline's `[index]`.
@@ -99,6 +110,12 @@ fn filled(template: &Index, db: &Database) -> Result<Index> {
 pub fn write_map(job: &Job, db: &mut Database, path: &Path, count: usize) -> Result<Vec<PathBuf>> {
     if count == 0 {
         return Err(Error::Usage("--shards must be at least 1".into()));
+    }
+    if count > db.len() {
+        return Err(Error::Usage(format!(
+            "--shards {count} is more than the map's {} references: a shard would be empty",
+            db.len()
+        )));
     }
     db.set_storage(job.pipeline.storage);
     let index = match &job.pipeline.index {
@@ -156,10 +173,12 @@ pub fn split(db: &Database, n: usize) -> Vec<Database> {
     if n <= 1 {
         return vec![db.clone()];
     }
-    let per = db.len().div_ceil(n);
+    // Boundaries at i * len / n: sizes differ by one at most, and none is empty while
+    // n <= len (ceil-sized shards leave the last ones empty: 10 rows in 6 shards).
+    let len = db.len();
     (0..n)
         .map(|i| {
-            let range = (i * per).min(db.len())..((i + 1) * per).min(db.len());
+            let range = i * len / n..(i + 1) * len / n;
             let mut s = db.slice(range.clone());
             s.first_row = db.first_row + range.start;
             s

@@ -164,11 +164,45 @@ impl Overrides {
         }
         if self.no_sequence {
             p.sequence = None;
-        } else if let (Some(lag), Some(s)) = (self.lag, &mut p.sequence) {
+        } else if let Some(lag) = self.lag {
+            let Some(s) = &mut p.sequence else {
+                return Err(Error::Usage(format!(
+                    "--lag sets the sequence stage's look-ahead, but {} has no [sequence] section (the stage is off)",
+                    p.source.display()
+                )));
+            };
             s.lag = lag;
             s.validate().map_err(bad)?;
         }
         Ok(())
+    }
+}
+
+impl Overrides {
+    /// Refuses the options that do nothing for a command that reads only the reference
+    /// traverse (`camal index`, `camal vocab`), naming them, instead of ignoring them.
+    pub fn reference_only(&self, command: &str) -> Result<()> {
+        let given = [
+            ("--query", self.query.is_some()),
+            ("--ground-truth", self.ground_truth.is_some()),
+            ("--tolerance", self.tolerance.is_some()),
+            ("--copy-input", self.copy_input),
+            ("--no-mcap", self.no_mcap),
+            ("--rerun-save", self.rerun_save.is_some()),
+            ("--rerun-connect", self.rerun_connect.is_some()),
+            ("--rerun-spawn", self.rerun_spawn),
+            ("--lag", self.lag.is_some()),
+            ("--no-sequence", self.no_sequence),
+        ];
+        let ignored: Vec<&str> = given.iter().filter(|(_, on)| *on).map(|(name, _)| *name).collect();
+        if ignored.is_empty() {
+            return Ok(());
+        }
+        Err(Error::Usage(format!(
+            "`camal {command}` reads only the reference traverse: {} would do nothing here (they are options of \
+             `camal run` and `camal match`)",
+            ignored.join(", ")
+        )))
     }
 }
 

@@ -351,6 +351,61 @@ fn a_fifo_traverse_and_a_damaged_reference_are_named_for_what_they_are() {
     assert!(!root.join("out/reference.camaldb").exists(), "no database of part of a route");
 }
 
+/// Issue 32, item 13 (part): options that did nothing. `index` and `vocab` ignored
+/// query-side options; `--lag` without `[sequence]` was ignored; `--shards 5` on 4
+/// references wrote an empty shard; `camal run` reused a database grown by `--append`
+/// as the cache of its first drive.
+#[test]
+fn options_that_would_do_nothing_are_refused_and_appended_maps_are_not_a_drive_cache() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let (code, err) = fails(&[os("run"), p.as_os_str(), os("--lag"), os("3")]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--lag") && err.contains("[sequence]"), "{err}");
+    let rrd = root.join("x.rrd");
+    let (code, err) =
+        fails(&[os("index"), p.as_os_str(), os("--rerun-save"), rrd.as_os_str(), os("--query"), os("nowhere")]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("camal index") && err.contains("--rerun-save") && err.contains("--query"), "{err}");
+    let (code, err) = fails(&[os("vocab"), p.as_os_str(), os("--codebook"), os("c.safetensors"), os("--copy-input")]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("camal vocab") && err.contains("--copy-input"), "{err}");
+    assert!(!rrd.exists() && !root.join("c.safetensors").exists());
+
+    let (code, err) = fails(&[os("index"), p.as_os_str(), os("--shards"), os("5")]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--shards 5") && err.contains("4 references"), "{err}");
+    let run = |args: &[&std::ffi::OsStr]| {
+        let out = camal().args(args).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    run(&[os("index"), p.as_os_str(), os("--shards"), os("3")]);
+    for i in 0..3 {
+        let shard = camal::Database::load(&root.join(format!("out/reference-{i:02}-of-03.camaldb"))).unwrap();
+        assert!(!shard.is_empty(), "shard {i} is empty");
+    }
+
+    run(&[os("index"), p.as_os_str()]);
+    let query = root.join("query");
+    run(&[os("index"), p.as_os_str(), os("--append"), os("--reference"), query.as_os_str()]);
+    assert_eq!(camal::Database::load(&root.join("out/reference.camaldb")).unwrap().len(), 8);
+    // Neither taken as the first drive's database nor replaced by one.
+    let (code, err) = fails(&[os("run"), p.as_os_str(), os("--no-rerun")]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("reference.camaldb") && err.contains("several drives") && err.contains("camal match"),
+        "{err}"
+    );
+    assert_eq!(camal::Database::load(&root.join("out/reference.camaldb")).unwrap().len(), 8, "the map is intact");
+    let out = root.join("elsewhere");
+    let err = run(&[os("run"), p.as_os_str(), os("--no-rerun"), os("-o"), out.as_os_str()]);
+    assert!(!err.contains("reusing"), "{err}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["references"], 4, "{summary}");
+}
+
 #[test]
 fn vocab_trains_a_codebook_that_a_pipeline_can_name() {
     let (_d, root) = workspace();

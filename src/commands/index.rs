@@ -11,6 +11,7 @@ use crate::map::{default_database, write_map};
 
 /// Runs the command.
 pub fn run(args: &IndexArgs) -> Result<()> {
+    args.overrides.reference_only("index")?;
     let mut job = Job::open(&args.pipeline, &args.overrides)?;
     // A drive appended to a map must be encoded as the map was: with the codebook
     // and projection it was built with (cached beside it), not ones retrained on the

@@ -6,6 +6,7 @@ use crate::job::Job;
 
 /// Runs the command.
 pub fn run(args: &VocabArgs) -> Result<()> {
+    args.overrides.reference_only("vocab")?;
     let job = Job::open(&args.pipeline, &args.overrides)?;
     let images = match &args.images {
         Some(p) => crate::source::open(p, &job.pipeline.selection)?,
