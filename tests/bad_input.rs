@@ -406,6 +406,26 @@ fn options_that_would_do_nothing_are_refused_and_appended_maps_are_not_a_drive_c
     assert_eq!(summary["references"], 4, "{summary}");
 }
 
+/// Issue 32, item 9 (part): `camal bench --large-map` took an unprojected database as
+/// `--map-from` and grew past 9 GB.
+#[test]
+fn the_large_map_bench_refuses_unprojected_seeds_before_reading_them() {
+    let (_d, root) = workspace();
+    let p = root.join("wide.toml");
+    std::fs::write(
+        &p,
+        "[input]\nreference = \"ref\"\nquery = \"query\"\n[[layers]]\nname = \"b9.dw\"\nscale = 10.0\n[regions]\nn = 20\n\
+         [vlad]\nwords = 16\niterations = 5\n[output]\ndir = \"out\"\n",
+    )
+    .unwrap();
+    let out = camal().args([os("index"), p.as_os_str()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let db = root.join("out/reference.camaldb");
+    let (code, err) = fails(&[os("bench"), os("--large-map"), os("--map-from"), db.as_os_str()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("reference.camaldb") && err.contains("unprojected 10752-dimensional"), "{err}");
+}
+
 #[test]
 fn vocab_trains_a_codebook_that_a_pipeline_can_name() {
     let (_d, root) = workspace();

@@ -43,6 +43,10 @@ use crate::error::{Error, Result};
 use crate::index::{Index, IndexParams, SearchParams, SearchScratch};
 use crate::matcher::{rerank, score_many, score_one, top_k, Candidate, BLOCK};
 
+/// The widest descriptors a `--map-from` database may hold: projected ones (the map of
+/// 1,000,000 references is built in memory).
+const MAX_SEED_DIMS: usize = 8192;
+
 /// Queries per size: enough for a recall estimate good to a percent or so.
 const QUERIES: usize = 200;
 /// Recall is measured at this depth.
@@ -128,7 +132,19 @@ impl Seeds {
         }
         let (mut dim, mut rows, mut pairs) = (0usize, Vec::new(), Vec::new());
         for p in paths {
-            let db = Database::load(p)?;
+            // Mapped first: the size is checked before any row is read.
+            let db = Database::open(p)?;
+            if db.dim > MAX_SEED_DIMS {
+                return Err(Error::Usage(format!(
+                    "--map-from: {} holds unprojected {}-dimensional descriptors; the large maps are made of \
+                     projected ones (a pipeline with `[descriptor] dims`, at most {MAX_SEED_DIMS}): a million of \
+                     these would take {:.0} GB",
+                    p.display(),
+                    db.dim,
+                    db.dim as f64 * 2.0 * 1e6 / 1e9
+                )));
+            }
+            db.verify()?;
             if dim == 0 {
                 dim = db.dim;
             } else if db.dim != dim {
