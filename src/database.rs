@@ -75,6 +75,15 @@ impl Clone for Checks {
     }
 }
 
+/// The map a shard belongs to.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ShardOf {
+    /// The whole map's content id ([`Database::content_id`] before it was split).
+    pub map: String,
+    /// The whole map's rows.
+    pub rows: usize,
+}
+
 /// Descriptors of a reference traverse, in reference order.
 #[derive(Debug, Clone, Default)]
 pub struct Database {
@@ -96,6 +105,9 @@ pub struct Database {
     pub path: Option<PathBuf>,
     /// Where its rows start in the whole map, when it is one shard of it (0 otherwise).
     pub first_row: usize,
+    /// When it is one shard of a map: which map (the whole map's content id) and how
+    /// many rows the map has, so an incomplete or mixed shard set is refused.
+    pub shard_of: Option<ShardOf>,
     /// Per-block CRCs of a mapped file's rows, and which blocks are checked.
     checks: Checks,
 }
@@ -251,6 +263,10 @@ impl Database {
         meta.insert("camal.settings".into(), self.settings.clone());
         meta.insert("camal.source".into(), self.source.clone());
         meta.insert("camal.first_row".into(), self.first_row.to_string());
+        if let Some(s) = &self.shard_of {
+            meta.insert("camal.shard_of".into(), s.map.clone());
+            meta.insert("camal.map_rows".into(), s.rows.to_string());
+        }
         meta.insert("camal.version".into(), env!("CARGO_PKG_VERSION").into());
         let bad = |e: safetensors::SafeTensorError| Error::Encode { what: "database", reason: e.to_string() };
         let mut views: Vec<(&str, TensorView<'_>)> = Vec::new();
@@ -429,6 +445,10 @@ impl Database {
             source: get("camal.source"),
             path: Some(path.to_path_buf()),
             first_row: get("camal.first_row").parse().unwrap_or(0),
+            shard_of: match (meta.get("camal.shard_of"), meta.get("camal.map_rows").and_then(|r| r.parse().ok())) {
+                (Some(map), Some(rows)) => Some(ShardOf { map: map.clone(), rows }),
+                _ => None,
+            },
             checks: Checks { crcs, done },
         })
     }

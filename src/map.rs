@@ -176,11 +176,13 @@ pub fn split(db: &Database, n: usize) -> Vec<Database> {
     // Boundaries at i * len / n: sizes differ by one at most, and none is empty while
     // n <= len (ceil-sized shards leave the last ones empty: 10 rows in 6 shards).
     let len = db.len();
+    let of = crate::database::ShardOf { map: db.content_id(), rows: len };
     (0..n)
         .map(|i| {
             let range = i * len / n..(i + 1) * len / n;
             let mut s = db.slice(range.clone());
             s.first_row = db.first_row + range.start;
+            s.shard_of = Some(of.clone());
             s
         })
         .collect()
@@ -307,11 +309,11 @@ pub fn open(job: &mut Job, paths: &[PathBuf], cb: &Codebook, projection: Option<
         };
         shards.push((path.clone(), Shard { db, index }));
     }
+    check_shard_set(&mut shards)?;
     if shards.len() == 1 {
         let (_, Shard { db, index }) = shards.pop().expect("one shard");
         return Ok(Map::One { db, index });
     }
-    shards.sort_by_key(|(_, s)| s.db.first_row);
     let mut next = shards.first().map_or(0, |(_, s)| s.db.first_row);
     for (path, s) in &shards {
         if s.db.first_row != next {
@@ -328,4 +330,51 @@ pub fn open(job: &mut Job, paths: &[PathBuf], cb: &Codebook, projection: Option<
     }
     let catalog = Database::catalog(&shards.iter().map(|(_, s)| &s.db).collect::<Vec<_>>());
     Ok(Map::Shards { catalog, shards: shards.into_iter().map(|(_, s)| s).collect() })
+}
+
+/// A set of shards is one map, whole: every shard records the same map, the first
+/// starts at its row 0 and together they hold all its rows (the contiguity of what is
+/// between is checked by the caller). Shards written before shards recorded their map
+/// are taken as given. Sorts the shards into map order.
+fn check_shard_set(shards: &mut [(PathBuf, Shard)]) -> Result<()> {
+    shards.sort_by_key(|(_, s)| s.db.first_row);
+    let Some((first_path, first)) = shards.first() else { return Ok(()) };
+    let Some(of) = first.db.shard_of.clone() else { return Ok(()) };
+    let refuse = |path: &Path, reason: String| Error::Database { path: path.to_path_buf(), reason };
+    for (path, s) in shards.iter() {
+        match &s.db.shard_of {
+            Some(o) if *o == of => {}
+            _ => {
+                return Err(refuse(
+                    path,
+                    format!(
+                        "it is a shard of another map than {} (shards of two maps cannot be matched as one)",
+                        first_path.display()
+                    ),
+                ))
+            }
+        }
+    }
+    let held: usize = shards.iter().map(|(_, s)| s.db.len()).sum();
+    if first.db.first_row != 0 {
+        return Err(refuse(
+            first_path,
+            format!(
+                "the map's first shard is missing: this one starts at row {} of {}; give every shard of the map",
+                first.db.first_row, of.rows
+            ),
+        ));
+    }
+    if held != of.rows {
+        let (last_path, _) = shards.last().expect("a shard");
+        return Err(refuse(
+            last_path,
+            format!(
+                "the shards given hold {held} of the map's {} rows: the shard(s) after this one are missing; give \
+                 every shard of the map",
+                of.rows
+            ),
+        ));
+    }
+    Ok(())
 }

@@ -426,6 +426,44 @@ fn the_large_map_bench_refuses_unprojected_seeds_before_reading_them() {
     assert!(err.contains("reference.camaldb") && err.contains("unprojected 10752-dimensional"), "{err}");
 }
 
+/// Issue 32, item 10: a missing first or last shard, a single shard of several, and
+/// shards of two different maps were all accepted and answered from.
+#[test]
+fn a_shard_set_is_one_whole_map_or_refused_naming_what_is_missing() {
+    let (_d, root) = workspace();
+    let run = |args: &[&std::ffi::OsStr]| {
+        let out = camal().args(args).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    // One codebook for both maps, so that only the shard records tell them apart.
+    let cb = root.join("cb.safetensors");
+    run(&[os("vocab"), pipeline(&root, "").as_os_str(), os("--codebook"), cb.as_os_str()]);
+    let p = pipeline(&root, "codebook = \"cb.safetensors\"");
+    // Map A (the reference drive) and map B (the query drive as a map), 2 shards each.
+    let (a, b) = (root.join("a.camaldb"), root.join("b.camaldb"));
+    run(&[os("index"), p.as_os_str(), os("--database"), a.as_os_str(), os("--shards"), os("2")]);
+    let query = root.join("query");
+    let b_args = [os("index"), p.as_os_str(), os("--database"), b.as_os_str(), os("--shards"), os("2")];
+    run(&[&b_args[..], &[os("--reference"), query.as_os_str()]].concat());
+    let shard = |m: &str, i: usize| root.join(format!("{m}-{i:02}-of-02.camaldb"));
+    let matching = |shards: &[PathBuf]| {
+        let mut args = vec![os("match"), p.as_os_str(), os("--no-rerun")];
+        for s in shards {
+            args.extend([os("--database"), s.as_os_str()]);
+        }
+        let out = camal().args(&args).output().unwrap();
+        (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (code, err) = matching(&[shard("a", 0), shard("a", 1)]);
+    assert_eq!(code, 0, "the whole set: {err}");
+    let (code, err) = matching(&[shard("a", 1)]);
+    assert!(code == 1 && err.contains("a-01-of-02") && err.contains("first shard is missing"), "{err}");
+    let (code, err) = matching(&[shard("a", 0)]);
+    assert!(code == 1 && err.contains("a-00-of-02") && err.contains("hold 2 of the map's 4 rows"), "{err}");
+    let (code, err) = matching(&[shard("a", 0), shard("b", 1)]);
+    assert!(code == 1 && err.contains("b-01-of-02") && err.contains("another map"), "{err}");
+}
+
 #[test]
 fn vocab_trains_a_codebook_that_a_pipeline_can_name() {
     let (_d, root) = workspace();
