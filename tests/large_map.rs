@@ -132,10 +132,12 @@ fn projection_index_shards_and_append() {
     assert_eq!(info["first_row"], shards[0].db.len());
     assert_eq!(info["index"]["current"], true);
 
-    // One shard alone is a valid map of its part of the route; a shard given twice is
-    // not a map.
+    // One shard alone is not the map (issue 32, item 10: it was answered from); nor is a
+    // shard given twice.
     let b = s(&d.join("shard-01-of-02.camaldb"));
-    run(&["match", &s(&plain), "--database", &b, "-o", &s(&d.join("alone"))]);
+    let out = camal().args(["match", &s(&plain), "--database", &b, "-o", &s(&d.join("alone"))]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("first shard is missing"), "{err}");
     let out = camal().args(["match", &s(&plain), "--database", &b, "--database", &b]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("starts at row"), "{err}");
