@@ -117,3 +117,37 @@ fn two_concurrent_runs_never_corrupt_the_output() {
     let log = camal::source::McapLog::open_all(&root.join("out/results.mcap")).unwrap();
     assert!(log.summary_problem.is_none(), "{:?}", log.summary_problem);
 }
+
+/// Issue 32, items 5 and 16 (part): `camal recover` onto a full filesystem said
+/// "attempted another write after a write method failed" and left its temporary file.
+/// Needs root (a 64 KiB tmpfs is mounted for it); skips elsewhere.
+#[test]
+fn recover_onto_a_full_disk_names_the_reason_and_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let mnt = dir.path().join("small");
+    std::fs::create_dir(&mnt).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=64k", "tmpfs"])
+        .arg(&mnt)
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !mounted {
+        eprintln!("skipped: cannot mount a small tmpfs here (needs root)");
+        return;
+    }
+    struct Unmount(std::path::PathBuf);
+    impl Drop for Unmount {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount").arg(&self.0).status();
+        }
+    }
+    let _guard = Unmount(mnt.clone());
+    let log = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs/query.mcap");
+    let out = common::camal().arg("recover").arg(&log).arg(mnt.join("out.mcap")).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("out.mcap") && err.contains("No space left on device"), "{err}");
+    assert!(!err.contains("another write"), "{err}");
+    let left: Vec<_> = std::fs::read_dir(&mnt).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}

@@ -17,14 +17,30 @@ pub fn run(args: &RecoverArgs) -> Result<()> {
     let log = McapLog::open_all(&args.log)?;
     let file = AtomicFile::create(&args.output)?;
     let (w, tmp, path) = file.into_parts();
+    // A failure to write (a full disk) is the error, not the writer's complaint about
+    // the next write after it; and no temporary file is left behind.
+    let failed = |e: Error| {
+        let _ = std::fs::remove_file(&tmp);
+        match e {
+            // The system's reason (no space left on device), not the MCAP writer's.
+            Error::WriteMcap { path, source: mcap::McapError::Io(io) } => {
+                Error::Output { path, reason: format!("cannot write the recovered log: {io}") }
+            }
+            e => e,
+        }
+    };
     let err = |e: mcap::McapError| Error::WriteMcap { path: args.output.clone(), source: e };
-    let mut out = mcap::WriteOptions::new().compression(Some(mcap::Compression::Zstd)).create(w).map_err(err)?;
+    let mut out =
+        mcap::WriteOptions::new().compression(Some(mcap::Compression::Zstd)).create(w).map_err(err).map_err(failed)?;
     let res = copy_messages(&mut out, &args.output, &log, None);
-    out.finish().map_err(err)?;
-    let f = out.into_inner().into_inner().map_err(|e| Error::io(&tmp, e.into_error()))?;
-    f.sync_all().map_err(|e| Error::io(&tmp, e))?;
+    if let Err(e @ Error::WriteMcap { .. }) = res {
+        return Err(failed(e));
+    }
+    out.finish().map_err(err).map_err(failed)?;
+    let f = out.into_inner().into_inner().map_err(|e| failed(Error::io(&tmp, e.into_error())))?;
+    f.sync_all().map_err(|e| failed(Error::io(&tmp, e)))?;
     drop(f);
-    crate::files::commit_path(&tmp, &path)?;
+    crate::files::commit_path(&tmp, &path).map_err(failed)?;
     match res {
         Ok(n) => println!("recovered {n} messages (the whole log) into {}", args.output.display()),
         Err(e) => println!("recovered the messages up to the damage ({e}) into {}", args.output.display()),
