@@ -36,7 +36,8 @@ def make_logs(out: Path, n: int, repeat: int = 2, seed: int = 7) -> list:
     """`n` logs of the sample query drive: each a random stretch of it (cut), repeated
     `repeat` times, shifted to its own start time."""
     with open(REPO / "sample_logs" / "query.mcap", "rb") as f:
-        msgs = list(make_reader(f).iter_messages(log_time_order=True))
+        # The camera's messages (the sample log also carries GNSS and odometry).
+        msgs = [m for m in make_reader(f).iter_messages(log_time_order=True) if m[1].topic == "/camera/image/compressed"]
     rng = random.Random(seed)
     logs = []
     for i in range(n):

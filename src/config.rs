@@ -14,6 +14,7 @@ use crate::encoder::LayerSetting;
 use crate::error::{Error, Result};
 use crate::eval::GroundTruth;
 use crate::pipeline::{CnnMode, Options};
+use crate::positions::{PoseInput, PosesSettings};
 use crate::sequence::SequenceParams;
 use crate::sink::RerunTarget;
 use crate::source::{Selection, StampSource};
@@ -54,6 +55,66 @@ pub struct PipelineFile {
     pub rerun: RerunSection,
     /// The sequence stage (absent: off, every answer from its own image).
     pub sequence: Option<SequenceParams>,
+    /// Where the robot was: position topics or CSVs of the traverses.
+    pub poses: Option<PosesSection>,
+}
+
+/// `[poses]`: the traverses' positions (GNSS fixes or poses), for ground truth by
+/// distance and errors in metres.
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct PosesSection {
+    /// A topic both logs carry (`/gnss`).
+    pub topic: Option<String>,
+    pub reference_topic: Option<String>,
+    pub query_topic: Option<String>,
+    /// A CSV of positions for both traverses (relative to the pipeline file).
+    pub file: Option<PathBuf>,
+    pub reference_file: Option<PathBuf>,
+    pub query_file: Option<PathBuf>,
+    /// A frame with no fix within this many seconds on either side has no position.
+    pub max_gap_s: Option<f64>,
+    /// "any": accept local poses whose frame ids differ between the logs.
+    pub frame: Option<String>,
+}
+
+impl PosesSection {
+    /// The resolved settings (CSV paths relative to `rel`'s base).
+    fn resolve(&self, rel: &dyn Fn(&PathBuf) -> PathBuf) -> std::result::Result<PosesSettings, String> {
+        // A traverse's own key wins over the shared one.
+        let side =
+            |which: &str, topic: &Option<String>, file: &Option<PathBuf>| -> std::result::Result<PoseInput, String> {
+                let pick = |topic: &Option<String>, file: &Option<PathBuf>, keys: &str| match (topic, file) {
+                    (Some(_), Some(_)) => Err(format!("[poses] sets both {keys}; keep one")),
+                    (Some(t), None) => Ok(Some(PoseInput::Topic(t.clone()))),
+                    (None, Some(f)) => Ok(Some(PoseInput::Csv(rel(f)))),
+                    (None, None) => Ok(None),
+                };
+                let own = pick(topic, file, &format!("{which}_topic and {which}_file"))?;
+                match own.or(pick(&self.topic, &self.file, "topic and file")?) {
+                    Some(input) => Ok(input),
+                    None => Err(format!(
+                    "[poses] says nothing of the {which}'s positions: set topic or {which}_topic (a log's), or file \
+                     or {which}_file (a CSV)"
+                )),
+                }
+            };
+        let max_gap_s = self.max_gap_s.unwrap_or(crate::positions::MAX_GAP_S);
+        if !(max_gap_s.is_finite() && max_gap_s > 0.0) {
+            return Err(format!("[poses] max_gap_s must be a positive number of seconds, got {max_gap_s}"));
+        }
+        let any_frame = match self.frame.as_deref() {
+            None => false,
+            Some("any") => true,
+            Some(other) => return Err(format!("[poses] frame must be \"any\" (or absent), got {other:?}")),
+        };
+        Ok(PosesSettings {
+            reference: side("reference", &self.reference_topic, &self.reference_file)?,
+            query: side("query", &self.query_topic, &self.query_file)?,
+            max_gap_s,
+            any_frame,
+        })
+    }
 }
 
 /// Rerun recording of the run, for review in the viewer.
@@ -322,6 +383,11 @@ pub struct GroundTruthSection {
     pub tolerance: Option<usize>,
     /// A CSV `query_index,reference_indices`.
     pub file: Option<PathBuf>,
+    /// From positions ([poses]): a query is right when its answer was taken within this
+    /// many metres of it.
+    pub radius_m: Option<f64>,
+    /// With `radius_m`: and its heading within this many degrees (40: the MSLS rule).
+    pub max_yaw_deg: Option<f64>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -456,6 +522,8 @@ pub struct PipelineSettings {
     pub rerun: Vec<RerunTarget>,
     /// The sequence stage's parameters, when it is on.
     pub sequence: Option<SequenceParams>,
+    /// The traverses' positions, when the pipeline names them.
+    pub poses: Option<PosesSettings>,
 }
 
 /// Where ground truth comes from.
@@ -463,14 +531,33 @@ pub struct PipelineSettings {
 pub enum GroundTruthSpec {
     Tolerance(usize),
     File(PathBuf),
+    /// From positions: the references within `radius_m` (and `max_yaw_deg`).
+    Radius {
+        radius_m: f64,
+        max_yaw_deg: Option<f64>,
+    },
 }
 
 impl GroundTruthSpec {
+    /// The index-based ground truth (a radius is decided per query as positions come:
+    /// it starts with no rows).
     pub fn load(&self) -> Result<GroundTruth> {
         match self {
             GroundTruthSpec::Tolerance(t) => Ok(GroundTruth::Tolerance(*t)),
             GroundTruthSpec::File(p) => GroundTruth::from_csv(p),
+            GroundTruthSpec::Radius { .. } => Ok(GroundTruth::Lists(Default::default())),
         }
+    }
+
+    /// Checks a radius and heading limit.
+    pub fn radius(radius_m: f64, max_yaw_deg: Option<f64>) -> std::result::Result<GroundTruthSpec, String> {
+        if !(radius_m.is_finite() && radius_m > 0.0) {
+            return Err(format!("the ground truth's radius must be a positive number of metres, got {radius_m}"));
+        }
+        if let Some(y) = max_yaw_deg.filter(|y| !(y.is_finite() && *y > 0.0 && *y <= 180.0)) {
+            return Err(format!("[ground_truth] max_yaw_deg must be above 0 and at most 180, got {y}"));
+        }
+        Ok(GroundTruthSpec::Radius { radius_m, max_yaw_deg })
     }
 }
 
@@ -534,14 +621,23 @@ impl PipelineSettings {
                 return Err(bad(format!("[model] input_size {h}x{w} is outside 16..4096")));
             }
         }
-        let ground_truth = match &file.ground_truth {
-            GroundTruthSection { file: Some(_), tolerance: Some(_) } => {
-                return Err(bad("[ground_truth] has both file and tolerance; keep one".into()))
+        let g = &file.ground_truth;
+        let ground_truth = match (&g.file, g.tolerance, g.radius_m) {
+            (Some(_), Some(_), _) | (Some(_), _, Some(_)) | (_, Some(_), Some(_)) => {
+                return Err(bad("[ground_truth] has more than one of file, tolerance and radius_m; keep one".into()))
             }
-            GroundTruthSection { file: Some(p), .. } => Some(GroundTruthSpec::File(rel(p))),
-            GroundTruthSection { tolerance: Some(t), .. } => Some(GroundTruthSpec::Tolerance(*t)),
+            (Some(p), ..) => Some(GroundTruthSpec::File(rel(p))),
+            (_, Some(t), _) => Some(GroundTruthSpec::Tolerance(t)),
+            (.., Some(r)) => Some(GroundTruthSpec::radius(r, g.max_yaw_deg).map_err(bad)?),
             _ => None,
         };
+        if g.max_yaw_deg.is_some() && g.radius_m.is_none() {
+            return Err(bad("[ground_truth] max_yaw_deg goes with radius_m".into()));
+        }
+        let poses = file.poses.as_ref().map(|p| p.resolve(&rel)).transpose().map_err(bad)?;
+        if matches!(ground_truth, Some(GroundTruthSpec::Radius { .. })) && poses.is_none() {
+            return Err(bad("[ground_truth] radius_m needs the traverses' positions: add a [poses] section".into()));
+        }
         let codebook = match file.vlad.codebook.as_str() {
             "train" => None,
             p => Some(rel(&PathBuf::from(p))),
@@ -608,11 +704,16 @@ impl PipelineSettings {
             rerun: rerun_targets(&file.rerun, &rel),
             sequence: match file.sequence {
                 None => None,
-                Some(s) => {
+                Some(mut s) => {
                     s.validate().map_err(bad)?;
+                    // A CSV is relative to the pipeline file, like every path in it.
+                    if let Some(o) = s.odometry.as_ref().filter(|o| o.to_ascii_lowercase().ends_with(".csv")) {
+                        s.odometry = Some(rel(&PathBuf::from(o)).to_string_lossy().into_owned());
+                    }
                     Some(s)
                 }
             },
+            poses,
         })
     }
 }

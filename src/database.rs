@@ -29,7 +29,7 @@ pub use crate::tensorfile::Slab;
 use crate::tensorfile::{slab, Kind};
 
 /// The file format this version writes.
-const FORMAT: &str = "2";
+const FORMAT: &str = "3";
 
 /// Rows per CRC block: small enough that checking a block on first use costs
 /// microseconds (a re-ranked candidate's block), large enough for a small table.
@@ -108,6 +108,11 @@ pub struct Database {
     /// When it is one shard of a map: which map (the whole map's content id) and how
     /// many rows the map has, so an incomplete or mixed shard set is refused.
     pub shard_of: Option<ShardOf>,
+    /// The identity of the codebook its descriptors were made with ("" in maps written
+    /// before databases recorded it), so a match finds the map's own codebook.
+    pub codebook: String,
+    /// The identity of its projection ("" when none, or not recorded).
+    pub projection: String,
     /// Per-block CRCs of a mapped file's rows, and which blocks are checked.
     checks: Checks,
 }
@@ -231,6 +236,8 @@ impl Database {
     pub fn slice(&self, range: std::ops::Range<usize>) -> Database {
         let mut d = Database::new(self.dim, self.identity.clone(), self.settings.clone());
         d.source = self.source.clone();
+        d.codebook = self.codebook.clone();
+        d.projection = self.projection.clone();
         d.descriptors = match &self.descriptors {
             Rows::F16(h) => Rows::F16(Slab::Owned(h[range.start * self.dim..range.end * self.dim].to_vec())),
             Rows::I8 { values, scales } => Rows::I8 {
@@ -248,14 +255,21 @@ impl Database {
     /// from where they are (memory or a mapping), never copied: saving a 1 GB map
     /// needs no second gigabyte.
     pub fn save(&self, path: &Path) -> Result<()> {
+        let mut staged = crate::files::Staged::default();
+        self.save_staged(path, &mut staged)?;
+        staged.commit()
+    }
+
+    /// Writes the database file as part of `staged`: in place when `staged` commits.
+    pub fn save_staged(&self, path: &Path, staged: &mut crate::files::Staged) -> Result<()> {
         use safetensors::tensor::TensorView;
         let n = self.len();
-        let names = self.names.join("\n").into_bytes();
+        let names = encode_names(&self.names)?;
         let crcs: Vec<i64> = block_crcs(&self.descriptors, self.dim, n).into_iter().map(i64::from).collect();
         let mut meta = std::collections::HashMap::new();
         meta.insert(
             "camal.checksum".to_string(),
-            checksum(&crcs, &self.frame_indices, &self.stamps_ns, &names, n, self.dim),
+            checksum(&crcs, &self.frame_indices, &self.stamps_ns, &names, n, self.dim, &self.placement()),
         );
         meta.insert("camal.kind".into(), "database".into());
         meta.insert("camal.format".into(), FORMAT.into());
@@ -267,6 +281,8 @@ impl Database {
             meta.insert("camal.shard_of".into(), s.map.clone());
             meta.insert("camal.map_rows".into(), s.rows.to_string());
         }
+        meta.insert("camal.codebook".into(), self.codebook.clone());
+        meta.insert("camal.projection".into(), self.projection.clone());
         meta.insert("camal.version".into(), env!("CARGO_PKG_VERSION").into());
         let bad = |e: safetensors::SafeTensorError| Error::Encode { what: "database", reason: e.to_string() };
         let mut views: Vec<(&str, TensorView<'_>)> = Vec::new();
@@ -291,18 +307,19 @@ impl Database {
         views.push(("frame_indices", i64s(&self.frame_indices).map_err(bad)?));
         views.push(("stamps_ns", i64s(&self.stamps_ns).map_err(bad)?));
         views.push(("names", TensorView::new(Dtype::U8, vec![names.len()], &names).map_err(bad)?));
-        let file = crate::files::AtomicFile::create(path)?;
-        let (writer, tmp, dest) = file.into_parts();
-        drop(writer);
+        let tmp = staged.stage(path);
+        std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         // safetensors writes a temporary file of its own (mode 0600) and renames it onto
         // ours: give the database the mode every other output gets (0666 less the umask).
         let mode = std::fs::metadata(&tmp).map(|m| m.permissions());
-        safetensors::serialize_to_file(views, Some(meta), &tmp)
-            .map_err(|e| Error::Output { path: dest.clone(), reason: format!("cannot write the database: {e}") })?;
+        safetensors::serialize_to_file(views, Some(meta), &tmp).map_err(|e| Error::Output {
+            path: path.to_path_buf(),
+            reason: format!("cannot write the database: {e}"),
+        })?;
         if let Ok(mode) = mode {
             std::fs::set_permissions(&tmp, mode).map_err(|e| Error::io(&tmp, e))?;
         }
-        crate::files::commit_path(&tmp, &dest)
+        Ok(())
     }
 
     /// Checks a descriptor before it joins the database: finite, and unit length (or
@@ -384,8 +401,7 @@ impl Database {
         let stamps_ns = owned_i64("stamps_ns")?;
         let crcs64 = owned_i64("crc32")?;
         let (_, off, len) = mapped("names", Dtype::U8, 1)?;
-        let names_joined =
-            String::from_utf8(bytes[off..off + len].to_vec()).map_err(|_| kind.error(path, "names are not UTF-8"))?;
+        let names_bytes = &bytes[off..off + len];
         let (descriptors, shape) = if st.names().contains(&"descriptors_i8") {
             let (shape, off, len) = mapped("descriptors_i8", Dtype::I8, 1)?;
             let (_, soff, slen) = mapped("scales", Dtype::F32, 4)?;
@@ -398,28 +414,37 @@ impl Database {
             return Err(kind.error(path, format!("descriptors should be a 2-d tensor, found shape {shape:?}")));
         }
         let (n, dim) = (shape[0], shape[1]);
-        let names: Vec<String> =
-            if n == 0 { Vec::new() } else { names_joined.split('\n').map(str::to_string).collect() };
         let scales_ok = match &descriptors {
             Rows::I8 { scales, .. } => scales.len() == n,
             Rows::F16(_) => true,
         };
-        if frame_indices.len() != n || stamps_ns.len() != n || names.len() != n || !scales_ok {
+        if frame_indices.len() != n || stamps_ns.len() != n || !scales_ok {
             return Err(kind.error(
                 path,
-                format!(
-                    "{n} descriptors but {} frame indices, {} stamps, {} names",
-                    frame_indices.len(),
-                    stamps_ns.len(),
-                    names.len()
-                ),
+                format!("{n} descriptors but {} frame indices, {} stamps", frame_indices.len(), stamps_ns.len()),
             ));
         }
         if crcs64.len() != n.div_ceil(CRC_ROWS) || crcs64.iter().any(|&c| !(0..=u32::MAX as i64).contains(&c)) {
             return Err(kind.error(path, "its CRC table does not match its rows: rebuild it with `camal index`"));
         }
+        let first_row: usize = match meta.get("camal.first_row") {
+            None => 0,
+            Some(r) => r.parse().map_err(|_| kind.error(path, format!("its first row {r:?} is not a number")))?,
+        };
+        let shard_of = match (meta.get("camal.shard_of"), meta.get("camal.map_rows").and_then(|r| r.parse().ok())) {
+            (Some(map), Some(rows)) => Some(ShardOf { map: map.clone(), rows }),
+            _ => None,
+        };
+        let get = |key: &str| meta.get(key).cloned().unwrap_or_default();
+        let identity = meta
+            .get("camal.identity")
+            .cloned()
+            .ok_or_else(|| kind.error(path, "missing metadata key \"camal.identity\""))?;
+        let source = get("camal.source");
+        let (codebook, projection) = (get("camal.codebook"), get("camal.projection"));
+        let placed = placement(&identity, &source, first_row, shard_of.as_ref(), &codebook, &projection);
         match meta.get("camal.checksum") {
-            Some(c) if *c == checksum(&crcs64, &frame_indices, &stamps_ns, names_joined.as_bytes(), n, dim) => {}
+            Some(c) if *c == checksum(&crcs64, &frame_indices, &stamps_ns, names_bytes, n, dim, &placed) => {}
             _ => {
                 return Err(kind.error(
                     path,
@@ -427,13 +452,14 @@ impl Database {
                 ))
             }
         }
+        // Parsed once the checksum has vouched for them.
+        let names: Vec<String> = serde_json::from_slice(names_bytes)
+            .map_err(|e| kind.error(path, format!("its table of names does not read ({e})")))?;
+        if names.len() != n {
+            return Err(kind.error(path, format!("{n} descriptors but {} names", names.len())));
+        }
         let crcs: Vec<u32> = crcs64.iter().map(|&c| c as u32).collect();
         let done = (0..crcs.len().div_ceil(64)).map(|_| AtomicU64::new(0)).collect();
-        let get = |key: &str| meta.get(key).cloned().unwrap_or_default();
-        let identity = meta
-            .get("camal.identity")
-            .cloned()
-            .ok_or_else(|| kind.error(path, "missing metadata key \"camal.identity\""))?;
         Ok(Database {
             dim,
             descriptors,
@@ -442,13 +468,12 @@ impl Database {
             names,
             identity,
             settings: get("camal.settings"),
-            source: get("camal.source"),
+            source,
             path: Some(path.to_path_buf()),
-            first_row: get("camal.first_row").parse().unwrap_or(0),
-            shard_of: match (meta.get("camal.shard_of"), meta.get("camal.map_rows").and_then(|r| r.parse().ok())) {
-                (Some(map), Some(rows)) => Some(ShardOf { map: map.clone(), rows }),
-                _ => None,
-            },
+            first_row,
+            shard_of,
+            codebook,
+            projection,
             checks: Checks { crcs, done },
         })
     }
@@ -459,6 +484,8 @@ impl Database {
         let first = shards[0];
         let mut c = Database::new(first.dim, first.identity.clone(), first.settings.clone());
         c.source = first.source.clone();
+        c.codebook = first.codebook.clone();
+        c.projection = first.projection.clone();
         c.first_row = first.first_row;
         for s in shards {
             c.frame_indices.extend_from_slice(&s.frame_indices);
@@ -477,8 +504,22 @@ impl Database {
         } else {
             block_crcs(&self.descriptors, self.dim, n).into_iter().map(i64::from).collect()
         };
-        let names = self.names.join("\n");
-        checksum(&crcs, &self.frame_indices, &self.stamps_ns, names.as_bytes(), n, self.dim)
+        // Names are plain strings: their JSON always encodes.
+        let names = encode_names(&self.names).unwrap_or_default();
+        checksum(&crcs, &self.frame_indices, &self.stamps_ns, &names, n, self.dim, &self.placement())
+    }
+
+    /// What places these rows: the pipeline, the drives, and where in its map a shard
+    /// sits. The checksum covers it, so a shard cannot be moved by editing its header.
+    fn placement(&self) -> String {
+        placement(
+            &self.identity,
+            &self.source,
+            self.first_row,
+            self.shard_of.as_ref(),
+            &self.codebook,
+            &self.projection,
+        )
     }
 
     /// Appends every row of `other` (same dimensions), its frames placed after this
@@ -550,12 +591,39 @@ fn block_crcs(rows: &Rows, dim: usize, n: usize) -> Vec<u32> {
     (0..n.div_ceil(CRC_ROWS)).map(|b| block_crc(rows, dim, b * CRC_ROWS..((b + 1) * CRC_ROWS).min(n))).collect()
 }
 
+/// The names table: a JSON array, so that any name (a file name may hold a newline)
+/// reads back as it was written.
+fn encode_names(names: &[String]) -> Result<Vec<u8>> {
+    serde_json::to_vec(names).map_err(|e| Error::Encode { what: "database", reason: e.to_string() })
+}
+
+fn placement(
+    identity: &str,
+    source: &str,
+    first_row: usize,
+    shard_of: Option<&ShardOf>,
+    codebook: &str,
+    projection: &str,
+) -> String {
+    let of = shard_of.map_or_else(String::new, |s| format!("{}/{}", s.map, s.rows));
+    serde_json::json!([identity, source, first_row, of, codebook, projection]).to_string()
+}
+
 /// SHA-256 over the small tables a database file holds (the CRC table covers the
-/// rows) and its shape.
-fn checksum(crcs: &[i64], frame_indices: &[i64], stamps_ns: &[i64], names: &[u8], n: usize, dim: usize) -> String {
+/// rows), its shape and its placement.
+fn checksum(
+    crcs: &[i64],
+    frame_indices: &[i64],
+    stamps_ns: &[i64],
+    names: &[u8],
+    n: usize,
+    dim: usize,
+    placed: &str,
+) -> String {
     use sha2::{Digest, Sha256};
     let mut h = Sha256::new();
     h.update(format!("{n}x{dim}").as_bytes());
+    h.update(placed.as_bytes());
     h.update(bytemuck::cast_slice::<i64, u8>(crcs));
     h.update(bytemuck::cast_slice::<i64, u8>(frame_indices));
     h.update(bytemuck::cast_slice::<i64, u8>(stamps_ns));

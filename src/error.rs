@@ -28,6 +28,8 @@ pub enum Error {
     Database { path: PathBuf, reason: String },
     #[error("{path}: {reason}")]
     Config { path: PathBuf, reason: String },
+    #[error("{path}: positions: {reason}")]
+    Positions { path: PathBuf, reason: String },
     #[error("{path}: bad ground truth: {reason}")]
     GroundTruth { path: PathBuf, reason: String },
     #[error("{path}: {topic} message at log time {log_time}: {reason}")]
@@ -40,6 +42,10 @@ pub enum Error {
         "{path}: log damaged after {frames} frames: {reason} (results for the frames before the damage were kept)"
     )]
     Damaged { path: PathBuf, frames: usize, reason: String },
+    /// Parts of the query log were skipped as damaged; every other frame was answered,
+    /// each at its own place in the log.
+    #[error("{path}: {reason}; the results for the {frames} other frames were written, each at its place in the log")]
+    DamageSkipped { path: PathBuf, frames: usize, reason: String },
     /// The reference traverse is damaged: no map is made of part of a route.
     #[error(
         "{path}: damaged after {frames} frames: {reason}; nothing was written (a map must not miss part of the route)"
@@ -53,7 +59,7 @@ pub enum Error {
     Input { path: PathBuf, reason: String },
     #[error("{path}: {reason}")]
     Output { path: PathBuf, reason: String },
-    #[error("{path}: cannot write MCAP: {source}")]
+    #[error("{path}: cannot write MCAP: {}", mcap_reason(source))]
     WriteMcap {
         path: PathBuf,
         #[source]
@@ -96,5 +102,14 @@ impl Error {
 
     pub(crate) fn training_projection(reason: String) -> Self {
         Error::Training { what: "a projection", reason }
+    }
+}
+
+/// An MCAP writer's error, with the system's reason where it has one (its I/O error
+/// says only "I/O error from writing").
+fn mcap_reason(e: &mcap::McapError) -> String {
+    match e {
+        mcap::McapError::Io(io) => io.to_string(),
+        e => e.to_string(),
     }
 }

@@ -33,6 +33,12 @@ impl TruthRows {
         TruthRows { rows: lists.into_iter().enumerate().collect(), ..TruthRows::default() }
     }
 
+    /// Sets query `q`'s correct references (ground truth decided as queries come, from
+    /// their positions).
+    pub fn insert(&mut self, q: usize, references: Vec<usize>) {
+        self.rows.insert(q, references);
+    }
+
     /// Query `q`'s correct references (empty: none).
     pub fn get(&self, q: usize) -> &[usize] {
         self.rows.get(&q).map_or(&[], Vec::as_slice)

@@ -62,12 +62,14 @@ fn identity(path: &Path) -> Option<Identity> {
 #[derive(Debug, Default, Clone)]
 pub struct Inputs {
     files: Vec<(Identity, PathBuf)>,
+    folders: Vec<Identity>,
 }
 
 impl Inputs {
     /// Adds a file, or every file of a folder (not recursive: traverses are flat).
     pub fn add(&mut self, path: &Path) {
         if path.is_dir() {
+            self.folders.extend(identity(path));
             if let Ok(entries) = std::fs::read_dir(path) {
                 for e in entries.flatten() {
                     let p = e.path();
@@ -79,6 +81,11 @@ impl Inputs {
         } else if let Some(id) = identity(path) {
             self.files.push((id, path.to_path_buf()));
         }
+    }
+
+    /// Whether `dir` is (by any name) a folder added as an input.
+    pub fn is_input_folder(&self, dir: &Path) -> bool {
+        identity(dir).is_some_and(|id| self.folders.contains(&id))
     }
 
     /// Refuses `output` when it is (by any name) one of the inputs.
@@ -166,6 +173,83 @@ impl Write for AtomicFile {
     }
 }
 
+/// Whether two paths name the same place, links in their directories resolved (the
+/// files themselves need not exist).
+pub fn same_place(a: &Path, b: &Path) -> bool {
+    let place = |p: &Path| {
+        let dir = match p.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        std::fs::canonicalize(dir).ok().zip(p.file_name().map(|n| n.to_os_string()))
+    };
+    match (place(a), place(b)) {
+        (Some(x), Some(y)) => x == y,
+        _ => false,
+    }
+}
+
+/// Files written under temporary names and committed together: nothing is renamed
+/// into place until every file is written (a full disk or a signal part way leaves
+/// every old file as it was), and whatever is not committed is removed when dropped.
+#[derive(Debug, Default)]
+pub struct Staged {
+    writes: Vec<(PathBuf, PathBuf)>,
+    removes: Vec<PathBuf>,
+}
+
+impl Staged {
+    /// The temporary path to write `dest`'s new contents to (beside it).
+    pub fn stage(&mut self, dest: &Path) -> PathBuf {
+        let tmp = temporary_name(dest);
+        self.writes.push((tmp.clone(), dest.to_path_buf()));
+        tmp
+    }
+
+    /// Writes `bytes` as `dest`'s new contents.
+    pub fn write(&mut self, dest: &Path, bytes: &[u8]) -> Result<()> {
+        let tmp = self.stage(dest);
+        std::fs::write(&tmp, bytes).map_err(|e| Error::io(dest, e))
+    }
+
+    /// Removes `dest` at commit (a file the new set no longer has).
+    pub fn remove(&mut self, dest: &Path) {
+        self.removes.push(dest.to_path_buf());
+    }
+
+    /// Syncs every file, then renames them into place in the order they were staged,
+    /// then removes what is to go.
+    pub fn commit(mut self) -> Result<()> {
+        for (tmp, dest) in &self.writes {
+            File::open(tmp).and_then(|f| f.sync_all()).map_err(|e| Error::io(dest, e))?;
+        }
+        let writes = std::mem::take(&mut self.writes);
+        for (i, (tmp, dest)) in writes.iter().enumerate() {
+            if let Err(e) = commit_path(tmp, dest) {
+                for (t, _) in &writes[i..] {
+                    let _ = std::fs::remove_file(t);
+                }
+                return Err(e);
+            }
+        }
+        for p in std::mem::take(&mut self.removes) {
+            match std::fs::remove_file(&p) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(Error::io(&p, e)),
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        for (tmp, _) in &self.writes {
+            let _ = std::fs::remove_file(tmp);
+        }
+    }
+}
+
 /// The temporary name `path` is written under: hidden, beside it, unique to this
 /// process.
 pub fn temporary_name(path: &Path) -> PathBuf {
@@ -188,39 +272,76 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// An exclusive lock on an output directory, held until dropped.
 #[derive(Debug)]
 pub struct DirLock {
-    _file: File,
+    _lock: Lock,
 }
 
 impl DirLock {
     /// Takes the lock of `dir` (its `.camal.lock`), or says which process holds it.
     pub fn take(dir: &Path) -> Result<DirLock> {
-        let path = dir.join(".camal.lock");
+        let lock = Lock::take(&dir.join(".camal.lock"), |holder| Error::Output {
+            path: dir.to_path_buf(),
+            reason: format!(
+                "another camal run{holder} is writing to this output directory; wait for it or choose another --output"
+            ),
+        })?;
+        Ok(DirLock { _lock: lock })
+    }
+}
+
+/// An exclusive lock on a map's database file while a command rewrites it (an index,
+/// an append): two appends to one map from different output directories would each
+/// read the old map and the second rename would drop the first's drive.
+#[derive(Debug)]
+pub struct DatabaseLock {
+    _lock: Lock,
+}
+
+impl DatabaseLock {
+    /// Takes the lock of `database` (a hidden `.NAME.lock` beside it), or says which
+    /// process holds it.
+    pub fn take(database: &Path) -> Result<DatabaseLock> {
+        let name = database.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let lock = Lock::take(&database.with_file_name(format!(".{name}.lock")), |holder| Error::Output {
+            path: database.to_path_buf(),
+            reason: format!(
+                "another camal command{holder} is writing this database (an index or an append); wait for it to \
+                 finish, then run this one"
+            ),
+        })?;
+        Ok(DatabaseLock { _lock: lock })
+    }
+}
+
+/// An advisory lock (`flock`) on a lock file holding its holder's pid; released when
+/// dropped or when the process ends, however it ends.
+#[derive(Debug)]
+struct Lock {
+    _file: File,
+}
+
+impl Lock {
+    /// `refused` makes the error from " (pid N)" or "".
+    fn take(path: &Path, refused: impl Fn(&str) -> Error) -> Result<Lock> {
         let mut file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
             .create(true)
             .truncate(false)
-            .open(&path)
-            .map_err(|e| Error::io(&path, e))?;
+            .open(path)
+            .map_err(|e| Error::io(path, e))?;
         #[cfg(unix)]
         {
             use std::os::unix::io::AsRawFd;
             // SAFETY: flock on a descriptor this function owns; no memory is involved.
             let got = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0;
             if !got {
-                let holder = std::fs::read_to_string(&path).unwrap_or_default();
+                let holder = std::fs::read_to_string(path).unwrap_or_default();
                 let holder = holder.trim();
-                return Err(Error::Output {
-                    path: dir.to_path_buf(),
-                    reason: format!(
-                        "another camal run{} is writing to this output directory; wait for it or choose another --output",
-                        if holder.is_empty() { String::new() } else { format!(" (pid {holder})") }
-                    ),
-                });
+                return Err(refused(&if holder.is_empty() { String::new() } else { format!(" (pid {holder})") }));
             }
         }
-        file.set_len(0).map_err(|e| Error::io(&path, e))?;
-        write!(file, "{}", std::process::id()).map_err(|e| Error::io(&path, e))?;
-        Ok(DirLock { _file: file })
+        file.set_len(0).map_err(|e| Error::io(path, e))?;
+        write!(file, "{}", std::process::id()).map_err(|e| Error::io(path, e))?;
+        Ok(Lock { _file: file })
     }
 }

@@ -42,6 +42,56 @@ pub fn progress(len: usize, what: &str) -> ProgressBar {
     pb
 }
 
+/// The identities of the codebook and projection a map was built with, and the
+/// directories their files may be cached in.
+#[derive(Debug, Clone)]
+struct MapTrained {
+    map: PathBuf,
+    codebook: String,
+    projection: String,
+    dirs: Vec<PathBuf>,
+    /// Refuse, instead of training, when they are not found (an append: a codebook
+    /// trained on the new drive is never the map's).
+    required: bool,
+}
+
+impl MapTrained {
+    /// The first readable file named `name` in the map's directories that `ok` accepts.
+    fn find<T>(&self, name: &str, load: impl Fn(&Path) -> Result<T>, ok: impl Fn(&T) -> bool) -> Option<T> {
+        self.dirs.iter().filter_map(|d| load(&d.join(name)).ok()).find(|t| ok(t))
+    }
+
+    fn missing(&self, what: &str, identity: &str, name: &str) -> Error {
+        Error::Input {
+            path: self.map.clone(),
+            reason: format!(
+                "the map was built with the {what} {identity}, and no {name} with that identity is beside it or in \
+                 the output directory ({}): name the {what} file in the pipeline, or use the output directory the \
+                 map was built in (-o)",
+                self.dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+            ),
+        }
+    }
+}
+
+/// Refuses a directory that cannot be written, before the long work that would write
+/// into it (`what` names it in the error).
+pub fn writable(dir: &Path, what: &str) -> Result<()> {
+    let probe = dir.join(format!(".camal-write-check-{}", std::process::id()));
+    std::fs::write(&probe, b"")
+        .map_err(|e| Error::Output { path: dir.to_path_buf(), reason: format!("{what} is not writable: {e}") })?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+/// Whether two directories are different ones (by identity, links resolved).
+fn identity_differs(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(a), Ok(b)) => a != b,
+        _ => a != b,
+    }
+}
+
 /// What the commands share.
 pub struct Job {
     pub pipeline: PipelineSettings,
@@ -49,9 +99,9 @@ pub struct Job {
     pub spec: Arc<EncoderNetwork>,
     /// Every file the run reads: no output may be one of them.
     pub inputs: Inputs,
-    /// Use the codebook and projection cached in the output directory as they are,
-    /// without retraining them on this reference (appending a drive to a map).
-    pub reuse_trained: bool,
+    /// The codebook and projection of the map this job matches against or appends to
+    /// ([`Job::adopt_map`]): found by identity instead of trained.
+    map_trained: Option<MapTrained>,
     lock: OnceLock<DirLock>,
 }
 
@@ -64,16 +114,22 @@ impl Job {
         let spec = EncoderNetwork::new(&model, &pipeline.layers, pipeline.n, pipeline.input_size)?;
         let mut inputs = Inputs::default();
         inputs.add(path);
-        for p in [&pipeline.reference, &pipeline.query, &pipeline.codebook].into_iter().flatten() {
+        for p in [&pipeline.reference, &pipeline.query, &pipeline.codebook, &pipeline.projection].into_iter().flatten()
+        {
             inputs.add(p);
         }
         if let Some(crate::config::GroundTruthSpec::File(p)) = &pipeline.ground_truth {
             inputs.add(p);
         }
+        for side in pipeline.poses.iter().flat_map(|p| [&p.reference, &p.query]) {
+            if let crate::positions::PoseInput::Csv(p) = side {
+                inputs.add(p);
+            }
+        }
         for p in model.files() {
             inputs.add(&p);
         }
-        Ok(Job { pipeline, model, spec: Arc::new(spec), inputs, reuse_trained: false, lock: OnceLock::new() })
+        Ok(Job { pipeline, model, spec: Arc::new(spec), inputs, map_trained: None, lock: OnceLock::new() })
     }
 
     /// The reference traverse, or an error saying how to name one.
@@ -133,18 +189,63 @@ impl Job {
         (res, skipped)
     }
 
+    /// The reference traverse whose positions `[poses]` reads, or an error saying how
+    /// to name one.
+    pub fn pose_reference(&self) -> Result<&Path> {
+        self.pipeline.reference.as_deref().ok_or_else(|| Error::Config {
+            path: self.pipeline.source.clone(),
+            reason: "[poses] needs the reference traverse whose positions it reads: set [input] reference or pass \
+                     --reference"
+                .into(),
+        })
+    }
+
     /// What can be checked before the long work (codebook training, encoding): the
     /// output directory is writable, the ground truth reads, the traverses exist.
     pub fn preflight(&self, needs_query: bool) -> Result<()> {
         let out = self.output_dir()?;
-        let probe = out.join(format!(".camal-write-check-{}", std::process::id()));
-        std::fs::write(&probe, b"").map_err(|e| Error::Output {
-            path: out.clone(),
-            reason: format!("the output directory is not writable: {e}"),
-        })?;
-        let _ = std::fs::remove_file(&probe);
+        writable(&out, "the output directory")?;
+        if let Some(ix) = &self.pipeline.index {
+            let dims = self.pipeline.dims.unwrap_or(self.pipeline.vlad.words * self.spec.dim);
+            if ix.pq_bytes == 0 || dims % ix.pq_bytes != 0 {
+                return Err(Error::Config {
+                    path: self.pipeline.source.clone(),
+                    reason: format!(
+                        "[index] pq_bytes = {} does not divide the descriptor's {dims} dimensions (each code byte \
+                         covers dims / pq_bytes of them): choose a divisor of {dims}",
+                        ix.pq_bytes
+                    ),
+                });
+            }
+        }
+        if needs_query {
+            for t in &self.pipeline.rerun {
+                if let crate::sink::RerunTarget::Save(p) = t {
+                    self.check_named_output(p, &[crate::map::default_database(&out)])?;
+                }
+            }
+        }
         if let Some(g) = self.pipeline.ground_truth.as_ref().filter(|_| needs_query) {
             g.load()?;
+        }
+        if let Some(p) = self.pipeline.poses.as_ref().filter(|_| needs_query) {
+            // Read once here so that a missing topic or a bad CSV stops the run before
+            // the long work; the run reads them again (they are small).
+            let stamp = self.pipeline.selection.stamp;
+            crate::positions::read_pair(p, self.pose_reference()?, self.query_path()?, stamp)?;
+        }
+        if let Some(odo) = self.pipeline.sequence.as_ref().and_then(|s| s.odometry.as_ref()).filter(|_| needs_query) {
+            if self.pipeline.poses.is_none() {
+                return Err(Error::Config {
+                    path: self.pipeline.source.clone(),
+                    reason: "[sequence] odometry needs the reference's positions, for how far apart its places are: \
+                             add [poses] (or --poses)"
+                        .into(),
+                });
+            }
+            let max_gap = self.pipeline.poses.as_ref().map_or(crate::positions::MAX_GAP_S, |s| s.max_gap_s);
+            let input = crate::positions::PoseInput::parse(odo);
+            crate::positions::Odometry::read(&input, self.query_path()?, self.pipeline.selection.stamp, max_gap)?;
         }
         let check = |p: &Path, what: &str| match std::fs::metadata(p) {
             Err(_) => {
@@ -184,6 +285,14 @@ impl Job {
                     path: d.clone(),
                     reason: "it is a file, not a directory: the output directory (-o) is where the outputs go, \
                              created if missing"
+                        .into(),
+                });
+            }
+            if self.inputs.is_input_folder(d) {
+                return Err(Error::Output {
+                    path: d.clone(),
+                    reason: "it is (or links to) an input folder of this run: camal never writes into its inputs; \
+                             choose another output directory (-o)"
                         .into(),
                 });
             }
@@ -295,16 +404,28 @@ impl Job {
     /// traverse and cached in the output directory (reused while inputs and settings
     /// are unchanged).
     pub fn codebook(&self) -> Result<Codebook> {
-        let cb = match &self.pipeline.codebook {
-            Some(path) => Codebook::load(path)?,
-            None => {
+        let adopted = match (&self.pipeline.codebook, &self.map_trained) {
+            (None, Some(m)) if !m.codebook.is_empty() => {
+                match m.find(names::CODEBOOK, Codebook::load, |cb| cb.identity == m.codebook) {
+                    None if m.required => return Err(m.missing("codebook", &m.codebook, names::CODEBOOK)),
+                    found => found,
+                }
+            }
+            _ => None,
+        };
+        let cb = match (&self.pipeline.codebook, adopted) {
+            (_, Some(cb)) => cb,
+            (Some(path), None) => Codebook::load(path)?,
+            // Trained on (or cached from) the pipeline's reference, as for a new map; a
+            // match refuses the map if this is not its codebook.
+            (None, None) => {
                 let reference = self.reference()?;
                 let key = self.training_key(&*reference);
                 // A valid cache is read without the output directory's lock: jobs that
                 // only encode (Python encoders, Ray actors) share it. Caches are
                 // written atomically, so a reader never sees half of one.
                 match Codebook::load(&self.pipeline.output.join(names::CODEBOOK)) {
-                    Ok(cb) if cb.identity == key || self.reuse_trained => cb,
+                    Ok(cb) if cb.identity == key => cb,
                     _ => {
                         let cache = self.output_file(names::CODEBOOK)?;
                         let cb = self.train_codebook(&*reference)?;
@@ -436,8 +557,18 @@ impl Job {
     /// trained on the reference traverse and cached in the output directory.
     pub fn projection(&self, cb: &Arc<Codebook>) -> Result<Option<Arc<Projection>>> {
         let Some(dims) = self.pipeline.dims else { return Ok(None) };
-        let p = match &self.pipeline.projection {
-            Some(path) => {
+        let adopted = match (&self.pipeline.projection, &self.map_trained) {
+            (None, Some(m)) if !m.projection.is_empty() => {
+                match m.find(names::PROJECTION, Projection::load, |p| p.identity == m.projection) {
+                    None if m.required => return Err(m.missing("projection", &m.projection, names::PROJECTION)),
+                    found => found,
+                }
+            }
+            _ => None,
+        };
+        let p = match (&self.pipeline.projection, adopted) {
+            (_, Some(p)) => p,
+            (Some(path), None) => {
                 let p = Projection::load(path)?;
                 let refuse = |reason: String| Error::Projection { path: path.clone(), reason };
                 if p.input() != cb.descriptor_len() {
@@ -471,12 +602,12 @@ impl Job {
                 }
                 p
             }
-            None => {
+            (None, None) => {
                 let reference = self.reference()?;
                 let key = self.projection_key(cb, &*reference, dims);
                 // Read without the lock when valid, as the codebook is.
                 match Projection::load(&self.pipeline.output.join(names::PROJECTION)) {
-                    Ok(p) if p.trained_on == key || self.reuse_trained => p,
+                    Ok(p) if p.trained_on == key => p,
                     _ => {
                         let cache = self.output_file(names::PROJECTION)?;
                         let p = self.train_projection(cb, &*reference, dims)?;
@@ -493,7 +624,62 @@ impl Job {
     /// codebook, projection), which `camal match` accepts as its map.
     pub fn new_database(&self, cb: &Codebook, projection: Option<&Projection>) -> Database {
         let dim = projection.map_or(cb.descriptor_len(), Projection::dims);
-        Database::new(dim, self.database_identity(cb, projection), self.database_settings(cb, projection))
+        let mut db = Database::new(dim, self.database_identity(cb, projection), self.database_settings(cb, projection));
+        db.codebook = cb.identity.clone();
+        db.projection = projection.map(|p| p.identity.clone()).unwrap_or_default();
+        db
+    }
+
+    /// Uses the codebook and projection the map at `path` was built with (which its
+    /// database records), found by identity beside it or in the output directory,
+    /// instead of training them on the pipeline's reference: matching against a map
+    /// and appending to it need the map's, whatever the pipeline's `[input]` says.
+    /// Maps written before databases recorded them keep the old way.
+    /// `required`: refuse when they are not found (an append), instead of training
+    /// them as for a new map (a match, which then refuses a map they do not fit).
+    pub fn adopt_map(&mut self, path: &Path, db: &Database, required: bool) {
+        if db.codebook.is_empty() {
+            return;
+        }
+        let mut dirs = vec![self.pipeline.output.clone()];
+        if let Some(d) = path.parent().map(|d| if d.as_os_str().is_empty() { Path::new(".") } else { d }) {
+            if identity_differs(d, &self.pipeline.output) {
+                dirs.push(d.to_path_buf());
+            }
+        }
+        self.map_trained = Some(MapTrained {
+            map: path.to_path_buf(),
+            codebook: db.codebook.clone(),
+            projection: db.projection.clone(),
+            dirs,
+            required,
+        });
+    }
+
+    /// Refuses a file named on the command line as an output (`--database`,
+    /// `--rerun-save`, `--codebook`) when it is one of the files this job reads: its
+    /// inputs, the codebook and projection cached in the output directory, and the map
+    /// files `map` (databases, with their indexes).
+    pub fn check_named_output(&self, path: &Path, map: &[PathBuf]) -> Result<()> {
+        self.inputs.check(path)?;
+        let mut files = vec![self.pipeline.output.join(names::CODEBOOK), self.pipeline.output.join(names::PROJECTION)];
+        for p in map {
+            files.push(p.clone());
+            files.push(crate::map::index_path(p));
+        }
+        let mut own = Inputs::default();
+        for f in &files {
+            own.add(f);
+        }
+        own.check(path)?;
+        // A cache not written yet (a first run) is refused by where it will be.
+        match files.iter().find(|f| crate::files::same_place(f, path)) {
+            Some(f) => Err(Error::Output {
+                path: path.to_path_buf(),
+                reason: format!("refusing to write over {}, which this run reads or writes itself", f.display()),
+            }),
+            None => Ok(()),
+        }
     }
 
     /// Encodes the reference traverse into a database. A damaged reference log is an

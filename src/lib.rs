@@ -100,6 +100,7 @@ pub mod matcher;
 pub mod matching;
 pub mod overrides;
 pub mod pipeline;
+pub mod positions;
 pub mod projection;
 pub mod regions;
 pub mod sequence;

@@ -41,7 +41,7 @@ fn main() -> ExitCode {
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::from(match e {
-                Error::Damaged { .. } => 3,
+                Error::Damaged { .. } | Error::DamageSkipped { .. } => 3,
                 // 128 + the signal, as shells report it (Ctrl-C: 130, SIGTERM: 143).
                 Error::Interrupted { .. } | Error::InterruptedBefore { .. } => {
                     128 + signal.load(Ordering::SeqCst).clamp(1, 127) as u8

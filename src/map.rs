@@ -57,21 +57,58 @@ pub fn build(job: &Job, cb: &Arc<Codebook>, projection: Option<&Arc<Projection>>
 /// own, refused unless both were built by the same pipeline, codebook and projection.
 pub fn appended(path: &Path, db: &Database) -> Result<Database> {
     let mut old = Database::load(path)?;
-    if old.identity != db.identity {
-        return Err(Error::Database {
-            path: path.to_path_buf(),
-            reason: format!(
-                "it was built by a different pipeline, codebook or projection than this one: it cannot take \
-                 these frames.\n  database: {}\n  pipeline: {}",
-                old.settings, db.settings
-            ),
-        });
-    }
+    check_append(path, &old, &db.identity, &db.settings)?;
     old.extend(db);
     // The map is no longer the cache of its first drive alone (`camal run` reuses a
     // database only when its source is the reference it would encode).
     old.source = format!("{}{APPENDED}{}", old.source, db.source);
     Ok(old)
+}
+
+/// The map at `path` a drive is to be appended to, opened (its header and small
+/// tables; the rows are read by [`appended`]) and checked before anything is encoded:
+/// it exists, is a whole map (not one shard of a set) and holds its rows in the
+/// pipeline's storage.
+pub fn append_target(job: &Job, path: &Path) -> Result<Database> {
+    let refuse = |reason: String| Error::Input { path: path.to_path_buf(), reason };
+    if !path.exists() {
+        return Err(refuse(
+            "there is no map to append to: build it first with `camal index` (without --append)".into(),
+        ));
+    }
+    let db = Database::open(path)?;
+    if let Some(of) = &db.shard_of {
+        return Err(refuse(format!(
+            "it is one shard (rows {}..{}) of a map of {} rows: a drive appended to it would overlap the shard \
+             after it. Append to the whole map's database and write the shards again (--shards)",
+            db.first_row,
+            db.first_row + db.len(),
+            of.rows
+        )));
+    }
+    let (has, wants) = (db.storage(), job.pipeline.storage);
+    if has != wants {
+        return Err(refuse(format!(
+            "the map stores its rows as {has:?} but the pipeline's [match] storage is {wants:?}: appending would \
+             convert every row of the map. Append with the map's storage, or rebuild the map"
+        )));
+    }
+    Ok(db)
+}
+
+/// Refuses to append rows of a pipeline with identity `identity` to `old`.
+pub fn check_append(path: &Path, old: &Database, identity: &str, settings: &str) -> Result<()> {
+    if old.identity != identity {
+        return Err(Error::Database {
+            path: path.to_path_buf(),
+            reason: format!(
+                "it was built by a different pipeline, codebook or projection than this one: it cannot take \
+                 these frames.\n  database: {}\n  pipeline: {settings}",
+                old.settings
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// Between the sources of a map's drives, in its `source`.
@@ -138,22 +175,25 @@ pub fn write_map(job: &Job, db: &mut Database, path: &Path, count: usize) -> Res
     if job.pipeline.runtime.interrupt.load(std::sync::atomic::Ordering::Relaxed) {
         return Err(Error::InterruptedBefore { doing: "filling the index" });
     }
+    // Every file of the map is written before any is renamed into place: a full disk
+    // part way leaves the old database and index, a consistent pair, as they were.
+    let mut staged = crate::files::Staged::default();
     let mut written = Vec::new();
     for (i, shard) in shards.iter().enumerate() {
         let p = if count == 1 { path.to_path_buf() } else { shard_path(path, i, count) };
         job.inputs.check(&p)?;
         let ip = index_path(&p);
         job.inputs.check(&ip)?;
-        // The index first: a database is never left beside an index of its previous
-        // contents (which would be refused as stale anyway).
+        // The index renamed first: a database is never left beside an index of its
+        // previous contents (which would be refused as stale anyway).
         match indexes.get(i) {
-            Some(ix) => ix.save(&ip)?,
-            None if ip.exists() => std::fs::remove_file(&ip).map_err(|e| Error::io(&ip, e))?,
-            None => {}
+            Some(ix) => ix.save_staged(&ip, &mut staged)?,
+            None => staged.remove(&ip),
         }
-        shard.save(&p)?;
+        shard.save_staged(&p, &mut staged)?;
         written.push(p);
     }
+    staged.commit()?;
     Ok(written)
 }
 
@@ -286,6 +326,9 @@ pub fn open(job: &mut Job, paths: &[PathBuf], cb: &Codebook, projection: Option<
         // each block of rows when it is first used, instead of reading it all now.
         let mut db = if job.pipeline.index.is_some() { Database::open(path)? } else { Database::load(path)? };
         job.inputs.add(path);
+        if db.is_empty() {
+            return Err(Error::Database { path: path.clone(), reason: "it holds no references".into() });
+        }
         if db.storage() != job.pipeline.storage {
             // Converting reads every row: check them first.
             db.verify()?;

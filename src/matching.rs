@@ -20,6 +20,7 @@ use crate::job::Job;
 use crate::map::{self, search_params, Map};
 use crate::matcher::{self, BlockMatcher, Candidate, Matched, Search};
 use crate::pipeline::Product;
+use crate::positions::RunPositions;
 use crate::projection::Projection;
 use crate::sequence::SequenceStage;
 use crate::sink::review::{RecordingSetup, RerunRecordings};
@@ -138,6 +139,10 @@ fn stream_and_report(
         Feed::Log => Some(job.query()?),
         Feed::Encoded { .. } => None,
     };
+    let radius = match &job.pipeline.ground_truth {
+        Some(crate::config::GroundTruthSpec::Radius { radius_m, max_yaw_deg }) => Some((*radius_m, *max_yaw_deg)),
+        _ => None,
+    };
     let gt = match &job.pipeline.ground_truth {
         Some(g) => {
             let gt = g.load()?;
@@ -149,13 +154,37 @@ fn stream_and_report(
                 Feed::Log => query.as_ref().and_then(|q| q.len_hint()),
                 Feed::Encoded { frames, .. } => frames.iter().map(|f| f.index + 1).max(),
             };
-            for w in gt.check(queries, db.traverse_len(), &path)? {
-                eprintln!("warning: {w}");
+            // By radius the rows come with the queries' positions.
+            if !matches!(g, crate::config::GroundTruthSpec::Radius { .. }) {
+                for w in gt.check(queries, db.traverse_len(), &path)? {
+                    eprintln!("warning: {w}");
+                }
             }
             Some(gt)
         }
         None => None,
     };
+    let positions = match &job.pipeline.poses {
+        Some(settings) => {
+            let reference = job.pose_reference()?;
+            let mut stamps = vec![-1; db.traverse_len()];
+            for row in 0..db.len() {
+                stamps[db.frame_index(row)] = db.stamps_ns[row];
+            }
+            let cell = radius.map_or(10.0, |(r, _)| r);
+            Some(RunPositions::open(
+                settings,
+                reference,
+                &query_path,
+                job.pipeline.selection.stamp,
+                &stamps,
+                job.pipeline.selection.every,
+                cell,
+            )?)
+        }
+        None => None,
+    };
+    let spacing = positions.as_ref().and_then(RunPositions::spacing_m);
     let out = job.output_dir()?;
     // Every output is checked against every input by identity before anything is
     // written.
@@ -187,6 +216,7 @@ fn stream_and_report(
                 expected_queries: query.as_ref().and_then(|q| q.len_hint()).unwrap_or(1),
                 clock,
                 has_truth: gt.is_some(),
+                route: positions.as_ref().map(RunPositions::route).unwrap_or_default(),
             },
         )?
     };
@@ -195,11 +225,44 @@ fn stream_and_report(
         dir: out.clone(),
         mcap_metadata: p.write_mcap.then(|| job.metadata(cb, db)),
         attention: p.attention,
-        copy_input: p.copy_input.then(|| (query_path.clone(), p.selection.topics.clone())),
+        copy_input: p.copy_input.then(|| {
+            // The query's own positions go beside the answers', so a map shows both.
+            let mut topics = p.selection.topics.clone();
+            if let (false, Some(crate::positions::PoseInput::Topic(t))) =
+                (topics.is_empty(), p.poses.as_ref().map(|s| &s.query))
+            {
+                topics.push(t.clone());
+            }
+            (query_path.clone(), topics)
+        }),
     };
-    let sequence = p.sequence.as_ref().map(|params| SequenceStage::new(params, db.len(), p.top_k, matcher::BLOCK));
-    let mut down =
-        AnswerChain { db, sequence, outputs: Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)? };
+    let mut sequence = p.sequence.as_ref().map(|params| SequenceStage::new(params, db.len(), p.top_k, matcher::BLOCK));
+    if let Some(odo) = p.sequence.as_ref().and_then(|s| s.odometry.as_ref()) {
+        let spacing = spacing.ok_or_else(|| Error::Config {
+            path: p.source.clone(),
+            reason: "[sequence] odometry needs the reference's positions, for how far apart its places are: add \
+                     [poses] (with at least two reference frames a distance apart)"
+                .into(),
+        })?;
+        let max_places =
+            2.0 * p.sequence.as_ref().map_or(4.0, |s| s.speeds.iter().fold(1.0f32, |m, &v| m.max(v))) as f64;
+        let max_gap = p.poses.as_ref().map_or(crate::positions::MAX_GAP_S, |s| s.max_gap_s);
+        let odometry = crate::positions::Odometry::open(
+            &crate::positions::PoseInput::parse(odo),
+            &query_path,
+            p.selection.stamp,
+            max_gap,
+            p.selection.every,
+            spacing,
+            max_places,
+        )?;
+        sequence = sequence.map(|stage| stage.with_odometry(odometry));
+    }
+    let mut outputs = Outputs::open(paths, db, gt, job.spec.layer_shapes(), review)?;
+    if let Some(p) = positions {
+        outputs = outputs.with_positions(p, radius)?;
+    }
+    let mut down = AnswerChain { db, sequence, outputs };
     let started = Instant::now();
     let (res, skipped) = match (&query, feed) {
         (Some(query), Feed::Log) => job.stream(&**query, &|_| true, Product::Descriptor(cb.clone()), "query", |item| {
@@ -256,13 +319,29 @@ fn stream_and_report(
     };
     let damage = query.as_ref().map(|q| q.damage()).unwrap_or_default();
     if let (Ok(stats), false) = (&res, damage.is_empty()) {
-        res = Err(Error::Damaged {
+        res = Err(Error::DamageSkipped {
             path: query_path.clone(),
             frames: stats.frames,
             reason: format!("{} damaged chunk(s) skipped, nothing from them used: {}", damage.len(), damage.join("; ")),
         });
     }
     let wall_s = started.elapsed().as_secs_f64();
+    let mut sequence = p.sequence.as_ref().and_then(|s| serde_json::to_value(s).ok());
+    if let (Some(o), Some(serde_json::Value::Object(m))) =
+        (down.sequence.as_ref().and_then(|s| s.odometry()), &mut sequence)
+    {
+        // Frames whose odometry was missing or jumped went by the motion model alone.
+        m.insert("odometry_frames".into(), serde_json::json!({"used": o.used, "of": o.frames}));
+        if o.used + o.used / 9 < o.frames {
+            eprintln!(
+                "warning: {}: the odometry served {} of {} frames (it stops, jumps or is missing for the others, \
+                 which the sequence stage follows without it)",
+                o.source(),
+                o.used,
+                o.frames
+            );
+        }
+    }
     let facts = RunFacts {
         wall_s,
         match_per_reference: match_per_reference(probe),
@@ -270,7 +349,7 @@ fn stream_and_report(
         descriptor_floats: db.dim,
         model: format!("{} ({})", job.model.spec.name, job.model.identity),
         pipeline: job.pipeline.source.display().to_string(),
-        sequence: p.sequence.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+        sequence,
     };
     down.outputs.finish(res, facts)
 }

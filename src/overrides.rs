@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{BadFrames, GroundTruthSpec, PipelineSettings};
 use crate::error::{Error, Result};
 use crate::pipeline::{CnnMode, Options};
+use crate::positions::{PoseInput, PosesSettings};
 use crate::sink::RerunTarget;
 use crate::source::StampSource;
 
@@ -26,11 +27,31 @@ pub struct Overrides {
     #[arg(long, value_name = "PATH")]
     pub query: Option<PathBuf>,
     /// Ground truth CSV (`query_index,reference_indices`).
-    #[arg(long, value_name = "CSV", conflicts_with = "tolerance")]
+    #[arg(long, value_name = "CSV", conflicts_with_all = ["tolerance", "radius"])]
     pub ground_truth: Option<PathBuf>,
     /// Ground truth for aligned traverses: query i matches reference j when |i - j| <= T.
-    #[arg(long, value_name = "T")]
+    #[arg(long, value_name = "T", conflicts_with = "radius")]
     pub tolerance: Option<usize>,
+    /// Positions of both traverses: a topic of both logs (`/gnss`, a NavSatFix, Odometry,
+    /// PoseStamped, LocationFix or PoseInFrame topic) or a CSV, instead of the
+    /// pipeline's [poses].
+    #[arg(long, value_name = "TOPIC_OR_CSV")]
+    pub poses: Option<String>,
+    /// The reference traverse's positions alone (a topic or a CSV), as [poses]
+    /// reference_topic / reference_file.
+    #[arg(long, value_name = "TOPIC_OR_CSV")]
+    pub reference_poses: Option<String>,
+    /// The query traverse's positions alone, as [poses] query_topic / query_file.
+    #[arg(long, value_name = "TOPIC_OR_CSV")]
+    pub query_poses: Option<String>,
+    /// Ground truth from positions: a query is right when its answer was taken within M
+    /// metres of it (needs --poses or [poses]).
+    #[arg(long, value_name = "M")]
+    pub radius: Option<f64>,
+    /// Read no positions, whatever the pipeline's [poses] says (its ground truth by
+    /// radius then needs --ground-truth or --tolerance).
+    #[arg(long, conflicts_with_all = ["poses", "reference_poses", "query_poses", "radius"])]
+    pub no_poses: bool,
     /// Output directory (created if missing).
     #[arg(long, short, value_name = "DIR")]
     pub output: Option<PathBuf>,
@@ -93,6 +114,10 @@ pub struct Overrides {
     /// Turn the pipeline's sequence stage off: every answer from its own image.
     #[arg(long)]
     pub no_sequence: bool,
+    /// The query's odometry for the sequence stage (a topic of its log or a CSV), instead
+    /// of the pipeline's `[sequence] odometry`: how far the robot moved between frames.
+    #[arg(long, value_name = "TOPIC_OR_CSV", conflicts_with = "no_sequence")]
+    pub odometry: Option<String>,
     /// Frames the sequence stage may look ahead (0: causal, each answer from that frame
     /// and earlier ones only), instead of the pipeline's.
     #[arg(long, value_name = "FRAMES", conflicts_with = "no_sequence")]
@@ -124,10 +149,46 @@ impl Overrides {
         if let Some(d) = &self.model_dir {
             p.base = d.clone();
         }
-        match (&self.ground_truth, self.tolerance) {
-            (Some(f), _) => p.ground_truth = Some(GroundTruthSpec::File(f.clone())),
-            (None, Some(t)) => p.ground_truth = Some(GroundTruthSpec::Tolerance(t)),
-            (None, None) => {}
+        match (&self.ground_truth, self.tolerance, self.radius) {
+            (Some(f), ..) => p.ground_truth = Some(GroundTruthSpec::File(f.clone())),
+            (None, Some(t), _) => p.ground_truth = Some(GroundTruthSpec::Tolerance(t)),
+            (None, None, Some(r)) => {
+                let yaw = match &p.ground_truth {
+                    Some(GroundTruthSpec::Radius { max_yaw_deg, .. }) => *max_yaw_deg,
+                    _ => None,
+                };
+                p.ground_truth =
+                    Some(GroundTruthSpec::radius(r, yaw).map_err(|e| Error::Usage(format!("--radius: {e}")))?);
+            }
+            (None, None, None) => {}
+        }
+        let side = |own: &Option<String>| own.as_ref().or(self.poses.as_ref()).map(|v| PoseInput::parse(v));
+        match (side(&self.reference_poses), side(&self.query_poses), &mut p.poses) {
+            (None, None, _) => {}
+            (r, q, Some(s)) => {
+                s.reference = r.unwrap_or_else(|| s.reference.clone());
+                s.query = q.unwrap_or_else(|| s.query.clone());
+            }
+            (Some(reference), Some(query), None) => {
+                p.poses =
+                    Some(PosesSettings { reference, query, max_gap_s: crate::positions::MAX_GAP_S, any_frame: false })
+            }
+            (_, _, None) => {
+                return Err(Error::Usage(
+                    "--reference-poses and --query-poses go together when the pipeline has no [poses] (or use --poses \
+                     for both)"
+                        .into(),
+                ))
+            }
+        }
+        if self.no_poses {
+            p.poses = None;
+        }
+        if matches!(p.ground_truth, Some(GroundTruthSpec::Radius { .. })) && p.poses.is_none() {
+            return Err(Error::Usage(
+                "ground truth by radius needs the traverses' positions: --poses TOPIC_OR_CSV or a [poses] section"
+                    .into(),
+            ));
         }
         if let Some(o) = &self.output {
             p.output = o.clone();
@@ -162,6 +223,15 @@ impl Overrides {
         } else if !rerun.is_empty() {
             p.rerun = rerun;
         }
+        if let (Some(o), false) = (&self.odometry, self.no_sequence) {
+            let Some(s) = &mut p.sequence else {
+                return Err(Error::Usage(format!(
+                    "--odometry steers the sequence stage, but {} has no [sequence] section (the stage is off)",
+                    p.source.display()
+                )));
+            };
+            s.odometry = Some(o.clone());
+        }
         if self.no_sequence {
             p.sequence = None;
         } else if let Some(lag) = self.lag {
@@ -186,12 +256,18 @@ impl Overrides {
             ("--query", self.query.is_some()),
             ("--ground-truth", self.ground_truth.is_some()),
             ("--tolerance", self.tolerance.is_some()),
+            ("--poses", self.poses.is_some()),
+            ("--reference-poses", self.reference_poses.is_some()),
+            ("--query-poses", self.query_poses.is_some()),
+            ("--radius", self.radius.is_some()),
+            ("--no-poses", self.no_poses),
             ("--copy-input", self.copy_input),
             ("--no-mcap", self.no_mcap),
             ("--rerun-save", self.rerun_save.is_some()),
             ("--rerun-connect", self.rerun_connect.is_some()),
             ("--rerun-spawn", self.rerun_spawn),
             ("--lag", self.lag.is_some()),
+            ("--odometry", self.odometry.is_some()),
             ("--no-sequence", self.no_sequence),
         ];
         let ignored: Vec<&str> = given.iter().filter(|(_, on)| *on).map(|(name, _)| *name).collect();

@@ -152,8 +152,87 @@ impl Variant {
         }
         let gt = out.join("ground_truth.csv");
         std::fs::write(&gt, csv).map_err(|e| Error::io(&gt, e))?;
+        self.write_positions(out, refs.len().max(queries.len()))?;
         Ok(reference_dir)
     }
+
+    /// Writes `reference_positions.csv` and `query_positions.csv` (`frame,x,y`, metres):
+    /// the original frames laid along a synthetic curved route [`SPACING_M`] apart, with
+    /// [`GNSS_SIGMA_M`] of seeded noise per axis and traverse, so the variant can be
+    /// evaluated from positions (`radius_m`) as a real drive pair is; and
+    /// `query_odometry.csv` (`frame,x,y`): the query's wheel odometry, the true
+    /// displacement between frames over-read by [`ODOMETRY_SCALE`] and turned by a
+    /// heading drift of [`ODOMETRY_DRIFT`] radians a frame, in its own frame.
+    pub fn write_positions(&self, out: &Path, frames: usize) -> Result<()> {
+        let route = route(frames);
+        let mut rng = ChaCha8Rng::seed_from_u64(0x9e37_79b9);
+        for (name, picks) in [("reference_positions.csv", &self.reference), ("query_positions.csv", &self.query)] {
+            let mut csv = String::from("frame,x,y\n");
+            for (k, &i) in picks.iter().enumerate() {
+                let (x, y) = route[i.min(route.len() - 1)];
+                let (nx, ny) = gaussian_pair(&mut rng);
+                csv += &format!("{k},{:.3},{:.3}\n", x + GNSS_SIGMA_M * nx, y + GNSS_SIGMA_M * ny);
+            }
+            let path = out.join(name);
+            std::fs::write(&path, csv).map_err(|e| Error::io(&path, e))?;
+        }
+        let (mut x, mut y, mut prev) = (0.0f64, 0.0f64, None);
+        let mut csv = String::from("frame,x,y\n");
+        for (k, &i) in self.query.iter().enumerate() {
+            let at = route[i.min(route.len() - 1)];
+            if let Some((px, py)) = prev {
+                let (dx, dy): (f64, f64) = (at.0 - px, at.1 - py);
+                let heading = dy.atan2(dx) + ODOMETRY_DRIFT * k as f64;
+                let d = ODOMETRY_SCALE * dx.hypot(dy);
+                x += d * heading.cos();
+                y += d * heading.sin();
+            }
+            prev = Some(at);
+            csv += &format!("{k},{x:.3},{y:.3}\n");
+        }
+        let path = out.join("query_odometry.csv");
+        std::fs::write(&path, csv).map_err(|e| Error::io(&path, e))?;
+        Ok(())
+    }
+}
+
+/// Metres between consecutive places of the original traverses on the variants' route.
+pub const SPACING_M: f64 = 10.0;
+/// GNSS-like noise of the variants' positions, metres per axis.
+pub const GNSS_SIGMA_M: f64 = 1.0;
+/// The variants' odometry over-reads distance by 3 %.
+pub const ODOMETRY_SCALE: f64 = 1.03;
+/// And its heading drifts by this many radians a frame.
+pub const ODOMETRY_DRIFT: f64 = 0.001;
+
+/// East and north of `frames` places [`SPACING_M`] apart along a route that winds
+/// (heading swings of about 30 degrees over a few kilometres, tighter bends on top).
+fn route(frames: usize) -> Vec<(f64, f64)> {
+    const SUB: usize = 10;
+    let heading = |s: f64| {
+        let tau = std::f64::consts::TAU;
+        0.5 * (tau * s / 3000.0).sin() + 0.3 * (tau * s / 700.0).sin()
+    };
+    let (mut x, mut y) = (0.0f64, 0.0f64);
+    let mut out = Vec::with_capacity(frames.max(1));
+    for i in 0..frames.max(1) {
+        out.push((x, y));
+        for j in 0..SUB {
+            let s = (i as f64 + (j as f64 + 0.5) / SUB as f64) * SPACING_M;
+            x += heading(s).cos() * SPACING_M / SUB as f64;
+            y += heading(s).sin() * SPACING_M / SUB as f64;
+        }
+    }
+    out
+}
+
+/// Two independent standard normal samples (Box-Muller).
+fn gaussian_pair(rng: &mut ChaCha8Rng) -> (f64, f64) {
+    let u: f64 = rng.random_range(f64::EPSILON..1.0);
+    let v: f64 = rng.random_range(0.0..1.0);
+    let r = (-2.0 * u.ln()).sqrt();
+    let a = std::f64::consts::TAU * v;
+    (r * a.cos(), r * a.sin())
 }
 
 /// Query positions of a drive whose speed wanders between 0.4 and 2.5 reference frames

@@ -302,7 +302,7 @@ fn messages_say_what_is_wrong_and_databases_get_the_usual_mode() {
     // A database of a newer format names both versions instead of asking for a rebuild.
     let newer = root.join("newer.camaldb");
     let mut bytes = std::fs::read(&db).unwrap();
-    let at = bytes.windows(18).position(|w| w == b"\"camal.format\":\"2\"").expect("the format record");
+    let at = bytes.windows(18).position(|w| w == b"\"camal.format\":\"3\"").expect("the format record");
     bytes[at + 16] = b'9';
     std::fs::write(&newer, bytes).unwrap();
     let (code, err) = fails(&[os("info"), newer.as_os_str()]);
@@ -311,7 +311,7 @@ fn messages_say_what_is_wrong_and_databases_get_the_usual_mode() {
         err.contains("newer.camaldb") && err.contains("format 9") && err.contains("newer than this camal"),
         "{err}"
     );
-    assert!(err.contains(env!("CARGO_PKG_VERSION")) && err.contains("format 2"), "{err}");
+    assert!(err.contains(env!("CARGO_PKG_VERSION")) && err.contains("format 3"), "{err}");
     // A projection that cannot be learned says so, not "cannot train a codebook".
     let same = vec![half::f16::from_f32(0.5); 3 * 8];
     let e = camal::Projection::learn_with(&same, 8, 2, 0.5).err().unwrap().to_string();
@@ -675,4 +675,148 @@ fn exif_orientation_is_applied() {
     assert_eq!((frame.width, frame.height), (20, 40), "rotated upright");
     camal::source::images::decode_into(&jpeg, Path::new("p.jpg"), &mut frame).unwrap();
     assert_eq!((frame.width, frame.height), (40, 20));
+}
+
+fn succeeds(args: &[&std::ffi::OsStr]) -> String {
+    let out = camal().args(args).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{args:?}: {err}");
+    err
+}
+
+/// Issue 32, items 13, 15 and 16 (the map's part): an append onto one shard made it
+/// overlap the next; an append with `storage = "i8"` converted the old rows; a missing
+/// database or one of another pipeline was refused only after the encoding; `pq_bytes`
+/// not dividing the dimensions only after the training; an empty shard's error named
+/// no file; `camal.first_row` could be edited without the checksum noticing.
+#[test]
+fn appends_and_shards_are_refused_before_the_work_when_they_cannot_do_what_they_say() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    let query = root.join("query");
+    let append = |db: &Path, pipeline: &Path| {
+        fails(&[
+            os("index"),
+            pipeline.as_os_str(),
+            os("--database"),
+            db.as_os_str(),
+            os("--append"),
+            os("--reference"),
+            query.as_os_str(),
+        ])
+    };
+    // No map yet: refused before a codebook is trained or a frame encoded.
+    let (code, err) = append(&root.join("out/none.camaldb"), &p);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("none.camaldb") && err.contains("no map to append to"), "{err}");
+    assert!(!err.contains("codebook:") && !root.join("out/codebook.safetensors").exists(), "{err}");
+
+    succeeds(&[os("index"), p.as_os_str(), os("--shards"), os("2")]);
+    let shard = root.join("out/reference-01-of-02.camaldb");
+    let before = std::fs::read(&shard).unwrap();
+    let (code, err) = append(&shard, &p);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("reference-01-of-02") && err.contains("one shard") && err.contains("overlap"), "{err}");
+    assert_eq!(std::fs::read(&shard).unwrap(), before, "the shard is untouched");
+
+    // The placement of a shard is inside its checksum.
+    let mut bytes = before.clone();
+    let at = bytes.windows(19).position(|w| w == b"\"camal.first_row\":\"").expect("the first_row record");
+    bytes[at + 19] = if bytes[at + 19] == b'2' { b'3' } else { b'2' };
+    let moved = root.join("moved.camaldb");
+    std::fs::write(&moved, bytes).unwrap();
+    let (_, err) = fails(&[os("info"), moved.as_os_str()]);
+    assert!(err.contains("moved.camaldb") && err.contains("checksum"), "{err}");
+
+    succeeds(&[os("index"), p.as_os_str()]);
+    let map = root.join("out/reference.camaldb");
+    let before = std::fs::read(&map).unwrap();
+    let i8 = pipeline(&root, "[match]\nstorage = \"i8\"");
+    let (code, err) = append(&map, &i8);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("reference.camaldb") && err.contains("F16") && err.contains("convert"), "{err}");
+    let other = pipeline(&root, "").with_file_name("other.toml");
+    std::fs::write(&other, std::fs::read_to_string(&p).unwrap().replace("n = 20", "n = 10")).unwrap();
+    let (code, err) = append(&map, &other);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("different pipeline"), "{err}");
+    assert!(!err.contains("reference ["), "refused before encoding: {err}");
+    assert_eq!(std::fs::read(&map).unwrap(), before, "the map is untouched");
+
+    // `pq_bytes` that does not divide the descriptor, before anything is trained.
+    std::fs::remove_dir_all(root.join("out")).unwrap();
+    let (code, err) = fails(&[os("index"), pipeline(&root, "[index]\npq_bytes = 5").as_os_str()]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("pq_bytes = 5") && err.contains("does not divide"), "{err}");
+    assert!(!root.join("out/codebook.safetensors").exists(), "refused before training: {err}");
+
+    // An empty shard (written by another tool) is named.
+    let p = pipeline(&root, "");
+    succeeds(&[os("index"), p.as_os_str()]);
+    let full = camal::Database::load(&root.join("out/reference.camaldb")).unwrap();
+    let empty = root.join("empty.camaldb");
+    full.slice(0..0).save(&empty).unwrap();
+    let (code, err) = fails(&[os("match"), p.as_os_str(), os("--no-rerun"), os("--database"), empty.as_os_str()]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("empty.camaldb") && err.contains("no references"), "{err}");
+}
+
+/// Issue 32, item 14b: a match against a map built from other drives than the
+/// pipeline's `[input] reference` trained a new codebook (and projection) on that
+/// reference, then refused the map as "built by a different pipeline".
+#[test]
+fn a_match_uses_the_codebook_and_projection_its_map_was_built_with() {
+    let (_d, root) = workspace();
+    let other = root.join("other");
+    std::fs::create_dir_all(&other).unwrap();
+    for i in 0..4 {
+        let name = format!("frame-{i:05}.jpg");
+        std::fs::copy(root.join("query").join(&name), other.join(format!("o-{name}"))).unwrap();
+    }
+    let p = pipeline(&root, "[descriptor]\ndims = 2").to_path_buf();
+    let text = std::fs::read_to_string(&p).unwrap().replace("reference = \"ref\"", "reference = \"other\"");
+    std::fs::write(&p, text).unwrap();
+    let (r, q) = (root.join("ref"), root.join("query"));
+    succeeds(&[os("index"), p.as_os_str(), os("--reference"), r.as_os_str()]);
+    let err = succeeds(&[os("index"), p.as_os_str(), os("--reference"), q.as_os_str(), os("--append")]);
+    assert!(!err.contains("codebook:") && !err.contains("projection:"), "the append trains nothing: {err}");
+    let out = camal().args([os("match"), p.as_os_str(), os("--no-rerun"), os("--json")]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(!err.contains("codebook:") && !err.contains("projection:"), "the match trains nothing: {err}");
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(summary["references"], 8, "{summary}");
+}
+
+/// Issue 32, item 13 (the inputs' part): a FIFO named `.jpg` in a folder was dropped
+/// and the frames after it renumbered; `-o` as a symlink to an input folder wrote the
+/// outputs into it; `--start` past the end of a log exited 0 with no queries.
+#[test]
+fn inputs_that_would_be_misread_or_written_into_are_refused() {
+    let (_d, root) = workspace();
+    let p = pipeline(&root, "");
+    #[cfg(unix)]
+    {
+        let fifo = root.join("query/frame-00002b.jpg");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status().is_ok_and(|s| s.success());
+        if made {
+            let (code, err) = fails(&[os("run"), p.as_os_str(), os("--no-rerun")]);
+            assert_eq!(code, 1, "{err}");
+            assert!(err.contains("frame-00002b.jpg") && err.contains("FIFO"), "{err}");
+            std::fs::remove_file(&fifo).unwrap();
+        }
+        let link = root.join("into-ref");
+        std::os::unix::fs::symlink(root.join("ref"), &link).unwrap();
+        let (code, err) = fails(&[os("run"), p.as_os_str(), os("--no-rerun"), os("-o"), link.as_os_str()]);
+        assert_eq!(code, 1, "{err}");
+        assert!(err.contains("into-ref") && err.contains("input folder"), "{err}");
+        let names: Vec<_> = std::fs::read_dir(root.join("ref")).unwrap().flatten().map(|e| e.file_name()).collect();
+        assert!(names.iter().all(|n| n.to_string_lossy().ends_with(".jpg")), "nothing written into ref/: {names:?}");
+    }
+    let logs = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs");
+    let (r, q) = (logs.join("reference.mcap"), logs.join("query.mcap"));
+    let args = [os("run"), p.as_os_str(), os("--no-rerun"), os("--reference"), r.as_os_str(), os("--query")];
+    let (code, err) = fails(&[&args[..], &[q.as_os_str(), os("--start"), os("500")]].concat());
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains(".mcap") && err.contains("--start 500") && err.contains("past the end"), "{err}");
 }

@@ -48,12 +48,12 @@ fn sample_run_recognises_the_night_drive() {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next().unwrap(),
-        "query_index,query_stamp_ns,reference_index,reference_stamp_ns,score,top_references,top_scores,image_reference_index,image_score"
+        "query_index,query_stamp_ns,reference_index,reference_stamp_ns,score,top_references,top_scores,image_reference_index,image_score,error_m,query_x,query_y,reference_x,reference_y"
     );
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     assert_eq!(rows.len(), 200);
     for (i, r) in rows.iter().enumerate() {
-        assert_eq!(r.len(), 9);
+        assert_eq!(r.len(), 14);
         assert_eq!(r[0], i.to_string());
         let top: Vec<&str> = r[5].split(';').collect();
         let scores: Vec<f64> = r[6].split(';').map(|s| s.parse().unwrap()).collect();

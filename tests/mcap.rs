@@ -114,13 +114,15 @@ fn selection_by_time_and_stride() {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs/query.mcap");
     let all = McapLog::open(&p, &Selection { every: 1, ..Default::default() }).unwrap();
     assert_eq!(decode_all(&all).len(), 200);
-    // 10 Hz: seconds 5..10 hold frames 50..99; every 5th of those.
+    // 10 Hz: seconds 5..10 from the log's first message (a GNSS fix, 163 ms before the
+    // first frame) hold frames 49..98; every 5th of those.
     let sel = Selection { start_s: Some(5.0), end_s: Some(10.0), every: 5, ..Default::default() };
     let log = McapLog::open(&p, &sel).unwrap();
     let frames = decode_all(&log);
     assert_eq!(frames.len(), 10);
     let t0 = all.start_time as i64;
-    assert_eq!(frames[0].stamp_ns - t0, 5_000_000_000);
+    let first = decode_all(&all).into_iter().find(|f| f.stamp_ns >= t0 + 5_000_000_000).unwrap();
+    assert_eq!(frames[0].stamp_ns, first.stamp_ns);
     assert_eq!(frames[1].stamp_ns - frames[0].stamp_ns, 500_000_000);
     assert_eq!(frames.iter().map(|f| f.index).collect::<Vec<_>>(), (0..10).collect::<Vec<_>>());
 }
@@ -150,12 +152,21 @@ fn info_reports_image_sizes() {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample_logs/reference.mcap");
     let out = camal().args(["info", "--json"]).arg(&p).output().unwrap();
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["messages"], 200);
-    let c = &v["channels"][0];
-    assert_eq!(c["topic"], "/camera/image/compressed");
+    let channels = v["channels"].as_array().unwrap();
+    let topic = |t: &str| channels.iter().find(|c| c["topic"] == t).unwrap();
+    let c = topic("/camera/image/compressed");
+    assert_eq!(c["messages"], 200);
     assert_eq!(c["schema"], "sensor_msgs/msg/CompressedImage");
     assert_eq!(c["image"], true);
     assert_eq!((c["width"].as_u64(), c["height"].as_u64()), (Some(192), Some(144)));
+    // The GNSS beside it, as a position topic with its rate and coverage.
+    let g = &topic("/gnss")["positions"];
+    assert_eq!(
+        (g["kind"].as_str(), g["geodetic"].as_bool(), g["fixes"].as_u64()),
+        (Some("sensor_msgs/NavSatFix"), Some(true), Some(103))
+    );
+    assert!((g["rate_hz"].as_f64().unwrap() - 5.0).abs() < 0.01 && g["coverage"].as_f64().unwrap() > 0.99, "{g}");
+    assert_eq!(v["messages"], channels.iter().map(|c| c["messages"].as_u64().unwrap()).sum::<u64>());
 }
 
 /// A pipeline in `dir` that matches `query` against the sample reference log.
@@ -264,7 +275,8 @@ fn log_with_bad_frame(path: &Path) {
     let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(path).unwrap())).unwrap();
     let mut chan = None;
     let mut i = 0u32;
-    src.for_each_message(None, &mut |m| {
+    // The camera's messages (the log also carries GNSS and odometry).
+    src.for_each_message(Some(&["/camera/image/compressed".to_string()]), &mut |m| {
         let id = *chan.get_or_insert_with(|| {
             let s = m.channel.schema.as_ref().unwrap();
             let sid = w.add_schema(&s.name, &s.encoding, &s.data).unwrap();

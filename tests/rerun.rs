@@ -34,7 +34,7 @@ fn sample_recording_has_every_entity() {
     let check = std::process::Command::new(py)
         .arg(repo.join("tests/python/check_rerun.py"))
         .arg(&rrd)
-        .args(["--queries", "50", "--layers", "b9.dw", "b10.dw", "--every", "4", "--log"])
+        .args(["--queries", "50", "--layers", "b9.dw", "b10.dw", "--every", "4", "--map", "geo", "--log"])
         .arg(repo.join("sample_logs/query.mcap"))
         .output()
         .unwrap();
@@ -57,4 +57,73 @@ fn rerun_flags_explain_themselves() {
     for f in ["--rerun-save", "--rerun-connect", "--rerun-spawn"] {
         assert!(h.contains(f), "{h}");
     }
+}
+
+/// Runs camal on a small copy of the sample drive, streaming to `url`, with `signal`
+/// sent after `after` when given; returns (exit code, stderr, out dir), killing it and
+/// failing if it has not ended within two minutes.
+fn connect_run(url: &str, signal: Option<(i32, std::time::Duration)>) -> (Option<i32>, String, tempfile::TempDir) {
+    let dir = tempfile::tempdir().unwrap();
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut child = camal()
+        .args(["run", "pipelines/sample.toml", "--every", "4", "--tolerance", "1", "--rerun-connect", url, "--output"])
+        .arg(dir.path())
+        .current_dir(repo)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    let mut signalled = false;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            let mut err = String::new();
+            std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+            return (status.code(), err, dir);
+        }
+        if let Some((sig, after)) = signal.filter(|_| !signalled) {
+            if started.elapsed() >= after {
+                // SAFETY: a signal to our own child.
+                unsafe { libc::kill(child.id() as i32, sig) };
+                signalled = true;
+            }
+        }
+        if started.elapsed() > std::time::Duration::from_secs(120) {
+            let _ = child.kill();
+            panic!("camal still running after two minutes streaming to {url}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
+
+/// Issue 32, item 8: `--rerun-connect` to a port with nothing listening wrote every
+/// output, then waited for ever; SIGTERM did not end it. Loopback ports only.
+#[test]
+fn a_viewer_that_is_not_there_is_a_warning_and_a_signal_always_ends_the_run() {
+    // A port that was just free: nothing listens there.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let url = format!("rerun+http://127.0.0.1:{port}/proxy");
+    let (code, err, dir) = connect_run(&url, None);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(err.contains("no viewer listens") && err.contains(&port.to_string()), "{err}");
+    for f in ["matches.csv", "summary.json", "results.mcap"] {
+        assert!(dir.path().join(f).exists(), "{f}: {err}");
+    }
+
+    // Something that takes the connection and never answers: the run still ends, with
+    // its outputs, and a SIGTERM part way ends it too.
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    std::thread::spawn(move || {
+        let mut held = Vec::new();
+        for s in listener.incoming().flatten() {
+            held.push(s);
+        }
+    });
+    let url = format!("rerun+http://127.0.0.1:{port}/proxy");
+    let (code, err, dir) = connect_run(&url, None);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(dir.path().join("summary.json").exists(), "{err}");
+    let (code, err, _dir) = connect_run(&url, Some((libc::SIGTERM, std::time::Duration::from_secs(3))));
+    assert!(code == Some(143) || code == Some(0), "ended by the signal (or done before it): {code:?} {err}");
 }

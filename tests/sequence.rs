@@ -40,15 +40,17 @@ fn the_sample_drive_is_followed_through_logs_and_folders() {
     let log_rows = rows(&s_log.join("matches.csv"));
     assert_eq!(log_rows.len(), 200);
     for (i, r) in log_rows.iter().enumerate() {
-        assert_eq!(r.len(), 9);
+        assert_eq!(r.len(), 14);
         assert_eq!(r[0], i.to_string(), "frame order");
         let confidence: f64 = r[4].parse().unwrap();
         assert!((0.0..=1.0).contains(&confidence), "score is the confidence: {confidence}");
     }
-    // The same drive as image folders gives the same answers.
+    // The same drive as image folders gives the same answers (the folders' positions are
+    // CSVs, not the logs' topic: tests/positions.rs runs them).
     let s_dir = out.path().join("dir");
     let run = camal()
         .args(["run", "pipelines/sample.toml", "--no-rerun", "--reference", "sample_logs/reference"])
+        .args(["--no-poses", "--ground-truth", "sample_logs/ground_truth.csv"])
         .args(["--query", "sample_logs/query", "--output"])
         .arg(&s_dir)
         .current_dir(repo())

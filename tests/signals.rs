@@ -147,3 +147,64 @@ fn after_sigkill_no_output_is_half_written_and_recover_gets_the_results_back() {
         assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stderr));
     }
 }
+
+/// Issue 32, item 9: `camal bench --large-map` ignored a SIGTERM for minutes (its map
+/// generation and index training never looked at the signal). It now ends within
+/// seconds and removes its temporary maps.
+#[test]
+fn the_large_map_bench_ends_at_a_signal_and_removes_its_maps() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let p = root.join("p.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "[input]\nreference = {:?}\n[[layers]]\nname = \"b9.dw\"\nscale = 30.0\n[regions]\nn = 30\n[vlad]\nwords = 8\n\
+             iterations = 5\n[descriptor]\ndims = 64\n[output]\ndir = \"out\"\n",
+            repo.join("sample_logs/reference.mcap")
+        ),
+    )
+    .unwrap();
+    let db = root.join("out/reference.camaldb");
+    let out = camal().arg("index").arg(&p).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut child = camal()
+        .args(["bench", "--quick", "--no-stream", "--large-map", "--map-from"])
+        .arg(&db)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    let mut lines = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
+    let mut seen = Vec::new();
+    for l in lines.by_ref() {
+        let l = l.unwrap();
+        seen.push(l.clone());
+        if l.contains("large map, 100000 references") {
+            break;
+        }
+    }
+    assert!(seen.last().is_some_and(|l| l.contains("100000")), "the bench reached its large maps: {seen:?}");
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: a signal to our own child.
+    unsafe { libc::kill(pid as i32, libc::SIGTERM) };
+    let signalled = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if signalled.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            panic!("the bench still runs a minute after SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let rest: Vec<String> = lines.map_while(|l| l.ok()).collect();
+    assert_eq!(status.code(), Some(143), "{rest:?}");
+    assert!(signalled.elapsed() < Duration::from_secs(15), "ended {:?} after the signal", signalled.elapsed());
+    let left = std::env::temp_dir().join(format!("camal-bench-{pid}"));
+    assert!(!left.exists(), "{} is left behind", left.display());
+}

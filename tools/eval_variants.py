@@ -4,7 +4,11 @@ share of detour frames (no true match) reported as confident matches.
 
     cargo run --release --example drive_variants -- \\
         ../shared/data/nordland-dev/summer ../shared/data/nordland-dev/winter /tmp/variants 1
-    python3 tools/eval_variants.py /tmp/variants [--lag 10] [-- extra camal options]
+    python3 tools/eval_variants.py /tmp/variants [--lag 10] [--radius 25] [-- extra camal options]
+
+With --radius M the ground truth comes from the variants' position CSVs (a query is
+right when its answer lies within M metres), and the table adds the median error in
+metres; detour frames are still those without a true match in ground_truth.csv.
 
 Standard library only; run from the repository root after `cargo build --release`.
 """
@@ -23,10 +27,13 @@ def main():
     ap.add_argument("--lag", default=None)
     ap.add_argument("--pipeline", default="pipelines/camal.toml")
     ap.add_argument("--camal", default="target/release/camal")
+    ap.add_argument("--radius", default=None, help="ground truth from positions, within this many metres")
+    ap.add_argument("--odometry", action="store_true", help="the sequence stage uses the variants' odometry")
     ap.add_argument("extra", nargs="*")
     a = ap.parse_args()
-    print("| variant | queries | single R@1 | single R@5 | single AUC-PR | sequence R@1 | sequence R@5 | sequence AUC-PR | detour frames confident |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    metres = " single median error (m) | sequence median error (m) |" if a.radius else ""
+    print("| variant | queries | single R@1 | single R@5 | single AUC-PR | sequence R@1 | sequence R@5 | sequence AUC-PR | detour frames confident |" + metres)
+    print("|---|---|---|---|---|---|---|---|---|" + ("---|---|" if a.radius else ""))
     for name in sorted(os.listdir(a.variants)):
         d = os.path.join(a.variants, name)
         if not os.path.isfile(os.path.join(d, "ground_truth.csv")):
@@ -35,11 +42,20 @@ def main():
         if not os.path.isdir(ref):
             ref = None
         out = os.path.join(d, "out")
-        cmd = [a.camal, "run", a.pipeline, "--query", os.path.join(d, "query"),
-               "--ground-truth", os.path.join(d, "ground_truth.csv"), "--output", out,
+        cmd = [a.camal, "run", a.pipeline, "--query", os.path.join(d, "query"), "--output", out,
                "--no-rerun", "--no-mcap"]
+        if a.radius:
+            cmd += ["--reference-poses", os.path.join(d, "reference_positions.csv"),
+                    "--query-poses", os.path.join(d, "query_positions.csv"), "--radius", a.radius]
+        else:
+            cmd += ["--ground-truth", os.path.join(d, "ground_truth.csv")]
         if ref:
             cmd += ["--reference", ref]
+        if a.odometry:
+            cmd += ["--odometry", os.path.join(d, "query_odometry.csv")]
+            if not a.radius:
+                cmd += ["--reference-poses", os.path.join(d, "reference_positions.csv"),
+                        "--query-poses", os.path.join(d, "query_positions.csv")]
         if a.lag is not None:
             cmd += ["--lag", a.lag]
         cmd += a.extra
@@ -56,8 +72,12 @@ def main():
                 confident += float(row["score"]) >= 0.5
         im = s.get("single_image") or {"recall_at": s["recall_at"], "auc_pr": s["auc_pr"]}
         det = f"{confident}/{lost} = {100 * confident / lost:.1f}%" if lost else "-"
+        extra = ""
+        if a.radius:
+            ie = (s.get("single_image") or s).get("error_m") or {}
+            extra = f" {ie.get('median', float('nan')):.1f} | {(s.get('error_m') or {}).get('median', float('nan')):.1f} |"
         print(f"| {name} | {s['queries']} | {im['recall_at']['1']:.3f} | {im['recall_at']['5']:.3f} | {im['auc_pr']:.3f} | "
-              f"{s['recall_at']['1']:.3f} | {s['recall_at']['5']:.3f} | {s['auc_pr']:.3f} | {det} |")
+              f"{s['recall_at']['1']:.3f} | {s['recall_at']['5']:.3f} | {s['auc_pr']:.3f} | {det} |" + extra)
         sys.stdout.flush()
 
 

@@ -59,12 +59,16 @@ sample_logs/query/frame-NNNNN.jpg       query traverse, 200 JPEGs (query k at po
 sample_logs/ground_truth.csv            query_index,reference_indices: the reference
                                         frames within +-1 of round(p_k), clipped to 0..199
 sample_logs/reference.mcap              same JPEGs as ROS 2 CompressedImage
-sample_logs/query.mcap                  (topic /camera/image/compressed)
+sample_logs/query.mcap                  (topic /camera/image/compressed), with GNSS
+                                        (/gnss, NavSatFix, 5 Hz) and, in the query,
+                                        odometry (/odom, Odometry, 20 Hz)
+sample_logs/{reference,query}_positions.csv
+                                        frame,latitude,longitude of each folder frame
 
 How to rerun
 ------------
     python3 -m venv /tmp/genvenv
-    /tmp/genvenv/bin/pip install numpy pillow mcap mcap-ros2-support
+    /tmp/genvenv/bin/pip install numpy pillow mcap mcap-ros2-support pyproj
     /tmp/genvenv/bin/python tools/make_sample_logs.py      # from the repository root
 
 (``--out DIR`` writes elsewhere.)  The run takes about 20 s.  Everything is driven by ``numpy.random.default_rng(SEED)``; rerunning with the
@@ -136,6 +140,112 @@ GT_RADIUS = 1  # reference frames within this many frames count as matches
 TOPIC = "/camera/image/compressed"
 SCHEMA_NAME = "sensor_msgs/msg/CompressedImage"
 SEP = "=" * 80
+
+# Positions.  The route is a gentle curve in the east-north plane (heading
+# ROUTE_HEADING0 + ROUTE_SWING * sin(2 pi s / ROUTE_WAVE) at arc length s); p = i is
+# STEP * i metres along it.  Both logs carry GNSS (sensor_msgs/NavSatFix at GNSS_HZ, not
+# at frame times, GNSS_SIGMA metres of white noise per axis); the query log also carries
+# wheel odometry (nav_msgs/Odometry at ODOM_HZ) that over-reads distance by ODOM_SCALE and
+# whose heading drifts by ODOM_DRIFT radians a second.
+ORIGIN = (59.91387, 10.75225, 30.0)  # latitude, longitude [deg], altitude [m] of s = 0
+ROUTE_HEADING0, ROUTE_SWING, ROUTE_WAVE = 0.35, 0.6, 420.0
+GNSS_TOPIC, ODOM_TOPIC = "/gnss", "/odom"
+GNSS_HZ, GNSS_OFFSET_S, GNSS_SIGMA = 5, 0.037, 0.7
+ODOM_HZ, ODOM_SCALE, ODOM_DRIFT = 20, 1.03, 0.004
+NAVSATFIX_MSGDEF = """# Navigation Satellite fix for any Global Navigation Satellite System
+
+uint8 COVARIANCE_TYPE_UNKNOWN = 0
+uint8 COVARIANCE_TYPE_APPROXIMATED = 1
+uint8 COVARIANCE_TYPE_DIAGONAL_KNOWN = 2
+uint8 COVARIANCE_TYPE_KNOWN = 3
+
+std_msgs/Header header
+NavSatStatus status
+float64 latitude
+float64 longitude
+float64 altitude
+float64[9] position_covariance
+uint8 position_covariance_type
+
+================================================================================
+MSG: sensor_msgs/NavSatStatus
+int8 STATUS_NO_FIX =  -1
+int8 STATUS_FIX =      0
+int8 STATUS_SBAS_FIX = 1
+int8 STATUS_GBAS_FIX = 2
+int8 status
+uint16 SERVICE_GPS =     1
+uint16 SERVICE_GLONASS = 2
+uint16 SERVICE_COMPASS = 4
+uint16 SERVICE_GALILEO = 8
+uint16 service
+
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+ODOMETRY_MSGDEF = """# This represents an estimate of a position and velocity in free space.
+
+std_msgs/Header header
+string child_frame_id
+geometry_msgs/PoseWithCovariance pose
+geometry_msgs/TwistWithCovariance twist
+
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+
+================================================================================
+MSG: geometry_msgs/PoseWithCovariance
+Pose pose
+float64[36] covariance
+
+================================================================================
+MSG: geometry_msgs/Pose
+Point position
+Quaternion orientation
+
+================================================================================
+MSG: geometry_msgs/Point
+float64 x
+float64 y
+float64 z
+
+================================================================================
+MSG: geometry_msgs/Quaternion
+float64 x 0
+float64 y 0
+float64 z 0
+float64 w 1
+
+================================================================================
+MSG: geometry_msgs/TwistWithCovariance
+Twist twist
+float64[36] covariance
+
+================================================================================
+MSG: geometry_msgs/Twist
+Vector3  linear
+Vector3  angular
+
+================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+"""
 COMPRESSED_IMAGE_MSGDEF = f"""# This message contains a compressed image.
 
 std_msgs/Header header # Header timestamp should be acquisition time of image
@@ -1001,20 +1111,151 @@ def iso_to_ns(s):
     return calendar.timegm(t.timetuple()) * 1_000_000_000
 
 
-def write_mcap(path, jpegs, start_ns):
+def route_heading(s):
+    return ROUTE_HEADING0 + ROUTE_SWING * np.sin(2 * np.pi * s / ROUTE_WAVE)
+
+
+def route_xy(s):
+    """East and north metres of arc length s (array) along the route, s = 0 at the origin.
+
+    The heading is integrated with the trapezoid rule on a 5 cm grid (exact enough: the
+    curve's radius is above 100 m)."""
+    s = np.asarray(s, np.float64)
+    lo, hi = min(0.0, float(s.min())) - 1.0, float(s.max()) + 1.0
+    grid = np.arange(lo, hi + 0.05, 0.05)
+    h = route_heading(grid)
+    dx, dy = np.cos(h), np.sin(h)
+    x = np.concatenate([[0.0], np.cumsum((dx[1:] + dx[:-1]) / 2 * 0.05)])
+    y = np.concatenate([[0.0], np.cumsum((dy[1:] + dy[:-1]) / 2 * 0.05)])
+    x0, y0 = np.interp(0.0, grid, x), np.interp(0.0, grid, y)
+    return np.interp(s, grid, x) - x0, np.interp(s, grid, y) - y0
+
+
+def enu_to_geodetic(e, n):
+    """Latitude and longitude (degrees) of east-north metres about ORIGIN, at its altitude:
+    through ECEF with pyproj (WGS 84), the local tangent plane rotated by hand."""
+    from pyproj import Transformer
+
+    lat0, lon0, alt0 = ORIGIN
+    to_ecef = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+    x0, y0, z0 = to_ecef.transform(lon0, lat0, alt0)
+    la, lo = np.radians(lat0), np.radians(lon0)
+    e, n = np.asarray(e), np.asarray(n)
+    u = np.zeros_like(e)
+    dx = -np.sin(lo) * e - np.sin(la) * np.cos(lo) * n + np.cos(la) * np.cos(lo) * u
+    dy = np.cos(lo) * e - np.sin(la) * np.sin(lo) * n + np.cos(la) * np.sin(lo) * u
+    dz = np.cos(la) * n + np.sin(la) * u
+    lon, lat, _ = to_ecef.transform(x0 + dx, y0 + dy, z0 + dz, direction="INVERSE")
+    return np.asarray(lat), np.asarray(lon)
+
+
+def drive(p_frames, start_ns):
+    """The continuous drive of a traverse whose frame k is at route position p_frames[k]
+    (reference steps): position in steps at any time, linear between frames and
+    continued at the first and last speed outside them."""
+    period = 1_000_000_000 // FPS
+    t_frames = start_ns + np.arange(len(p_frames)) * period
+
+    def at(t):
+        t = np.asarray(t, np.float64)
+        p = np.interp(t, t_frames, p_frames)
+        v0 = (p_frames[1] - p_frames[0]) / period
+        v1 = (p_frames[-1] - p_frames[-2]) / period
+        p = np.where(t < t_frames[0], p_frames[0] + (t - t_frames[0]) * v0, p)
+        return np.where(t > t_frames[-1], p_frames[-1] + (t - t_frames[-1]) * v1, p)
+
+    return at, t_frames
+
+
+def gnss_fixes(p_frames, start_ns, rng):
+    """(stamp ns, latitude, longitude, altitude) at GNSS_HZ from before the first frame to
+    after the last, GNSS_SIGMA of noise per axis."""
+    at, t_frames = drive(p_frames, start_ns)
+    period = 1_000_000_000 // GNSS_HZ
+    first = start_ns + int(GNSS_OFFSET_S * 1e9) - period
+    t = np.arange(first, t_frames[-1] + 2 * period, period)
+    x, y = route_xy(at(t) * STEP)
+    x = x + rng.normal(0.0, GNSS_SIGMA, len(t))
+    y = y + rng.normal(0.0, GNSS_SIGMA, len(t))
+    lat, lon = enu_to_geodetic(x, y)
+    alt = ORIGIN[2] + rng.normal(0.0, 1.5, len(t))
+    return t.astype(np.int64), lat, lon, alt
+
+
+def odometry(p_frames, start_ns):
+    """(stamp ns, x, y, yaw) of wheel odometry at ODOM_HZ in its own frame (starting at 0,
+    heading 0): the true increments scaled by ODOM_SCALE, turned by the true heading
+    change plus ODOM_DRIFT rad/s of drift."""
+    at, t_frames = drive(p_frames, start_ns)
+    period = 1_000_000_000 // ODOM_HZ
+    t = np.arange(start_ns - period, t_frames[-1] + 2 * period, period)
+    s = at(t) * STEP
+    ds = np.diff(s, prepend=s[0]) * ODOM_SCALE
+    heading = route_heading(s) - route_heading(s[0]) + ODOM_DRIFT * (t - t[0]) / 1e9
+    x = np.cumsum(ds * np.cos(heading))
+    y = np.cumsum(ds * np.sin(heading))
+    return t.astype(np.int64), x, y, heading
+
+
+def stamp(t):
+    t = int(t)
+    return {"sec": t // 1_000_000_000, "nanosec": t % 1_000_000_000}
+
+
+def write_mcap(path, jpegs, start_ns, fixes, odom=None):
+    """The traverse's images, GNSS fixes and (query) odometry, in log-time order."""
     from mcap_ros2.writer import Writer
 
     period = 1_000_000_000 // FPS
+    events = [(start_ns + i * period, 0, i) for i in range(len(jpegs))]
+    events += [(int(t), 1, j) for j, t in enumerate(fixes[0])]
+    if odom is not None:
+        events += [(int(t), 2, j) for j, t in enumerate(odom[0])]
+    events.sort()
     with open(path, "wb") as fh:
         writer = Writer(fh)
-        schema = writer.register_msgdef(SCHEMA_NAME, COMPRESSED_IMAGE_MSGDEF)
-        for i, data in enumerate(jpegs):
-            t = start_ns + i * period
-            msg = {"header": {"stamp": {"sec": t // 1_000_000_000, "nanosec": t % 1_000_000_000},
-                              "frame_id": "camera"},
-                   "format": "jpeg", "data": data}
-            writer.write_message(TOPIC, schema, msg, log_time=t, publish_time=t, sequence=i)
+        image_schema = writer.register_msgdef(SCHEMA_NAME, COMPRESSED_IMAGE_MSGDEF)
+        fix_schema = writer.register_msgdef("sensor_msgs/msg/NavSatFix", NAVSATFIX_MSGDEF)
+        odom_schema = writer.register_msgdef("nav_msgs/msg/Odometry", ODOMETRY_MSGDEF) if odom is not None else None
+        seq = [0, 0, 0]
+        for t, kind, j in events:
+            if kind == 0:
+                msg = {"header": {"stamp": stamp(t), "frame_id": "camera"}, "format": "jpeg", "data": jpegs[j]}
+                topic, schema = TOPIC, image_schema
+            elif kind == 1:
+                cov = [GNSS_SIGMA ** 2, 0, 0, 0, GNSS_SIGMA ** 2, 0, 0, 0, 1.5 ** 2]
+                msg = {"header": {"stamp": stamp(t), "frame_id": "gnss"},
+                       "status": {"status": 0, "service": 1},
+                       "latitude": float(fixes[1][j]), "longitude": float(fixes[2][j]),
+                       "altitude": float(fixes[3][j]), "position_covariance": cov,
+                       "position_covariance_type": 2}
+                topic, schema = GNSS_TOPIC, fix_schema
+            else:
+                _, x, y, yaw = odom
+                msg = {"header": {"stamp": stamp(t), "frame_id": "odom"}, "child_frame_id": "base_link",
+                       "pose": {"pose": {"position": {"x": float(x[j]), "y": float(y[j]), "z": 0.0},
+                                         "orientation": {"x": 0.0, "y": 0.0, "z": float(np.sin(yaw[j] / 2)),
+                                                         "w": float(np.cos(yaw[j] / 2))}},
+                                "covariance": [0.0] * 36},
+                       "twist": {"twist": {"linear": {"x": 0.0, "y": 0.0, "z": 0.0},
+                                           "angular": {"x": 0.0, "y": 0.0, "z": 0.0}},
+                                 "covariance": [0.0] * 36}}
+                topic, schema = ODOM_TOPIC, odom_schema
+            writer.write_message(topic, schema, msg, log_time=t, publish_time=t, sequence=seq[kind])
+            seq[kind] += 1
         writer.finish()
+
+
+def write_positions_csv(path, p_frames, rng):
+    """A folder's positions, one row per file: the true place plus GNSS-like noise."""
+    x, y = route_xy(np.asarray(p_frames) * STEP)
+    x = x + rng.normal(0.0, GNSS_SIGMA, len(x))
+    y = y + rng.normal(0.0, GNSS_SIGMA, len(y))
+    lat, lon = enu_to_geodetic(x, y)
+    with open(path, "w", newline="\n") as fh:
+        fh.write("frame,latitude,longitude\n")
+        for k in range(len(x)):
+            fh.write(f"{k},{lat[k]:.9f},{lon[k]:.9f}\n")
 
 
 def read_mcap(path):
@@ -1026,8 +1267,8 @@ def read_mcap(path):
     with open(path, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         summ = reader.get_summary()
-        chans = list(summ.channels.values())
-        assert len(chans) == 1 and chans[0].topic == TOPIC, chans
+        chans = [c for c in summ.channels.values() if c.topic == TOPIC]
+        assert len(chans) == 1, chans
         assert chans[0].message_encoding == "cdr"
         sch = summ.schemas[chans[0].schema_id]
         assert sch.name == SCHEMA_NAME and sch.encoding == "ros2msg", sch
@@ -1084,13 +1325,24 @@ def main():
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
                                                    "..", "sample_logs"),
                     help="output folder (default: <repo>/sample_logs)")
+    ap.add_argument("--positions-only", action="store_true",
+                    help="keep the JPEGs already in the output folder and rewrite only the MCAP logs "
+                         "and position CSVs (positions, GNSS and odometry do not depend on the rendering)")
     args = ap.parse_args()
     out = os.path.normpath(args.out)
 
     rng = np.random.default_rng(SEED)
-    wd = build_world(rng)
     qpos, qadv = query_positions()
     places = query_places(qpos)
+    if args.positions_only:
+        ref_jpegs, qry_jpegs = [], []
+        for sub, jp, n in (("reference", ref_jpegs, N_FRAMES), ("query", qry_jpegs, N_QUERY)):
+            for i in range(n):
+                with open(os.path.join(out, sub, f"frame-{i:05d}.jpg"), "rb") as fh:
+                    jp.append(fh.read())
+        write_positions(out, ref_jpegs, qry_jpegs, qpos)
+        return
+    wd = build_world(rng)
 
     ref_jpegs, qry_jpegs = [], []
     for i in range(N_FRAMES):
@@ -1118,24 +1370,7 @@ def main():
             c = places[k]
             refs = range(max(0, c - GT_RADIUS), min(N_FRAMES, c + GT_RADIUS + 1))
             fh.write(f"{k},{';'.join(str(r) for r in refs)}\n")
-    starts = {"reference": iso_to_ns(REF_START), "query": iso_to_ns(QUERY_START)}
-    for sub, jp in (("reference", ref_jpegs), ("query", qry_jpegs)):
-        write_mcap(os.path.join(out, f"{sub}.mcap"), jp, starts[sub])
-
-    # Read back and verify.
-    period = 1_000_000_000 // FPS
-    for sub, jp in (("reference", ref_jpegs), ("query", qry_jpegs)):
-        msgs = read_mcap(os.path.join(out, f"{sub}.mcap"))
-        assert len(msgs) == len(jp), (sub, len(msgs))
-        for i, (lt, st, fid, fmt, data) in enumerate(msgs):
-            assert lt == st == starts[sub] + i * period, (sub, i, lt, st)
-            assert fid == "camera" and fmt == "jpeg" and data == jp[i], (sub, i)
-        im = Image.open(io.BytesIO(msgs[0][4]))
-        im.load()
-        assert im.size == (W, H) and im.mode == "RGB", (im.size, im.mode)
-        size = os.path.getsize(os.path.join(out, f"{sub}.mcap"))
-        print(f"{sub}.mcap: {len(msgs)} messages, {size} bytes, first stamp {msgs[0][0]} ns, "
-              f"JPEG {im.size[0]}x{im.size[1]} {im.mode}")
+    write_positions(out, ref_jpegs, qry_jpegs, qpos)
     print(f"frames: reference {N_FRAMES}, query {N_QUERY}, {W}x{H}, step {STEP:.3f} m, "
           f"{len(wd.buildings)} buildings, {len(wd.gaps)} side streets")
     cruise = np.ones(N_QUERY - 1, bool)
@@ -1150,6 +1385,36 @@ def main():
     geom_jpegs = [encode_jpeg(render_day(wd, X_START + qpos[k] * STEP, query_camera=True))
                   for k in range(N_QUERY)]
     self_check(ref_jpegs, qry_jpegs, geom_jpegs, places)
+
+
+def write_positions(out, ref_jpegs, qry_jpegs, qpos):
+    """The MCAP logs (images, GNSS, the query's odometry) and the folders' position CSVs,
+    read back and checked."""
+    starts = {"reference": iso_to_ns(REF_START), "query": iso_to_ns(QUERY_START)}
+    p_frames = {"reference": np.arange(N_FRAMES, dtype=np.float64), "query": np.asarray(qpos)}
+    for j, (sub, jp) in enumerate((("reference", ref_jpegs), ("query", qry_jpegs))):
+        fixes = gnss_fixes(p_frames[sub], starts[sub], np.random.default_rng([SEED, 5, j]))
+        odom = odometry(p_frames[sub], starts[sub]) if sub == "query" else None
+        write_mcap(os.path.join(out, f"{sub}.mcap"), jp, starts[sub], fixes, odom)
+        write_positions_csv(os.path.join(out, f"{sub}_positions.csv"), p_frames[sub],
+                            np.random.default_rng([SEED, 6, j]))
+        print(f"{sub}: {len(fixes[0])} GNSS fixes at {GNSS_HZ} Hz"
+              + (f", {len(odom[0])} odometry poses at {ODOM_HZ} Hz" if odom else ""))
+
+    # Read back and verify.
+    period = 1_000_000_000 // FPS
+    for sub, jp in (("reference", ref_jpegs), ("query", qry_jpegs)):
+        msgs = read_mcap(os.path.join(out, f"{sub}.mcap"))
+        assert len(msgs) == len(jp), (sub, len(msgs))
+        for i, (lt, st, fid, fmt, data) in enumerate(msgs):
+            assert lt == st == starts[sub] + i * period, (sub, i, lt, st)
+            assert fid == "camera" and fmt == "jpeg" and data == jp[i], (sub, i)
+        im = Image.open(io.BytesIO(msgs[0][4]))
+        im.load()
+        assert im.size == (W, H) and im.mode == "RGB", (im.size, im.mode)
+        size = os.path.getsize(os.path.join(out, f"{sub}.mcap"))
+        print(f"{sub}.mcap: {len(msgs)} images, {size} bytes, first stamp {msgs[0][0]} ns, "
+              f"JPEG {im.size[0]}x{im.size[1]} {im.mode}")
 
 
 if __name__ == "__main__":

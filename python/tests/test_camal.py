@@ -71,8 +71,9 @@ def test_search_equals_camal_match(indexed, tmp_path):
     match_out.mkdir()
     for name in ["codebook.safetensors", "reference.camaldb"]:
         (match_out / name).write_bytes((out / name).read_bytes())
+    # The index ground truth (the sample pipeline's own is by distance, from the GNSS).
     cli("match", PIPELINE, "--output", match_out, "--database", match_out / "reference.camaldb",
-        "--no-sequence", "--no-mcap", "--no-rerun")
+        "--no-sequence", "--no-mcap", "--no-rerun", "--ground-truth", REPO / "sample_logs" / "ground_truth.csv")
     with open(match_out / "matches.csv") as f:
         rows = list(csv.DictReader(f))
     db = camal.Database.open(match_out / "reference.camaldb")

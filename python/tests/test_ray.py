@@ -78,7 +78,8 @@ def test_encoded_logs_equal_the_encoder(cluster, sharded):
 
     for log in LOGS:
         with open(log, "rb") as f:
-            msgs = list(make_reader(f).iter_messages(log_time_order=True))
+            # The camera's messages: the logs also carry GNSS (and odometry).
+            msgs = [m for m in make_reader(f).iter_messages(log_time_order=True) if m[0].name in camal.IMAGE_SCHEMAS]
         e = got[str(log)]
         assert e.log_times.tolist() == [m.log_time for _, _, m in msgs]
         assert e.topics == [c.topic for _, c, _ in msgs]
@@ -133,7 +134,11 @@ def matches_in(path):
 
     with open(path, "rb") as f:
         got = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages() if c.topic != "/camal/timing"]
-    assert {t for t, _, _ in got} == {"/camal/match", "/camal/attention"}, path
+    # Frames encoded elsewhere bring their heatmaps but not their regions: the
+    # annotations' text is compared, not the CLI's region boxes.
+    got = [(t, lt, json.dumps({**json.loads(d), "points": []}).encode() if t == "/camal/annotations" else d)
+           for t, lt, d in got]
+    assert {t for t, _, _ in got} == {"/camal/match", "/camal/attention", "/camal/annotations", "/camal/location"}, path
     return got
 
 

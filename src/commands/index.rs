@@ -6,29 +6,47 @@ use std::sync::Arc;
 
 use crate::cli::IndexArgs;
 use crate::error::{Error, Result};
-use crate::job::Job;
-use crate::map::{default_database, write_map};
+use crate::files::DatabaseLock;
+use crate::job::{writable, Job};
+use crate::map::{append_target, check_append, default_database, write_map};
 
 /// Runs the command.
 pub fn run(args: &IndexArgs) -> Result<()> {
     args.overrides.reference_only("index")?;
     let mut job = Job::open(&args.pipeline, &args.overrides)?;
-    // A drive appended to a map must be encoded as the map was: with the codebook
-    // and projection it was built with (cached beside it), not ones retrained on the
-    // new drive. The database identity check below makes sure of it.
-    job.reuse_trained = args.append;
-    job.preflight(false)?;
     if args.shards == 0 {
         return Err(Error::Usage("--shards must be at least 1".into()));
     }
+    job.preflight(false)?;
     let out = job.output_dir()?;
     let path = match &args.database {
         Some(p) => p.clone(),
         None => default_database(&out),
     };
-    job.inputs.check(&path)?;
+    // Everything that can refuse the command does so before the encoding.
+    job.check_named_output(&path, &[])?;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => std::path::PathBuf::from("."),
+    };
+    writable(&dir, "the database's directory")?;
+    let _lock = DatabaseLock::take(&path)?;
+    let old = match args.append {
+        true => {
+            let old = append_target(&job, &path)?;
+            // The drive is encoded as the map was: with the codebook and projection
+            // it was built with, found by identity, never ones retrained on this drive.
+            job.adopt_map(&path, &old, true);
+            Some(old)
+        }
+        false => None,
+    };
     let cb = Arc::new(job.codebook()?);
     let projection = job.projection(&cb)?;
+    if let Some(old) = &old {
+        let proj = projection.as_deref();
+        check_append(&path, old, &job.database_identity(&cb, proj), &job.database_settings(&cb, proj))?;
+    }
     let (mut db, times) = job.build_database(&cb, projection.as_ref())?;
     let encoded = db.len();
     if args.append {

@@ -4,7 +4,9 @@ use serde::Serialize;
 
 use crate::cli::InfoArgs;
 use crate::error::Result;
-use crate::source::McapLog;
+use crate::positions::{PoseInput, Track, MAX_GAP_S};
+use crate::source::messages::poses::classify_pose;
+use crate::source::{McapLog, StampSource};
 
 #[derive(Serialize)]
 struct Channel<'a> {
@@ -21,6 +23,28 @@ struct Channel<'a> {
     height: Option<usize>,
     #[serde(skip_serializing_if = "Option::is_none")]
     decode_error: Option<String>,
+    /// camal reads it as positions: what they cover.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    positions: Option<PositionTopic>,
+}
+
+/// A position topic as `[poses]` would read it.
+#[derive(Serialize)]
+struct PositionTopic {
+    kind: &'static str,
+    geodetic: bool,
+    /// Usable fixes (NO_FIX and NaN ones left out).
+    fixes: usize,
+    rate_hz: f64,
+    /// Seconds from the log's first message to its first and last fix.
+    first_s: f64,
+    last_s: f64,
+    /// Share of the log's span the fixes cover, gaps over 2 s left out.
+    coverage: f64,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    notes: Vec<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    error: Option<String>,
 }
 
 #[derive(Serialize)]
@@ -125,12 +149,42 @@ pub fn run(args: &InfoArgs) -> Result<()> {
     }
     let log = McapLog::open_all(&args.log)?;
     let sizes = log.probe_sizes();
+    let span_ns = log.end_time.saturating_sub(log.start_time) as f64;
+    let position = |c: &crate::source::mcap::ChannelInfo| -> Option<PositionTopic> {
+        let kind = classify_pose(&c.schema, &c.schema_encoding, &c.message_encoding)?;
+        let input = PoseInput::Topic(c.topic.clone());
+        let mut p = PositionTopic {
+            kind: kind.name(),
+            geodetic: kind.geodetic(),
+            fixes: 0,
+            rate_hz: 0.0,
+            first_s: 0.0,
+            last_s: 0.0,
+            coverage: 0.0,
+            notes: Vec::new(),
+            error: None,
+        };
+        match Track::read(&input, &args.log, StampSource::LogTime, MAX_GAP_S) {
+            Ok(t) => {
+                let (a, b) = t.span_ns().unwrap_or_default();
+                p.fixes = t.len();
+                p.rate_hz = if b > a { (t.len() - 1) as f64 / ((b - a) as f64 / 1e9) } else { 0.0 };
+                p.first_s = (a - log.start_time as i64) as f64 / 1e9;
+                p.last_s = (b - log.start_time as i64) as f64 / 1e9;
+                p.coverage = if span_ns > 0.0 { (t.covered_ns() as f64 / span_ns).min(1.0) } else { 1.0 };
+                p.notes = t.notes;
+            }
+            Err(e) => p.error = Some(e.to_string()),
+        }
+        Some(p)
+    };
     let channels: Vec<Channel> = log
         .channels
         .iter()
         .map(|c| {
             let size = sizes.iter().find(|(t, _)| t == &c.topic).map(|(_, s)| s);
             Channel {
+                positions: position(c),
                 topic: &c.topic,
                 schema: &c.schema,
                 schema_encoding: &c.schema_encoding,
@@ -180,6 +234,25 @@ pub fn run(args: &InfoArgs) -> Result<()> {
         };
         let enc = format!("{}/{}", c.schema_encoding, c.message_encoding);
         println!("{:<tw$}  {:<sw$}  {:<ew$}  {:>9}  {img}", c.topic, c.schema, enc, c.messages);
+    }
+    for (c, p) in info.channels.iter().filter_map(|c| Some((c, c.positions.as_ref()?))) {
+        match &p.error {
+            Some(e) => println!("positions {}: {} that camal cannot use: {e}", c.topic, p.kind),
+            None => println!(
+                "positions {}: {} ({}), {} fixes at {:.1} Hz from {:.3} s to {:.3} s, covering {:.0}% of the log",
+                c.topic,
+                p.kind,
+                if p.geodetic { "latitude/longitude" } else { "local metres" },
+                p.fixes,
+                p.rate_hz,
+                p.first_s,
+                p.last_s,
+                100.0 * p.coverage
+            ),
+        }
+        for n in &p.notes {
+            println!("  {n}");
+        }
     }
     Ok(())
 }

@@ -11,6 +11,13 @@ impl Index {
     /// `offsets` \[lists + 1\], `rows` \[n\], `codes` \[n, m\]; metadata `camal.kind` =
     /// "index", `camal.params`, `camal.database` and a SHA-256 over all of it.
     pub fn save(&self, path: &Path) -> Result<()> {
+        let mut staged = crate::files::Staged::default();
+        self.save_staged(path, &mut staged)?;
+        staged.commit()
+    }
+
+    /// Writes the index file as part of `staged`: in place when `staged` commits.
+    pub fn save_staged(&self, path: &Path, staged: &mut crate::files::Staged) -> Result<()> {
         let (lists, m) = (self.lists(), self.pq_bytes);
         let mut offsets = Vec::with_capacity(lists + 1);
         offsets.push(0i64);
@@ -39,7 +46,7 @@ impl Index {
         meta.insert("camal.database".into(), self.database.clone());
         let sum = checksum(&f);
         f.metadata.insert("camal.checksum".into(), sum);
-        f.write(path)
+        staged.write(path, &f.to_bytes()?)
     }
 
     /// Loads an index file, checking its checksum and every shape, offset, row and

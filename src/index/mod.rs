@@ -187,7 +187,7 @@ impl Index {
         }
         let iterations = params.iterations.max(1);
         let km = KMeans { words: lists, max_iterations: iterations, tolerance: TOLERANCE, seed: params.seed };
-        let (coarse, _) = km.train(&train, dim, String::new())?;
+        let (coarse, _) = km.train_with_progress(&train, dim, String::new(), &mut still_wanted).map_err(stopped)?;
 
         let mut residuals = train.into_owned();
         let (mut scratch, mut assign) = (crate::vlad::AssignScratch::default(), Vec::new());
@@ -210,7 +210,9 @@ impl Index {
                 // do not start from the same rows.
                 let seed = params.seed ^ (j as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
                 let km = KMeans { words: KSUB, max_iterations: iterations, tolerance: TOLERANCE, seed };
-                km.train(&sub, dsub, String::new()).map(|(cb, _)| cb.centers)
+                km.train_with_progress(&sub, dsub, String::new(), &mut still_wanted)
+                    .map(|(cb, _)| cb.centers)
+                    .map_err(stopped)
             })
             .collect();
         let mut pq = Vec::with_capacity(m * KSUB * dsub);
@@ -487,3 +489,16 @@ use pq::adc;
 
 #[cfg(test)]
 mod tests;
+
+/// Whether the index's k-means goes on: not after a signal (training takes minutes at
+/// a million references).
+fn still_wanted(_: usize) -> bool {
+    !crate::pipeline::INTERRUPTED.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+fn stopped(e: Error) -> Error {
+    match e {
+        Error::InterruptedBefore { .. } => Error::InterruptedBefore { doing: "training the index" },
+        e => e,
+    }
+}

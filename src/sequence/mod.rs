@@ -31,6 +31,17 @@ const STOP_PENALTY: f32 = 1.0;
 /// Weight of a place's own mass in the ranking key (see `SequenceMatcher::win`).
 const CENTRE_SHARE: f64 = 1e-3;
 
+/// Odometry as evidence on the speed states: a speed `s` against the `u` places the
+/// odometry says the robot advanced gets `ODO_FLOOR + exp(-((s - u) / sigma)^2 / 2)`,
+/// `sigma = ODO_SIGMA + ODO_SCALE * u`. The floor keeps every speed alive (wheels slip,
+/// odometry is recalibrated), ODO_SIGMA the speed grid's spacing (the default grid has no
+/// speed between 2 and 3) and slip, ODO_SCALE the odometry's scale error (about 5 %). The
+/// factors are relative to the best speed's and raised to the frame's novelty weight, as
+/// its image evidence is weighed.
+const ODO_FLOOR: f32 = 0.02;
+const ODO_SIGMA: f32 = 0.5;
+const ODO_SCALE: f32 = 0.05;
+
 /// One frame's input: a full score row, or sparse candidates.
 #[derive(Debug, Clone, Copy)]
 pub enum Observation<'a> {
@@ -87,6 +98,9 @@ pub struct SequenceMatcher {
     lik: Vec<f32>,
     lik_off: Vec<f32>,
     weight: Vec<f32>,
+    /// Per slot and speed: the factor of the speed state's likelihood (the stop penalty
+    /// and the odometry's evidence), `[slot * nv + v]`.
+    speed_lik: Vec<f32>,
     pushed: usize,
     emitted: usize,
     /// Scratch (speed-major) and per-place buffers, reused every frame.
@@ -146,6 +160,7 @@ impl SequenceMatcher {
             lik: vec![0.0; slots * r],
             lik_off: vec![0.0; slots],
             weight: vec![1.0; slots],
+            speed_lik: vec![1.0; slots * nv],
             pushed: 0,
             emitted: 0,
             buf_a: vec![0.0; nv * r],
@@ -173,6 +188,12 @@ impl SequenceMatcher {
     /// Feeds the next query frame; appends to `out` the result that became final (frame
     /// `t - lag`), if any.
     pub fn push(&mut self, obs: Observation<'_>, out: &mut Vec<SequenceResult>) {
+        self.push_moved(obs, None, out)
+    }
+
+    /// [`push`](Self::push) with how many places the robot advanced since the previous
+    /// frame, as its odometry measured it (None: unknown, the motion model alone).
+    pub fn push_moved(&mut self, obs: Observation<'_>, advanced: Option<f32>, out: &mut Vec<SequenceResult>) {
         let t = self.pushed;
         self.pushed += 1;
         if self.r == 0 {
@@ -187,6 +208,27 @@ impl SequenceMatcher {
         let (lik_off, w) = self.observe(obs, s);
         self.lik_off[s] = lik_off;
         self.weight[s] = w;
+        let stop = (-STOP_PENALTY * w).exp();
+        let advanced = advanced.filter(|u| u.is_finite() && *u >= 0.0);
+        let odo = |speed: f32| match advanced {
+            Some(u) => {
+                let d = (speed - u) / (ODO_SIGMA + ODO_SCALE * u);
+                ODO_FLOOR + (-0.5 * d * d).exp()
+            }
+            None => 1.0,
+        };
+        // Relative to the speed that agrees best: odometry says which speed, not whether
+        // the robot is on the map (a speed between two of the grid's would otherwise
+        // push the belief off it).
+        let best = self.p.speeds.iter().map(|&v| odo(v)).fold(f32::MIN_POSITIVE, f32::max);
+        for (v, f) in self.speed_lik[s * self.nv..(s + 1) * self.nv].iter_mut().enumerate() {
+            let speed = self.p.speeds[v];
+            *f = if speed == 0.0 { stop } else { 1.0 };
+            // Tempered by the frame's novelty, as its image evidence is: a still frame (a
+            // repeated image) is mostly no transition, so what the odometry says of this
+            // step's speed barely applies.
+            *f *= (odo(speed) / best).powf(w);
+        }
         let n = self.nv * self.r;
         // Forward step into slot s, from slot s - 1 (already filtered).
         if t == 0 {
@@ -221,7 +263,7 @@ impl SequenceMatcher {
                 }
             }
             self.alpha_off[s] = off * lik_off;
-            self.penalise_stops(s, w);
+            self.weigh_speeds(s);
             self.buf_a = pred;
             self.buf_b = tmp;
             self.total = total;
@@ -440,14 +482,15 @@ impl SequenceMatcher {
         true
     }
 
-    /// Multiplies the speed-0 part of slot `s` by the stop penalty for novelty weight `w`
-    /// (see `STOP_PENALTY`).
-    fn penalise_stops(&mut self, s: usize, w: f32) {
-        let (r, n) = (self.r, self.nv * self.r);
-        let f = (-STOP_PENALTY * w).exp();
+    /// Multiplies slot `s`'s speed states by their factors: the stop penalty for the
+    /// frame's novelty (see `STOP_PENALTY`) and the odometry's evidence (`ODO_FLOOR`).
+    fn weigh_speeds(&mut self, s: usize) {
+        let (r, n, nv) = (self.r, self.nv * self.r, self.nv);
         let a = &mut self.alpha[s * n..(s + 1) * n];
-        for v in (0..self.nv).filter(|&v| self.p.speeds[v] == 0.0) {
-            a[v * r..(v + 1) * r].iter_mut().for_each(|x| *x *= f);
+        for (v, &f) in self.speed_lik[s * nv..(s + 1) * nv].iter().enumerate() {
+            if f != 1.0 {
+                a[v * r..(v + 1) * r].iter_mut().for_each(|x| *x *= f);
+            }
         }
     }
 
@@ -535,9 +578,10 @@ impl SequenceMatcher {
                 *d = x * l;
             }
         }
-        let f = (-STOP_PENALTY * self.weight[sk]).exp();
-        for v in (0..self.nv).filter(|&v| self.p.speeds[v] == 0.0) {
-            y[v * r..(v + 1) * r].iter_mut().for_each(|a| *a *= f);
+        for (v, &f) in self.speed_lik[sk * self.nv..(sk + 1) * self.nv].iter().enumerate() {
+            if f != 1.0 {
+                y[v * r..(v + 1) * r].iter_mut().for_each(|a| *a *= f);
+            }
         }
         let yo = bo * self.lik_off[sk];
         let mut nbo = self.back_step(&y, yo, b, &mut tmp, &mut total);

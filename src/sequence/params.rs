@@ -51,6 +51,11 @@ pub struct SequenceParams {
     /// discounted by that mass (a place the belief has just jumped to from "lost" is often
     /// a look-alike). 0 disables it. Default 20.
     pub settle: usize,
+    /// The query's odometry (a topic of its log, or a CSV for folders): how far the robot
+    /// moved between frames, which, over the reference's spacing (from `[poses]`), is
+    /// the number of places it advanced. Only its increments are used. None: off.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub odometry: Option<String>,
 }
 
 impl Default for SequenceParams {
@@ -72,6 +77,7 @@ impl Default for SequenceParams {
             leave: 0.01,
             lost_stay: 0.98,
             settle: 20,
+            odometry: None,
         }
     }
 }
@@ -172,6 +178,7 @@ impl SequenceParams {
             leave: p(self.leave, d.leave),
             lost_stay: p(self.lost_stay, d.lost_stay),
             settle: self.settle.min(MAX_LAG),
+            odometry: self.odometry.clone(),
         };
         if s.speeds.is_empty() {
             s.speeds = d.speeds;

@@ -17,6 +17,8 @@ pub struct SequenceStage {
     results: Vec<SequenceResult>,
     /// An index's candidates as the filter takes them.
     sparse: Vec<(usize, f32)>,
+    /// The query's odometry, when the stage has it.
+    odometry: Option<crate::positions::Odometry>,
 }
 
 impl SequenceStage {
@@ -28,7 +30,19 @@ impl SequenceStage {
             waiting: VecDeque::with_capacity(params.lag + queue + 1),
             results: Vec::new(),
             sparse: Vec::new(),
+            odometry: None,
         }
+    }
+
+    /// The stage with the query's odometry: each frame's advance steers the motion model.
+    pub fn with_odometry(mut self, odometry: crate::positions::Odometry) -> SequenceStage {
+        self.odometry = Some(odometry);
+        self
+    }
+
+    /// The odometry, when the stage has it (how many frames it served).
+    pub fn odometry(&self) -> Option<&crate::positions::Odometry> {
+        self.odometry.as_ref()
     }
 
     /// A query's answer from the matcher, with its evidence: `scores` against every
@@ -44,12 +58,13 @@ impl SequenceStage {
         out: &mut dyn AnswerSink,
     ) -> Result<()> {
         let t = Instant::now();
+        let moved = self.odometry.as_mut().and_then(|o| o.advanced(answer.query_index, answer.query_stamp_ns));
         if scores.is_empty() {
             self.sparse.clear();
             self.sparse.extend(candidates.iter().map(|c| (c.reference, c.score)));
-            self.filter.push(Observation::Candidates(&self.sparse), &mut self.results);
+            self.filter.push_moved(Observation::Candidates(&self.sparse), moved, &mut self.results);
         } else {
-            self.filter.push(Observation::Row(scores), &mut self.results);
+            self.filter.push_moved(Observation::Row(scores), moved, &mut self.results);
         }
         answer.times.sequence = crate::timing::ms_since(t);
         self.waiting.push_back(answer);

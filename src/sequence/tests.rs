@@ -431,3 +431,37 @@ fn probit_inverts_the_normal_cdf() {
     assert!((probit(0.001) + 3.090_232_306).abs() < 1e-6);
     assert!((probit(1e-6) + 4.753_424_309).abs() < 1e-5);
 }
+
+fn run_moved(params: &SequenceParams, r: usize, rows: &[Vec<f32>], moved: &[Option<f32>]) -> Vec<SequenceResult> {
+    let mut m = SequenceMatcher::new(params, r, 5);
+    let mut out = Vec::new();
+    for (row, &u) in rows.iter().zip(moved) {
+        m.push_moved(Observation::Row(row), u, &mut out);
+    }
+    m.finish(&mut out);
+    out
+}
+
+#[test]
+fn odometry_steers_the_speed_and_wrong_odometry_degrades_gracefully() {
+    let path = drive(10.0, &[(40, 1.0), (30, 3.0), (20, 0.0), (40, 0.5), (40, 2.0), (30, 1.2), (40, 0.7)]);
+    let r = 400;
+    // Weaker peaks than elsewhere: single images are right less often.
+    let rows = rows(&path, r, 7, 0.07);
+    let p = SequenceParams::default();
+    // Odometry: the advance between the places the frames show, 3 % over-read.
+    let odo: Vec<Option<f32>> = (0..path.len())
+        .map(|k| (k > 0).then(|| (1.03 * (path[k].unwrap() as f64 - path[k - 1].unwrap() as f64)) as f32))
+        .collect();
+    let without = accuracy(&run(&p, r, &rows), &path, 10);
+    let none = run_moved(&p, r, &rows, &vec![None; path.len()]);
+    assert_eq!(none, run(&p, r, &rows), "no odometry is the motion model alone");
+    let with = accuracy(&run_moved(&p, r, &rows, &odo), &path, 10);
+    assert!(with >= without && with >= 0.9, "with odometry {with}, without {without}");
+    // Odometry that lies for a stretch (says 4 places a frame while stopped) costs the
+    // stretch at most, not the drive.
+    let mut lying = odo.clone();
+    lying[70..90].iter_mut().for_each(|u| *u = Some(4.0));
+    let lied = accuracy(&run_moved(&p, r, &rows, &lying), &path, 10);
+    assert!(lied >= without - 0.1, "lying odometry {lied}, without {without}");
+}

@@ -19,7 +19,7 @@ pub mod summary;
 
 use std::path::PathBuf;
 
-pub use outputs::{Outcome, OutputPaths, Outputs, RunFacts};
+pub use outputs::{Located, Outcome, OutputPaths, Outputs, RunFacts};
 
 use crate::database::Database;
 use crate::eval::GroundTruth;
@@ -59,6 +59,15 @@ pub enum RerunTarget {
     Spawn,
 }
 
+/// A place on the review's map: local metres and, for geodetic positions, latitude and
+/// longitude (degrees).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MapPoint {
+    pub x: f64,
+    pub y: f64,
+    pub geo: Option<(f64, f64)>,
+}
+
 /// One query's match, as the review shows it.
 #[derive(Debug, Clone, Default)]
 pub struct MatchView {
@@ -84,6 +93,11 @@ pub struct MatchView {
     /// right (when there is ground truth).
     pub top: Vec<(Candidate, Option<bool>)>,
     pub times: FrameTimes,
+    /// With positions: the answer's distance from the query, metres.
+    pub error_m: Option<f64>,
+    /// With positions: where the query and its answer's reference were taken.
+    pub query_at: Option<MapPoint>,
+    pub answer_at: Option<MapPoint>,
 }
 
 impl MatchView {
@@ -106,6 +120,9 @@ impl MatchView {
             image_best: a.sequence.as_ref().map(|_| a.image_best().reference),
             top: top.iter().take(STRIP).map(|c| (*c, right(c.reference))).collect(),
             times: a.times,
+            error_m: None,
+            query_at: None,
+            answer_at: None,
         }
     }
 }

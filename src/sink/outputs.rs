@@ -8,6 +8,7 @@ use super::attention::AttentionRenderer;
 use super::csv::MatchesCsv;
 use super::mcap::McapSink;
 use super::review::RerunRecordings;
+use super::summary::PositionReport;
 use super::{Answer, AnswerSink, MatchView, Quality, QueryFrame, References, Summary};
 use crate::cnn::Shape;
 use crate::database::Database;
@@ -15,6 +16,7 @@ use crate::error::{Error, Result};
 use crate::eval::{evaluate, GroundTruth, Metrics, TruthRows};
 use crate::files::names;
 use crate::pipeline::Stats;
+use crate::positions::{Coverage, ErrorStats, Pose, RunPositions};
 use crate::source::McapLog;
 use crate::timing::Times;
 
@@ -67,18 +69,52 @@ struct Scored {
     best: f64,
     image_top: Vec<usize>,
     image_best: f64,
+    /// With positions: whether the query has one, and the answers' errors in metres.
+    located: bool,
+    error_m: Option<f64>,
+    image_error_m: Option<f64>,
 }
 
 impl Scored {
-    fn of(a: &Answer) -> Scored {
+    fn of(a: &Answer, at: &Located) -> Scored {
         Scored {
             query_index: a.query_index,
             top: a.top().iter().map(|c| c.reference).collect(),
             best: a.best().score as f64,
             image_top: a.image_top.iter().map(|c| c.reference).collect(),
             image_best: a.image_best().score as f64,
+            located: at.query.is_some(),
+            error_m: at.error_m(),
+            image_error_m: at.query.zip(at.image).map(|(q, r)| q.distance(&r)),
         }
     }
+}
+
+/// Where a query and its answers were taken, when the run has positions.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Located {
+    pub query: Option<Pose>,
+    /// The final answer's reference.
+    pub answer: Option<Pose>,
+    /// The single-image answer's reference.
+    pub image: Option<Pose>,
+}
+
+impl Located {
+    /// The final answer's distance from the query.
+    pub fn error_m(&self) -> Option<f64> {
+        Some(self.query?.distance(&self.answer?))
+    }
+}
+
+/// A region box over the query image, `(x0, y0, x1, y1)` in pixels, and its layer.
+type AnnotatedBox = ([f32; 4], usize);
+
+/// Ground truth by distance: the radius and heading limit.
+#[derive(Debug, Clone, Copy)]
+struct Radius {
+    radius_m: f64,
+    max_yaw_deg: Option<f64>,
 }
 
 /// Every writer of a matching run. Answers arrive in frame order through
@@ -96,6 +132,14 @@ pub struct Outputs<'a> {
     scored: Vec<Scored>,
     sequence_on: bool,
     times: Times,
+    positions: Option<RunPositions>,
+    radius: Option<Radius>,
+    /// The region layers' feature-map shapes, and the boxes of the query frames whose
+    /// answers are still to come (by stream position), for `/camal/annotations`.
+    shapes: Vec<Shape>,
+    boxes: std::collections::VecDeque<(usize, Vec<AnnotatedBox>)>,
+    /// Located queries with no reference within the radius.
+    off_map: usize,
 }
 
 impl<'a> Outputs<'a> {
@@ -128,12 +172,44 @@ impl<'a> Outputs<'a> {
             scored: Vec::new(),
             sequence_on: false,
             times: Times::default(),
+            positions: None,
+            radius: None,
+            off_map: 0,
+            shapes: shapes.to_vec(),
+            boxes: Default::default(),
         })
+    }
+
+    /// Gives the run its positions: every answer gets its error in metres and, with
+    /// `radius` (the ground truth's, then decided here per query), its correctness.
+    pub fn with_positions(
+        mut self,
+        positions: RunPositions,
+        radius: Option<(f64, Option<f64>)>,
+    ) -> Result<Outputs<'a>> {
+        self.radius = radius.map(|(radius_m, max_yaw_deg)| Radius { radius_m, max_yaw_deg });
+        if let Some(m) = &mut self.mcap {
+            m.add_position_channel(positions.origin.is_some(), &positions.frame_id)?;
+        }
+        self.positions = Some(positions);
+        Ok(self)
     }
 
     /// A query frame as it leaves the pipeline: its image and attention.
     pub fn query(&mut self, q: &QueryFrame<'_>) -> Result<()> {
         self.review.query(q);
+        if self.mcap.is_some() {
+            let f = q.frame;
+            let mut boxes = Vec::new();
+            for (layer, (l, s)) in q.layers.iter().zip(&self.shapes).enumerate() {
+                let (sx, sy) = (f.width as f32 / s.w.max(1) as f32, f.height as f32 / s.h.max(1) as f32);
+                boxes.extend(l.regions.iter().take(super::mcap::ANNOTATED_BOXES).map(|r| {
+                    let [y0, x0, y1, x1] = r.bbox.map(f32::from);
+                    ([x0 * sx, y0 * sy, x1 * sx, y1 * sy], layer)
+                }));
+            }
+            self.boxes.push_back((q.seq, boxes));
+        }
         if let (Some((renderer, jpeg, shapes)), Some(m)) = (&mut self.attention, &mut self.mcap) {
             let layers: Vec<_> = q.layers.iter().collect();
             renderer.render_jpeg(q.frame, &layers, shapes, jpeg)?;
@@ -175,12 +251,15 @@ impl<'a> Outputs<'a> {
     /// fails) and reports how the stream ended.
     pub fn finish(mut self, stream: Result<Stats>, facts: RunFacts) -> Result<Outcome> {
         let db = self.db;
-        let (metrics, image_metrics) = match self.gt.as_ref().filter(|_| !self.scored.is_empty()) {
+        // By radius, a query without a position is neither right nor wrong: it is left
+        // out of the metrics (and counted in the summary).
+        let evaluated: Vec<&Scored> = self.scored.iter().filter(|s| self.radius.is_none() || s.located).collect();
+        let (metrics, image_metrics) = match self.gt.as_ref().filter(|_| !evaluated.is_empty()) {
             Some(gt) => {
-                let gt = by_position(gt, &self.scored);
+                let gt = by_position(gt, &evaluated);
                 let eval = |top: &dyn Fn(&Scored) -> &Vec<usize>, best: &dyn Fn(&Scored) -> f64| -> Metrics {
-                    let ranked: Vec<Vec<usize>> = self.scored.iter().map(|s| top(s).clone()).collect();
-                    let scores: Vec<f64> = self.scored.iter().map(best).collect();
+                    let ranked: Vec<Vec<usize>> = evaluated.iter().map(|s| top(s).clone()).collect();
+                    let scores: Vec<f64> = evaluated.iter().map(|s| best(s)).collect();
                     evaluate(&ranked, &scores, db.len(), &gt)
                 };
                 let m = eval(&|s| &s.top, &|s| s.best);
@@ -200,12 +279,45 @@ impl<'a> Outputs<'a> {
         summary.model = facts.model;
         summary.pipeline = facts.pipeline;
         summary.skipped_frames = facts.skipped_frames;
-        if let Some(e @ Error::Damaged { .. }) = &stopped {
+        if let Some(p) = &self.positions {
+            let located = self.scored.iter().filter(|s| s.located).count();
+            summary.positions = Some(PositionReport {
+                reference: p.reference_coverage.clone(),
+                query: Coverage {
+                    source: p.query_source().to_string(),
+                    frames: self.scored.len(),
+                    with_position: located,
+                },
+                frame: if p.origin.is_some() { "geodetic".into() } else { p.frame_id.clone() },
+                origin: p.origin.map(|o| [o.latitude, o.longitude, o.altitude]),
+                radius_m: self.radius.map(|r| r.radius_m),
+                max_yaw_deg: self.radius.and_then(|r| r.max_yaw_deg),
+                off_map: self.radius.map(|_| self.off_map),
+            });
+            let radius = self.radius.map(|r| r.radius_m);
+            let (e, r) = metres(&self.scored, |s| s.error_m, radius);
+            summary.error_m = e;
+            summary.recall_at_m = r;
+            if let Some(q) = &mut summary.single_image {
+                (q.error_m, q.recall_at_m) = metres(&self.scored, |s| s.image_error_m, radius);
+            }
+            if located < self.scored.len() {
+                eprintln!(
+                    "warning: {}: {} of the {} queries have no position (no fix within the gap either side){}",
+                    p.query_source(),
+                    self.scored.len() - located,
+                    self.scored.len(),
+                    if self.radius.is_some() { "; they are left out of the metrics" } else { "" }
+                );
+            }
+        }
+        if let Some(e @ (Error::Damaged { .. } | Error::DamageSkipped { .. })) = &stopped {
             summary.input_damage = Some(e.to_string());
         }
 
         let csv_done = self.csv.finish();
         let mut mcap_done = Ok(());
+        let wrote_mcap = self.mcap.is_some();
         if let Some(mut m) = self.mcap.take() {
             if let Some((log, topics)) = &self.copy_input {
                 copy_input(&mut m, log, topics);
@@ -222,7 +334,28 @@ impl<'a> Outputs<'a> {
             curves.push(("single images", &m.curve, m.auc_pr));
         }
         let review_done = std::mem::take(&mut self.review).finish(&curves, &summary.markdown());
-        summary.write(&self.dir.join(names::SUMMARY))?;
+        // The directory holds one run's outputs: what this run could not write is
+        // removed rather than left from an earlier run, and the summary says which
+        // files are this run's and why it failed.
+        let mut files = vec![(names::MATCHES, csv_done.as_ref().err())];
+        if wrote_mcap {
+            files.push((names::RESULTS, mcap_done.as_ref().err()));
+        }
+        for (name, failed) in &files {
+            match failed {
+                None => summary.outputs.push(name.to_string()),
+                Some(_) => {
+                    let _ = std::fs::remove_file(self.dir.join(name));
+                }
+            }
+        }
+        let failure = files.iter().find_map(|(_, e)| *e).or(review_done.as_ref().err());
+        summary.error = failure.map(|e| e.to_string()).or_else(|| stopped.as_ref().map(|e| e.to_string()));
+        summary.outputs.push(names::SUMMARY.to_string());
+        if let Err(e) = summary.write(&self.dir.join(names::SUMMARY)) {
+            let _ = std::fs::remove_file(self.dir.join(names::SUMMARY));
+            return Err(e);
+        }
         review_done?;
         csv_done?;
         mcap_done?;
@@ -233,17 +366,53 @@ impl<'a> Outputs<'a> {
 impl AnswerSink for Outputs<'_> {
     /// A query's final answer (in frame order): each writer makes its own record of it.
     fn answer(&mut self, a: &Answer) -> Result<()> {
-        let gt = self.gt.as_ref();
+        let mut at = Located::default();
+        if let Some(p) = &mut self.positions {
+            at = Located {
+                query: p.query_at(a.query_index, a.query_stamp_ns),
+                answer: p.reference(a.best().reference),
+                image: p.reference(a.image_best().reference),
+            };
+            if let (Some(r), Some(q)) = (self.radius, at.query) {
+                let truth = p.within(&q, r.radius_m, r.max_yaw_deg);
+                self.off_map += usize::from(truth.is_empty());
+                if let Some(GroundTruth::Lists(l)) = &mut self.gt {
+                    l.insert(a.query_index, truth);
+                }
+            }
+        }
+        // By radius, a query without a position has no truth to be judged by.
+        let gt = self.gt.as_ref().filter(|_| self.radius.is_none() || at.query.is_some());
         let correct = gt.map(|g| g.is_correct(a.query_index, a.best().reference));
-        self.csv.write(a, &self.references)?;
+        self.csv.write(a, &self.references, &at)?;
         if let Some(m) = &mut self.mcap {
             m.write_answer(a, &self.references, correct)?;
+            // Answers come in stream order: the boxes of frames before this one (none
+            // when frames were encoded elsewhere) have had their answers.
+            while self.boxes.front().is_some_and(|(seq, _)| *seq < a.seq) {
+                self.boxes.pop_front();
+            }
+            let boxes = match self.boxes.front() {
+                Some((seq, _)) if *seq == a.seq => self.boxes.pop_front().map(|(_, b)| b).unwrap_or_default(),
+                _ => Vec::new(),
+            };
+            m.write_annotations(a, &boxes, correct, at.error_m())?;
+            if self.positions.is_some() {
+                let origin = self.positions.as_ref().and_then(|p| p.origin);
+                m.write_position(a, &at, origin.as_ref(), correct)?;
+            }
         }
         if self.review.is_active() {
-            self.review.matched(&MatchView::of(a, gt, self.db.traverse_len()));
+            let mut view = MatchView::of(a, gt, self.db.traverse_len());
+            view.error_m = at.error_m();
+            if let Some(p) = &self.positions {
+                view.query_at = at.query.map(|q| p.map_point(&q));
+                view.answer_at = at.answer.map(|r| p.map_point(&r));
+            }
+            self.review.matched(&view);
         }
         self.sequence_on |= a.sequence.is_some();
-        self.scored.push(Scored::of(a));
+        self.scored.push(Scored::of(a, &at));
         self.times.push(&a.times);
         Ok(())
     }
@@ -265,7 +434,7 @@ fn copy_input(m: &mut McapSink, log: &Path, topics: &[String]) {
 
 /// Ground truth is keyed by query frame index; answers are in stream order, which
 /// differs when frames were skipped. Re-key by position.
-fn by_position(gt: &GroundTruth, scored: &[Scored]) -> GroundTruth {
+fn by_position(gt: &GroundTruth, scored: &[&Scored]) -> GroundTruth {
     match gt {
         GroundTruth::Tolerance(_) if scored.iter().enumerate().all(|(i, s)| s.query_index == i) => gt.clone(),
         _ => GroundTruth::Lists(TruthRows::from_lists(
@@ -280,4 +449,28 @@ fn by_position(gt: &GroundTruth, scored: &[Scored]) -> GroundTruth {
                 .collect(),
         )),
     }
+}
+
+/// The distances R@1 is reported within, metres (and the ground truth's radius).
+const WITHIN_M: [f64; 4] = [2.0, 5.0, 10.0, 25.0];
+
+/// Error statistics of one kind of answer, and R@1 within each distance over the
+/// located queries (an answer without a position is not within any).
+fn metres(
+    scored: &[Scored],
+    error: impl Fn(&Scored) -> Option<f64>,
+    radius: Option<f64>,
+) -> (Option<ErrorStats>, Option<BTreeMap<String, f64>>) {
+    let errors: Vec<f64> = scored.iter().filter_map(&error).collect();
+    let located = scored.iter().filter(|s| s.located).count();
+    if located == 0 {
+        return (None, None);
+    }
+    let mut within = WITHIN_M.to_vec();
+    if let Some(r) = radius.filter(|r| !WITHIN_M.contains(r)) {
+        within.push(r);
+    }
+    let recall =
+        within.iter().map(|&d| (d.to_string(), errors.iter().filter(|&&e| e <= d).count() as f64 / located as f64));
+    (ErrorStats::of(&errors), Some(recall.collect()))
 }

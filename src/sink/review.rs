@@ -40,6 +40,8 @@ pub struct RecordingSetup<'a> {
     pub clock: Option<&'static str>,
     /// Whether correctness is known.
     pub has_truth: bool,
+    /// With positions: the reference route, for the map (empty: no map).
+    pub route: Vec<super::MapPoint>,
 }
 
 /// Zero or more open recordings.
@@ -108,6 +110,24 @@ impl Worker {
         self.frames.take();
         self.facts.take();
         let h = self.handle.take()?;
+        if !self.lossless {
+            // A viewer that went away must not hold the run (or a signal) up: the gRPC
+            // client waits for ever on a full queue. Give it a while, then leave its
+            // thread behind; the process ends without it.
+            let deadline = std::time::Instant::now() + LIVE_CLOSE;
+            while !h.is_finished() && std::time::Instant::now() < deadline {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            if !h.is_finished() {
+                eprintln!(
+                    "warning: Rerun ({}): the viewer did not take the end of the recording within {} s (is it still \
+                     running?); every other output is complete",
+                    self.what,
+                    LIVE_CLOSE.as_secs()
+                );
+                return Some(Ok(0));
+            }
+        }
         Some(h.join().unwrap_or_else(|_| {
             Err(crate::error::Error::Rerun {
                 what: format!("{}: the recording thread failed", self.what),
@@ -125,6 +145,36 @@ impl Drop for Worker {
             eprintln!("warning: {e}");
         }
     }
+}
+
+/// How long a live recording may take to close once the run is over.
+#[cfg(feature = "rerun")]
+const LIVE_CLOSE: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Whether a viewer listens where `url` (a `rerun+http://HOST:PORT/proxy` URL; None:
+/// the local default) points: a TCP connection within a second, else why not. A
+/// viewer that is not there is a warning, never a run that waits for it.
+#[cfg(feature = "rerun")]
+fn viewer_listens(url: Option<&str>) -> std::result::Result<(), String> {
+    use std::net::ToSocketAddrs;
+    let url = url.unwrap_or("rerun+http://127.0.0.1:9876/proxy");
+    let (scheme, rest) = url.split_once("://").unwrap_or(("rerun+http", url));
+    let authority = rest.split('/').next().unwrap_or_default();
+    let default_port = if scheme.ends_with('s') { 443 } else { 9876 };
+    let addr = match authority.rsplit_once(':') {
+        Some((_, port)) if port.parse::<u16>().is_ok() && !authority.ends_with(']') => authority.to_string(),
+        _ => format!("{authority}:{default_port}"),
+    };
+    // A name that does not resolve here is left to the SDK to report.
+    let Ok(addrs) = addr.to_socket_addrs() else { return Ok(()) };
+    let mut last = None;
+    for a in addrs {
+        match std::net::TcpStream::connect_timeout(&a, std::time::Duration::from_secs(1)) {
+            Ok(_) => return Ok(()),
+            Err(e) => last = Some(format!("{addr}: {e}")),
+        }
+    }
+    last.map_or(Ok(()), Err)
 }
 
 #[cfg(feature = "rerun")]
@@ -223,6 +273,16 @@ impl RerunRecordings {
             let (spare_tx, spare_rx) = bounded(8);
             let mut workers = Vec::new();
             for t in targets {
+                if let RerunTarget::Connect(url) = t {
+                    if let Err(why) = viewer_listens(url.as_deref()) {
+                        eprintln!(
+                            "warning: Rerun: no viewer listens at {} ({why}); the run goes on without the live \
+                             review (start `rerun` first, or leave out --rerun-connect)",
+                            url.as_deref().unwrap_or("the default address")
+                        );
+                        continue;
+                    }
+                }
                 let live = !matches!(t, RerunTarget::Save(_));
                 let sink = RerunSink::open(
                     t,
@@ -233,6 +293,7 @@ impl RerunRecordings {
                         expected_queries: setup.expected_queries.max(1),
                         clock: setup.clock,
                         has_truth: setup.has_truth,
+                        route: setup.route.clone(),
                         live,
                     },
                 )?;

@@ -9,6 +9,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::eval::Metrics;
+use crate::positions::{Coverage, ErrorStats};
 use crate::timing::Timing;
 
 /// Recognition quality of one kind of answer.
@@ -17,6 +18,33 @@ pub struct Quality {
     pub recall_at: BTreeMap<String, f64>,
     pub auc_pr: f64,
     pub extended_precision: f64,
+    /// With positions: the answers' errors in metres.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error_m: Option<ErrorStats>,
+    /// With positions: R@1 within each distance (metres) of the query.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recall_at_m: Option<BTreeMap<String, f64>>,
+}
+
+/// What a run knew of positions.
+#[derive(Debug, Clone, Serialize)]
+pub struct PositionReport {
+    pub reference: Coverage,
+    pub query: Coverage,
+    /// "geodetic" (east-north-up metres about the origin) or the poses' frame.
+    pub frame: String,
+    /// The local frame's origin, latitude, longitude (degrees) and altitude (metres),
+    /// for geodetic positions.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub origin: Option<[f64; 3]>,
+    /// The ground truth's radius, when it comes from positions.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub radius_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_yaw_deg: Option<f64>,
+    /// Queries with a position but no reference within the radius (off the map).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub off_map: Option<usize>,
 }
 
 impl Quality {
@@ -25,6 +53,8 @@ impl Quality {
             recall_at: m.recall_at.iter().map(|(n, r)| (n.to_string(), *r)).collect(),
             auc_pr: m.auc_pr,
             extended_precision: m.extended_precision,
+            error_m: None,
+            recall_at_m: None,
         }
     }
 
@@ -40,6 +70,19 @@ impl Quality {
             self.extended_precision
         )
     }
+}
+
+/// One line of errors in metres: the median, p90 and max, and R@1 within each distance.
+fn metres_line(e: Option<&ErrorStats>, r: Option<&BTreeMap<String, f64>>) -> Option<String> {
+    let e = e?;
+    let mut line = format!("error median {:.2} m   p90 {:.2} m   max {:.2} m", e.median, e.p90, e.max);
+    if let Some(r) = r {
+        let mut at: Vec<(f64, f64)> = r.iter().filter_map(|(k, v)| Some((k.parse::<f64>().ok()?, *v))).collect();
+        at.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let within: Vec<String> = at.iter().map(|(d, v)| format!("{d} m {v:.3}")).collect();
+        line += &format!("   R@1 within {}", within.join(", "));
+    }
+    Some(line)
 }
 
 /// `summary.json`.
@@ -66,6 +109,24 @@ pub struct Summary {
     pub skipped_frames: usize,
     /// Set when the query log was damaged: results cover the frames before the damage.
     pub input_damage: Option<String>,
+    /// Set when the run failed or stopped early: why.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// With positions: where they came from and how many frames have one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub positions: Option<PositionReport>,
+    /// With positions: the final answers' errors in metres (median, p90, p99, max over
+    /// the answers whose query and reference both have a position).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error_m: Option<ErrorStats>,
+    /// With positions: R@1 within 2, 5, 10, 25 m (and the ground truth's radius), over
+    /// the queries with a position.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recall_at_m: Option<BTreeMap<String, f64>>,
+    /// The files of the output directory this run wrote. One it failed to write is not
+    /// listed, and an earlier run's copy of it is removed: the directory never mixes
+    /// two runs' outputs.
+    pub outputs: Vec<String>,
 }
 
 impl Summary {
@@ -85,6 +146,11 @@ impl Summary {
             pipeline: String::new(),
             skipped_frames: 0,
             input_damage: None,
+            error: None,
+            positions: None,
+            error_m: None,
+            recall_at_m: None,
+            outputs: Vec::new(),
         }
     }
 
@@ -151,6 +217,20 @@ impl Summary {
         }
         if let Some(q) = &self.single_image {
             s += &format!("single images: {}\n", q.line());
+        }
+        if let Some(p) = &self.positions {
+            s += &format!(
+                "positions: {} of {} queries, {} of {} references ({})\n",
+                p.query.with_position, p.query.frames, p.reference.with_position, p.reference.frames, p.frame
+            );
+        }
+        if let Some(line) = metres_line(self.error_m.as_ref(), self.recall_at_m.as_ref()) {
+            s += &format!("{}{line}\n", if self.single_image.is_some() { "sequence:      " } else { "" });
+        }
+        if let Some(line) =
+            self.single_image.as_ref().and_then(|q| metres_line(q.error_m.as_ref(), q.recall_at_m.as_ref()))
+        {
+            s += &format!("single images: {line}\n");
         }
         let t = &self.timing_ms;
         s += &format!(

@@ -35,8 +35,25 @@ impl ImageFolder {
             // Symlinks that lead nowhere (dangling, loops) are kept: reading them fails
             // as a bad frame, instead of the frame silently vanishing from the traverse.
             let link = p.symlink_metadata().is_ok_and(|m| m.file_type().is_symlink());
-            if is_image(&p) && (p.is_file() || link) {
+            if !is_image(&p) {
+                continue;
+            }
+            if p.is_file() || link {
                 files.push(p);
+            } else {
+                // Dropping it would renumber every frame after it; reading a FIFO would
+                // block until something writes to it.
+                let what = match p.symlink_metadata().map(|m| m.file_type()) {
+                    Ok(t) if t.is_dir() => "a folder",
+                    _ => "not a regular file (a FIFO, socket or device)",
+                };
+                return Err(Error::Input {
+                    path: p.clone(),
+                    reason: format!(
+                        "it is named as an image of this folder but is {what}: move it out of the folder, so that \
+                         every frame keeps its place"
+                    ),
+                });
             }
         }
         if files.is_empty() {

@@ -120,13 +120,19 @@ impl McapLog {
         if map.len() < 8 || &map[..8] != b"\x89MCAP0\r\n" {
             return Err(log_err(path, "it does not start with the MCAP magic bytes"));
         }
-        let (summary, summary_problem) = match mcap::Summary::read(&map) {
+        // A summary that fails its CRC is not trusted: one flipped bit in a chunk index
+        // would drop intact chunks, one in a schema refuse the whole log.
+        let read = match summary_crc_problem(&map) {
+            Some(problem) => Err(problem),
+            None => mcap::Summary::read(&map).map_err(|e| format!("it is unreadable ({e})")),
+        };
+        let (summary, summary_problem) = match read {
             Ok(Some(s)) if !s.channels.is_empty() || s.stats.as_ref().is_some_and(|st| st.message_count == 0) => {
                 (Some(s), None)
             }
             Ok(Some(_)) => (None, Some("the summary lists no channels".to_string())),
             Ok(None) => (None, Some("the log has no summary".to_string())),
-            Err(e) => (None, Some(format!("the summary is unreadable ({e})"))),
+            Err(e) => (None, Some(format!("the summary is not used: {e}; the data section is read in order"))),
         };
         let mut log = McapLog {
             path: path.to_path_buf(),
@@ -258,6 +264,18 @@ impl McapLog {
                 return Err(Error::Usage(format!("--end ({e} s) must be after --start ({s} s)")));
             }
         }
+        if let (Some(s), true) = (sel.start_s, self.messages > 0) {
+            let span = self.end_time.saturating_sub(self.start_time) as f64 / 1e9;
+            if s > span {
+                return Err(log_err(
+                    &self.path,
+                    format!(
+                        "--start {s} s is past the end of the log, which spans {span:.3} s from its first message: \
+                         no frame would be selected"
+                    ),
+                ));
+            }
+        }
         self.selection = Selection { every: sel.every.max(1), ..sel.clone() };
         Ok(())
     }
@@ -272,14 +290,23 @@ impl McapLog {
         self.channels.iter().filter(|c| self.selected.contains_key(&c.id)).map(|c| c.messages).sum()
     }
 
-    /// Calls `f` for each selected message in the time window, in file order; stops
-    /// when `f` returns false. Damage ends the walk with an error.
-    fn walk(&self, f: &mut dyn FnMut(&mcap::Message<'_>, ImageKind) -> bool) -> Result<()> {
+    /// Calls `f` for each selected message in the time window, in file order, and for
+    /// each such message of a chunk skipped as damaged (so the frames after it keep
+    /// their places); stops when `f` returns false. Damage that the walk cannot step
+    /// over ends it with an error.
+    fn walk(&self, f: &mut dyn FnMut(Seen<'_, '_>) -> bool) -> Result<()> {
         let (t0, t1) = self.time_window();
+        let f = std::cell::RefCell::new(f);
         let mut visit = |m: &mcap::Message<'_>| -> bool {
             match self.selected.get(&m.channel.id) {
-                Some(&k) if m.log_time >= t0 && m.log_time < t1 => f(m, k),
+                Some(&k) if m.log_time >= t0 && m.log_time < t1 => (f.borrow_mut())(Seen::Message(m, k)),
                 _ => true,
+            }
+        };
+        let mut lost = |channel: u16, log_time: u64| -> bool {
+            match self.selected.contains_key(&channel) && log_time >= t0 && log_time < t1 {
+                true => (f.borrow_mut())(Seen::Lost),
+                false => true,
             }
         };
         let damaged = |e: mcap::McapError| Error::Log { path: self.path.clone(), reason: e.to_string() };
@@ -295,7 +322,7 @@ impl McapLog {
                 .collect();
             chunks.sort_by_key(|c| c.chunk_start_offset);
             for c in chunks {
-                if !self.visit_chunk(s, c, &mut visit)? {
+                if !self.visit_chunk(s, c, &mut visit, &mut lost)? {
                     return Ok(());
                 }
                 // Done with this chunk: drop its pages from our resident set, so memory
@@ -329,10 +356,14 @@ impl McapLog {
         s: &mcap::Summary,
         c: &mcap::records::ChunkIndex,
         visit: &mut dyn FnMut(&mcap::Message<'_>) -> bool,
+        lost: &mut dyn FnMut(u16, u64) -> bool,
     ) -> Result<bool> {
         let data = match verified_chunk(&self.map, c) {
             Ok(d) => d,
             Err(why) => {
+                // The chunk's message indexes (outside it, in the data section) say
+                // which messages it held; each is a frame that keeps its place.
+                let held = lost_messages(&self.map, c);
                 let msgs: usize = c.message_index_offsets.len();
                 let report = format!(
                     "chunk at byte {} (log time {:.3} to {:.3} s, {} channel{}) skipped: {why}",
@@ -342,8 +373,17 @@ impl McapLog {
                     msgs,
                     if msgs == 1 { "" } else { "s" }
                 );
+                let report = match &held {
+                    Some(h) => format!("{report}; it held {} message(s), whose frames are left out", h.len()),
+                    None => format!("{report}; it has no message index, so the frames after it may be renumbered"),
+                };
                 eprintln!("warning: {}: {report}", self.path.display());
                 self.damaged.lock().unwrap_or_else(|p| p.into_inner()).push(report);
+                for (channel, log_time) in held.unwrap_or_default() {
+                    if !lost(channel, log_time) {
+                        return Ok(false);
+                    }
+                }
                 return Ok(true);
             }
         };
@@ -390,13 +430,40 @@ impl McapLog {
     }
 
     fn walk_all(&self, f: &mut dyn FnMut(&mcap::Message<'_>) -> bool) -> Result<()> {
+        self.walk_channels(None, f)
+    }
+
+    /// The messages of these channels (None: all), in file order, up to where `f`
+    /// returns false; with chunk indexes only the chunks that hold them are read (a
+    /// GNSS topic beside a camera: its chunks, not the images').
+    pub fn for_each_on(
+        &self,
+        channels: &std::collections::BTreeSet<u16>,
+        f: &mut dyn FnMut(&mcap::Message<'_>) -> bool,
+    ) -> Result<()> {
+        self.walk_channels(Some(channels), &mut |m| !channels.contains(&m.channel.id) || f(m))
+    }
+
+    fn walk_channels(
+        &self,
+        only: Option<&std::collections::BTreeSet<u16>>,
+        f: &mut dyn FnMut(&mcap::Message<'_>) -> bool,
+    ) -> Result<()> {
         // With chunk indexes, chunk by chunk, each verified before use (a copied log must
         // not carry a damaged chunk's messages under a fresh CRC).
         if let Some(s) = self.summary.as_ref().filter(|s| !s.chunk_indexes.is_empty()) {
-            let mut chunks: Vec<&mcap::records::ChunkIndex> = s.chunk_indexes.iter().collect();
+            let mut chunks: Vec<&mcap::records::ChunkIndex> = s
+                .chunk_indexes
+                .iter()
+                .filter(|c| {
+                    only.is_none_or(|ids| {
+                        c.message_index_offsets.is_empty() || c.message_index_offsets.keys().any(|id| ids.contains(id))
+                    })
+                })
+                .collect();
             chunks.sort_by_key(|c| c.chunk_start_offset);
             for c in chunks {
-                if !self.visit_chunk(s, c, f)? {
+                if !self.visit_chunk(s, c, f, &mut |_, _| true)? {
                     break;
                 }
             }
@@ -407,6 +474,31 @@ impl McapLog {
             let m = m.map_err(|e| log_err(&self.path, e))?;
             if !f(&m) {
                 break;
+            }
+        }
+        Ok(())
+    }
+
+    /// The attachments and metadata records of the log's data section, in file order, up
+    /// to any damage (for `camal recover`, which keeps every record that still reads).
+    pub fn for_each_extra(
+        &self,
+        f: &mut dyn FnMut(Extra<'_>) -> std::result::Result<(), mcap::McapError>,
+    ) -> std::result::Result<(), mcap::McapError> {
+        let Ok(reader) = mcap::read::LinearReader::new(&self.map) else { return Ok(()) };
+        for record in reader {
+            match record {
+                Ok(mcap::records::Record::Attachment { header, data, .. }) => f(Extra::Attachment(mcap::Attachment {
+                    log_time: header.log_time,
+                    create_time: header.create_time,
+                    name: header.name,
+                    media_type: header.media_type,
+                    data,
+                }))?,
+                Ok(mcap::records::Record::Metadata(m)) => f(Extra::Metadata(m))?,
+                Ok(_) => {}
+                // The damage: what came before it is all there is.
+                Err(_) => break,
             }
         }
         Ok(())
@@ -476,7 +568,7 @@ impl FrameSource for McapLog {
         let mut names: BTreeMap<u16, Arc<str>> = BTreeMap::new();
         let every = self.selection.every.max(1);
         let header = self.selection.stamp == StampSource::Header;
-        self.walk(&mut |m, kind| {
+        self.walk(&mut |event| {
             let take = seen % every == 0;
             seen += 1;
             if !take {
@@ -484,6 +576,7 @@ impl FrameSource for McapLog {
             }
             let i = index;
             index += 1;
+            let Seen::Message(m, kind) = event else { return true };
             if !keep(i) {
                 return true;
             }
@@ -506,6 +599,67 @@ impl FrameSource for McapLog {
             e => e,
         })
     }
+}
+
+/// A record of a log's data section that is not a message: what `camal recover` keeps
+/// beside the messages.
+pub enum Extra<'a> {
+    Attachment(mcap::Attachment<'a>),
+    Metadata(mcap::records::Metadata),
+}
+
+/// What [`McapLog::walk`] reports: a selected message, or one lost with its chunk.
+enum Seen<'a, 'b> {
+    Message(&'a mcap::Message<'b>, ImageKind),
+    Lost,
+}
+
+/// (channel, log time) of every message a chunk held, by log time, from its message
+/// index records; None when it has none or they do not read.
+fn lost_messages(map: &[u8], c: &mcap::records::ChunkIndex) -> Option<Vec<(u16, u64)>> {
+    if c.message_index_offsets.is_empty() {
+        return None;
+    }
+    let mut out = Vec::new();
+    for (&channel, &offset) in &c.message_index_offsets {
+        let at = usize::try_from(offset).ok()?;
+        let len = u64::from_le_bytes(map.get(at + 1..at + 9)?.try_into().ok()?) as usize;
+        if *map.get(at)? != mcap::records::op::MESSAGE_INDEX {
+            return None;
+        }
+        let body = map.get(at + 9..(at + 9).checked_add(len)?)?;
+        match mcap::read::parse_record(mcap::records::op::MESSAGE_INDEX, body) {
+            Ok(mcap::records::Record::MessageIndex(ix)) if ix.channel_id == channel => {
+                out.extend(ix.records.iter().map(|e| (channel, e.log_time)));
+            }
+            _ => return None,
+        }
+    }
+    out.sort_by_key(|&(_, t)| t);
+    Some(out)
+}
+
+/// Why the summary section cannot be trusted, when the footer records a CRC of it that
+/// it fails (None when it passes, or there is no summary or CRC to check).
+fn summary_crc_problem(map: &[u8]) -> Option<String> {
+    // Footer: opcode, length, summary_start, summary_offset_start, summary_crc; then
+    // the closing magic.
+    const FOOTER: usize = 1 + 8 + 8 + 8 + 4;
+    let f = map.len().checked_sub(8 + FOOTER)?;
+    if map[f] != mcap::records::op::FOOTER {
+        return None;
+    }
+    let start = u64::from_le_bytes(map[f + 9..f + 17].try_into().ok()?) as usize;
+    let crc = u32::from_le_bytes(map[f + 25..f + 29].try_into().ok()?);
+    if start == 0 || crc == 0 {
+        return None;
+    }
+    // The CRC covers the summary section and the footer up to its own field.
+    let Some(covered) = map.get(start..f + 25) else {
+        return Some("the footer's summary offset lies past the footer".into());
+    };
+    let got = crc32fast::hash(covered);
+    (got != crc).then(|| format!("it fails its CRC ({got:08x} where the footer says {crc:08x})"))
 }
 
 /// The uncompressed records of the chunk that `c` indexes, after checking its CRC (when

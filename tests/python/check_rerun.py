@@ -20,6 +20,7 @@ def main():
     ap.add_argument("--layers", nargs="+", required=True)
     ap.add_argument("--log", help="the query MCAP log: log_time must equal its message log times")
     ap.add_argument("--every", type=int, default=1)
+    ap.add_argument("--map", choices=["geo", "map"], help="the run had positions: geodetic (geo) or local (map)")
     args = ap.parse_args()
 
     try:
@@ -89,7 +90,8 @@ def main():
     if args.log:
         from mcap.reader import make_reader
         with open(args.log, "rb") as f:
-            stamps = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=True)]
+            # The camera's messages: the log also carries GNSS and odometry.
+            stamps = [m.log_time for sc, _, m in make_reader(f).iter_messages(log_time_order=True) if "Image" in sc.name]
         want = stamps[:: args.every][: args.queries]
         got = {}
         image_col = table.column("/query/image:EncodedImage:blob")
@@ -110,11 +112,25 @@ def main():
         n = len(frames_of(table, e))
         assert n >= 2, f"/{e}: {n} snapshots"
 
-    check_blueprint(reader)
+    if args.map:
+        # The route (static), where each query is, the answers so far, the error series.
+        assert columns(static, f"{args.map}/route"), f"/{args.map}/route missing"
+        got = sorted(set(frames_of(table, f"{args.map}/query")))
+        assert got == expected, f"/{args.map}/query: frames {got[:5]}... ({len(got)})"
+        assert sorted(set(frames_of(table, "eval/error_m"))) == expected, "eval/error_m per frame"
+        kind = "GeoPoints" if args.map == "geo" else "Points2D"
+        field = "positions"
+        answers = [v for v in table.column(f"/{args.map}/answers:{kind}:{field}").to_pylist() if v]
+        assert len(answers) >= 2 and len(answers[-1]) == args.queries, (len(answers), len(answers[-1]))
+        for f, text in values("eval/failures", "TextLog:text").items():
+            if f in wrong:
+                assert " m away" in text[0], text
+
+    check_blueprint(reader, args.map)
     print(f"ok: {len(per_frame)} per-frame entities x {args.queries} frames, {len(wrong)} wrong frames listed, blueprint checked")
 
 
-def check_blueprint(reader):
+def check_blueprint(reader, map_origin=None):
     """The review layout: the views camal promises, side panels collapsed, the `frame`
     timeline selected."""
     blueprints = reader.blueprints()
@@ -128,7 +144,8 @@ def check_blueprint(reader):
             views[(cell[f"{path}:ViewBlueprint:class_identifier"][0], v[0])] = cell[f"{path}:ViewBlueprint:display_name"][0]
     for view in [("2D", "/query"), ("2D", "/match/reference"), ("2D", "/match/truth"), ("2D", "/match/candidates"),
                  ("2D", "/eval/similarity"), ("2D", "/eval/pr_curve"), ("TextLog", "/eval/failures"),
-                 ("TextDocument", "/eval/summary")]:
+                 ("TextDocument", "/eval/summary")] + ([("Map" if map_origin == "geo" else "2D", "/" + map_origin)]
+                                                        if map_origin else []):
         assert view in views, f"no {view} view; have {sorted(views)}"
     series = {cell[c.replace("ViewBlueprint:display_name", "")[:-1] + "/ViewContents:ViewContents:query"][0]
               for c, v in cell.items() if c.endswith(":ViewBlueprint:display_name")

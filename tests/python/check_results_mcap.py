@@ -7,6 +7,8 @@ import base64
 import json
 import sys
 
+import jsonschema
+
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -50,6 +52,15 @@ def main():
                     jpeg = base64.b64decode(obj["data"])
                     assert jpeg[:2] == b"\xff\xd8", "attention is not a JPEG"
                     assert obj["format"] == "jpeg"
+                elif channel.topic == "/camal/annotations":
+                    # Boxes and the answer's line over the camera image, valid against
+                    # the schema the file declares, at the query frame's time.
+                    assert schema.name == "foxglove.ImageAnnotations"
+                    jsonschema.validate(obj, json.loads(schema.data))
+                    assert all(len(p["points"]) == 4 and p["type"] == 2 for p in obj["points"]), obj
+                    assert obj["texts"] and "ref " in obj["texts"][0]["text"], obj
+                    t = obj["texts"][0]["timestamp"]
+                    assert t["sec"] * 10**9 + t["nsec"] == message.log_time
         # ROS 2 messages copied from the input decode with mcap-ros2-support.
         f.seek(0)
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
@@ -60,6 +71,7 @@ def main():
         assert counts.get("/camal/match") == args.queries, counts
         assert counts.get("/camal/timing") == args.queries, counts
         assert counts.get("/camal/attention") == args.queries, counts
+        assert counts.get("/camal/annotations") == args.queries, counts
         assert summary.statistics.message_count == sum(counts.values())
         assert ros == counts.get("/camera/image/compressed", 0)
         assert sorted(m["query_index"] for m in matches) == list(range(args.queries))

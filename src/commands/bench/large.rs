@@ -271,6 +271,15 @@ pub(super) fn bench_large_maps(seeds: &Seeds, large: bool) -> Result<Vec<LargeMa
     Ok(out)
 }
 
+/// Stops the section at a signal (it runs for minutes at a million references): its
+/// temporary maps are removed on the way out.
+fn stop_if_interrupted() -> Result<()> {
+    match crate::pipeline::INTERRUPTED.load(std::sync::atomic::Ordering::Relaxed) {
+        true => Err(Error::InterruptedBefore { doing: "benchmarking large maps" }),
+        false => Ok(()),
+    }
+}
+
 fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBench> {
     let dim = seeds.dim;
     let db_path = dir.join(format!("map-{references}.camaldb"));
@@ -288,9 +297,13 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
     let mut synth = Synth::new(seeds, MAP_SEED);
     let mut row = vec![0f32; dim];
     for i in 0..references {
+        if i % 4096 == 0 {
+            stop_if_interrupted()?;
+        }
         synth.row(i, &mut row);
         built.push(&row, i as i64, 0, "");
     }
+    stop_if_interrupted()?;
     let generate_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
     built.save(&db_path)?;
@@ -307,6 +320,7 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
     let mut exact: Vec<Vec<usize>> = Vec::with_capacity(QUERIES);
     let t = Instant::now();
     for block in queries.chunks(BLOCK * dim) {
+        stop_if_interrupted()?;
         score_many(&db, block, &mut scores);
         for s in scores.chunks_exact(references) {
             top_k(s, K, &mut order, &mut cands);
@@ -326,6 +340,7 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
     drop(scores);
 
     // Build the index from the mapped rows, evenly spaced for training.
+    stop_if_interrupted()?;
     let params = IndexParams::default();
     let train_rows = references.min(params.train_rows);
     let t = Instant::now();
@@ -339,6 +354,7 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
     let t = Instant::now();
     let mut batch = vec![0f32; ADD_BATCH * dim];
     for start in (0..references).step_by(ADD_BATCH) {
+        stop_if_interrupted()?;
         let n = ADD_BATCH.min(references - start);
         for (k, row) in batch[..n * dim].chunks_exact_mut(dim).enumerate() {
             widen(&db.descriptors, dim, start + k, row);
@@ -353,6 +369,7 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
     let (mut found, mut ranked): (Vec<(u32, f32)>, Vec<Candidate>) = (Vec::new(), Vec::new());
     let mut ivf = Vec::new();
     for (nprobe, candidates) in SETTINGS {
+        stop_if_interrupted()?;
         let sp = SearchParams { nprobe, candidates };
         // The first pass scores recall and also checks the CRC blocks that the
         // re-rank touches, so the timed pass measures steady-state search.

@@ -4,8 +4,8 @@
 //! collapsed so the views get the window.
 
 use rerun::blueprint::{
-    Blueprint, BlueprintActivation, BlueprintPanel, Horizontal, SelectionPanel, Spatial2DView, Tabs, TextDocumentView,
-    TextLogView, TimePanel, TimeSeriesView, Vertical,
+    Blueprint, BlueprintActivation, BlueprintPanel, ContainerLike, Horizontal, MapView, SelectionPanel, Spatial2DView,
+    Tabs, TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 use rerun::RecordingStream;
 
@@ -37,7 +37,21 @@ pub fn send(rec: &RecordingStream, s: &Setup) -> Result<()> {
     let shares: Vec<f32> = if s.has_truth { vec![0.4, 0.2, 0.4] } else { vec![0.55, 0.45] };
     let plots = Vertical::new(plots).with_row_shares(shares);
 
-    let similarity = Spatial2DView::new("similarity (red: matched, white: correct)").with_origin("eval/similarity");
+    let similarity: ContainerLike =
+        Spatial2DView::new("similarity (red: matched, white: correct)").with_origin("eval/similarity").into();
+    // With positions, the map comes first: where the drive went and where it was wrong.
+    let middle: ContainerLike = match s.route.first().map(|p| p.geo.is_some()) {
+        None => similarity,
+        Some(geodetic) => {
+            let title = "map (blue: route, yellow: query track, green/red: answers, red lines: errors)";
+            let map: ContainerLike = if geodetic {
+                MapView::new(title).with_origin("geo").into()
+            } else {
+                Spatial2DView::new(title).with_origin("map").into()
+            };
+            Tabs::new([map, similarity]).into()
+        }
+    };
     let review = Tabs::new([
         TextLogView::new("failures").with_origin("eval/failures").into(),
         TextDocumentView::new("summary").with_origin("eval/summary").into(),
@@ -47,9 +61,10 @@ pub fn send(rec: &RecordingStream, s: &Setup) -> Result<()> {
         TimeSeriesView::new("stage times (ms)").with_contents(["+ timing/**", "- timing/queued"]).into(),
         TimeSeriesView::new("queued in the pipeline (ms)").with_contents(["+ timing/queued"]).into(),
         TimeSeriesView::new("sequence confidence").with_contents(["+ match/confidence"]).into(),
+        TimeSeriesView::new("error (m)").with_contents(["+ eval/error_m"]).into(),
     ]);
     let side = Vertical::new([review.into(), end.into()]).with_row_shares([0.42, 0.58]);
-    let bottom = Horizontal::new([plots.into(), similarity.into(), side.into()]).with_column_shares([1.3, 1.0, 1.0]);
+    let bottom = Horizontal::new([plots.into(), middle, side.into()]).with_column_shares([1.3, 1.0, 1.0]);
     let root =
         Vertical::new([Horizontal::new(images).into(), strip.into(), bottom.into()]).with_row_shares([0.38, 0.12, 0.5]);
 

@@ -11,13 +11,16 @@
 //! `match/margin`, `match/wrong`, `match/correct`, `match/confidence`,
 //! `match/reference_index`, `match/truth_index`, `match/image_reference_index`;
 //! `timing/<stage>`; `eval/failures` (text log); `eval/similarity` (+ `/path`, `/truth`,
-//! `/cursor`, `/axes`); `eval/pr_curve/**`; `eval/summary`.
+//! `/cursor`, `/axes`); `eval/pr_curve/**`; `eval/summary`; with positions `eval/error_m`
+//! and the map ([`map`]): `geo/{route,query,track,answers,errors}` (geodetic) or
+//! `map/...` (local metres).
 //!
 //! Timelines: `frame` (the query's position in the stream) and the log's own clock,
 //! `log_time` (or `header_stamp` with `--stamp header`; none for image folders, which
 //! have no clock). Rerun's own processing clock is turned off: it would collide.
 
 mod blueprint;
+mod map;
 mod plots;
 
 use std::sync::Arc;
@@ -162,6 +165,8 @@ pub struct Setup {
     pub clock: Option<&'static str>,
     /// Whether correctness is known (ground truth given).
     pub has_truth: bool,
+    /// With positions: the reference route (empty: no map).
+    pub route: Vec<super::MapPoint>,
     /// Whether the recording streams to a viewer (it follows the newest frame).
     pub live: bool,
 }
@@ -194,6 +199,8 @@ pub struct RerunSink {
     outcomes: Vec<Outcome>,
     /// Frames whose pictures were left out to keep up with the pipeline.
     thinned: usize,
+    /// With positions: the map.
+    map: Option<map::MapLog>,
 }
 
 impl RerunSink {
@@ -245,9 +252,12 @@ impl RerunSink {
             shown_strip: [None; STRIP],
             outcomes: Vec::new(),
             thinned: 0,
+            map: None,
         };
+        let mut sink = sink;
         blueprint::send(&sink.rec, &sink.setup)?;
         sink.styles()?;
+        sink.map = map::MapLog::open(&sink.rec, &sink.setup.route)?;
         Ok(sink)
     }
 
@@ -413,6 +423,15 @@ impl RerunSink {
         if let Some(c) = m.confidence {
             scalar("match/confidence", c as f64)?;
         }
+        if let Some(e) = m.error_m {
+            scalar("eval/error_m", e)?;
+        }
+        if let Some(map) = &mut self.map {
+            map.answer(rec, m.query_at, m.answer_at, m.correct)?;
+            if (m.seq + 1) % self.sim_every == 0 {
+                map.log(rec)?;
+            }
+        }
         for (k, v) in m.times.stages() {
             scalar(&format!("timing/{k}"), v)?;
         }
@@ -530,8 +549,10 @@ impl RerunSink {
         let low = m.confidence.is_some_and(|c| c < 0.5);
         let text = match (m.correct, m.truth) {
             (Some(false), truth) => {
-                let right =
-                    truth.map(|t| format!("; correct ref {t}, off by {}", m.best.abs_diff(t))).unwrap_or_default();
+                let metres = m.error_m.map(|e| format!(", {e:.1} m away")).unwrap_or_default();
+                let right = truth
+                    .map(|t| format!("; correct ref {t}, off by {}{metres}", m.best.abs_diff(t)))
+                    .unwrap_or(metres.replacen(", ", "; ", 1));
                 let score = match m.confidence {
                     Some(c) => format!("confidence {c:.2}"),
                     None => format!("score {:.3}", m.score),
@@ -554,7 +575,17 @@ impl RerunSink {
     /// Logs the end-of-run views (static): the precision-recall curves, the summary
     /// (with the worst stretches) and the whole similarity matrix; flushes and, for a
     /// saved recording, moves the file into place.
-    pub fn finish(mut self, curves: &[(&str, &PrCurve, f64)], summary_markdown: &str) -> Result<()> {
+    pub fn finish(self, curves: &[(&str, &PrCurve, f64)], summary_markdown: &str) -> Result<()> {
+        let tmp = self.file.as_ref().map(|(tmp, _)| tmp.clone());
+        let done = self.close(curves, summary_markdown);
+        if let (Err(_), Some(tmp)) = (&done, tmp) {
+            // A recording that could not be finished is no output.
+            let _ = std::fs::remove_file(tmp);
+        }
+        done
+    }
+
+    fn close(mut self, curves: &[(&str, &PrCurve, f64)], summary_markdown: &str) -> Result<()> {
         plots::pr_curve(&self.rec, curves)?;
         let mut md = summary_markdown.to_string();
         md += &worst_stretches(&self.outcomes, self.setup.clock.is_some());
@@ -571,6 +602,9 @@ impl RerunSink {
             self.set_time(last.seq, last.stamp_ns);
         }
         self.sim.log(&self.rec)?;
+        if let Some(map) = &self.map {
+            map.log(&self.rec)?;
+        }
         self.rec.flush_blocking().map_err(rr_err)?;
         let RerunSink { rec, file, .. } = self;
         drop(rec);

@@ -54,3 +54,65 @@ pub struct CompressedImage {
     #[prost(string, tag = "3")]
     pub format: String,
 }
+
+/// `foxglove.LocationFix` (its covariance, heading, velocity, colour and metadata are
+/// not read).
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct LocationFix {
+    #[prost(message, optional, tag = "6")]
+    pub timestamp: Option<Timestamp>,
+    #[prost(string, tag = "7")]
+    pub frame_id: String,
+    /// Degrees.
+    #[prost(double, tag = "1")]
+    pub latitude: f64,
+    #[prost(double, tag = "2")]
+    pub longitude: f64,
+    /// Metres.
+    #[prost(double, tag = "3")]
+    pub altitude: f64,
+}
+
+/// `foxglove.Vector3`.
+#[derive(Clone, Copy, PartialEq, prost::Message)]
+pub struct Vector3 {
+    #[prost(double, tag = "1")]
+    pub x: f64,
+    #[prost(double, tag = "2")]
+    pub y: f64,
+    #[prost(double, tag = "3")]
+    pub z: f64,
+}
+
+/// `foxglove.Quaternion`.
+#[derive(Clone, Copy, PartialEq, prost::Message)]
+pub struct Quaternion {
+    #[prost(double, tag = "1")]
+    pub x: f64,
+    #[prost(double, tag = "2")]
+    pub y: f64,
+    #[prost(double, tag = "3")]
+    pub z: f64,
+    #[prost(double, tag = "4")]
+    pub w: f64,
+}
+
+/// `foxglove.Pose`.
+#[derive(Clone, Copy, PartialEq, prost::Message)]
+pub struct Pose {
+    #[prost(message, optional, tag = "1")]
+    pub position: Option<Vector3>,
+    #[prost(message, optional, tag = "2")]
+    pub orientation: Option<Quaternion>,
+}
+
+/// `foxglove.PoseInFrame`.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct PoseInFrame {
+    #[prost(message, optional, tag = "1")]
+    pub timestamp: Option<Timestamp>,
+    #[prost(string, tag = "2")]
+    pub frame_id: String,
+    #[prost(message, optional, tag = "3")]
+    pub pose: Option<Pose>,
+}

@@ -18,6 +18,7 @@ use super::Frame;
 
 mod compressed;
 pub mod foxglove;
+pub mod poses;
 
 pub(crate) use compressed::decode_compressed;
 #[cfg(test)]
@@ -224,6 +225,8 @@ struct Reader<'a> {
     aligned: bool,
     /// "CDR" or "ROS 1", for truncation messages.
     what: &'static str,
+    /// Where CDR aligns 8-byte primitives: 8, but 4 in CDR2.
+    align8: usize,
 }
 
 impl<'a> Reader<'a> {
@@ -233,16 +236,46 @@ impl<'a> Reader<'a> {
         };
         // Plain CDR2 (0x06/0x07) lays out these types exactly as CDR does, since none
         // has a field wider than 4 bytes; the parameter-list and delimited forms differ.
-        let big_endian = match (header[0], header[1]) {
-            (0, 0x00 | 0x06) => true,
-            (0, 0x01 | 0x07) => false,
+        let (big_endian, align8) = match (header[0], header[1]) {
+            (0, 0x00) => (true, 8),
+            (0, 0x01) => (false, 8),
+            (0, 0x06) => (true, 4),
+            (0, 0x07) => (false, 4),
             (a, b) => return Err(format!("unsupported CDR encapsulation 0x{a:02x}{b:02x}")),
         };
-        Ok(Reader { data, pos: 0, big_endian, aligned: true, what: "CDR" })
+        Ok(Reader { data, pos: 0, big_endian, aligned: true, what: "CDR", align8 })
     }
 
     fn ros1(data: &'a [u8]) -> Self {
-        Reader { data, pos: 0, big_endian: false, aligned: false, what: "ROS 1" }
+        Reader { data, pos: 0, big_endian: false, aligned: false, what: "ROS 1", align8: 1 }
+    }
+
+    /// Moves to the next multiple of `n` (CDR only; ROS 1 packs its fields).
+    fn align(&mut self, n: usize, field: &str) -> Result<(), String> {
+        if self.aligned {
+            let aligned = self.pos.next_multiple_of(n);
+            if aligned > self.data.len() {
+                return Err(self.truncated(field));
+            }
+            self.pos = aligned;
+        }
+        Ok(())
+    }
+
+    fn i8(&mut self, field: &str) -> Result<i8, String> {
+        Ok(self.u8(field)? as i8)
+    }
+
+    fn u16(&mut self, field: &str) -> Result<u16, String> {
+        self.align(2, field)?;
+        let b: [u8; 2] = self.take(2, field)?.try_into().map_err(|_| self.truncated(field))?;
+        Ok(if self.big_endian { u16::from_be_bytes(b) } else { u16::from_le_bytes(b) })
+    }
+
+    fn f64(&mut self, field: &str) -> Result<f64, String> {
+        self.align(self.align8, field)?;
+        let b: [u8; 8] = self.take(8, field)?.try_into().map_err(|_| self.truncated(field))?;
+        Ok(if self.big_endian { f64::from_be_bytes(b) } else { f64::from_le_bytes(b) })
     }
 
     fn truncated(&self, field: &str) -> String {
@@ -261,14 +294,7 @@ impl<'a> Reader<'a> {
     }
 
     fn u32(&mut self, field: &str) -> Result<u32, String> {
-        if self.aligned {
-            // `pos` never exceeds the data length, so this cannot overflow.
-            let aligned = self.pos.next_multiple_of(4);
-            if aligned > self.data.len() {
-                return Err(self.truncated(field));
-            }
-            self.pos = aligned;
-        }
+        self.align(4, field)?;
         let b: [u8; 4] = self.take(4, field)?.try_into().map_err(|_| self.truncated(field))?;
         Ok(if self.big_endian { u32::from_be_bytes(b) } else { u32::from_le_bytes(b) })
     }
