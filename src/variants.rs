@@ -36,6 +36,15 @@ pub enum Kind {
 }
 
 impl Kind {
+    /// Query frames per reference frame of drive time: the query's frame rate relative to
+    /// the reference's (the robot drives at the reference's speed on average).
+    pub fn frame_rate(self) -> f64 {
+        match self {
+            Kind::FrameRate(r) => r,
+            _ => 1.0,
+        }
+    }
+
     /// Every kind the evaluation runs, with names for folders and reports.
     pub fn all() -> Vec<(&'static str, Kind)> {
         vec![
@@ -53,6 +62,8 @@ impl Kind {
 /// ground truth in the variant's own indices.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Variant {
+    /// The kind it was made as.
+    pub kind: Kind,
     /// For each query frame, the original query frame it shows.
     pub query: Vec<usize>,
     /// For each reference frame, the original reference frame (all of them unless
@@ -106,7 +117,7 @@ impl Variant {
             .iter()
             .map(|&q| (q.saturating_sub(tolerance)..=(q + tolerance).min(last)).filter_map(|r| position[r]).collect())
             .collect();
-        Variant { query, reference, ground_truth }
+        Variant { kind, query, reference, ground_truth }
     }
 
     /// Writes the variant of the traverses in `reference` and `query` (image folders)
@@ -157,19 +168,20 @@ impl Variant {
     }
 
     /// Writes `reference_positions.csv` and `query_positions.csv` (`frame,x,y`, metres):
-    /// the original frames laid along a synthetic curved route [`SPACING_M`] apart, with
-    /// [`GNSS_SIGMA_M`] of seeded noise per axis and traverse, so the variant can be
-    /// evaluated from positions (`radius_m`) as a real drive pair is; and
-    /// `query_odometry.csv` (`frame,x,y`): the query's wheel odometry, the true
-    /// displacement between frames over-read by [`ODOMETRY_SCALE`] and turned by a
-    /// heading drift of [`ODOMETRY_DRIFT`] radians a frame, in its own frame.
+    /// the frames' true positions (see [`Variant::true_positions`]) with [`GNSS_SIGMA_M`]
+    /// of seeded noise per axis and traverse, so the variant can be evaluated from
+    /// positions (`radius_m`) as a real drive pair is; `query_odometry.csv` (`frame,x,y`):
+    /// the query's wheel odometry, the true displacement between frames over-read by
+    /// [`ODOMETRY_SCALE`] and turned by a heading drift of [`ODOMETRY_DRIFT`] radians a
+    /// frame, in its own frame; and `route.csv` (`traverse,frame,place,t_s,x,y`): the
+    /// original frame each shows, its true position and its time, from which `tools/variant_logs.py` writes the
+    /// variant as a pair of MCAP logs with GNSS and odometry.
     pub fn write_positions(&self, out: &Path, frames: usize) -> Result<()> {
-        let route = route(frames);
+        let (reference, query) = self.true_positions(frames);
         let mut rng = ChaCha8Rng::seed_from_u64(0x9e37_79b9);
-        for (name, picks) in [("reference_positions.csv", &self.reference), ("query_positions.csv", &self.query)] {
+        for (name, places) in [("reference_positions.csv", &reference), ("query_positions.csv", &query)] {
             let mut csv = String::from("frame,x,y\n");
-            for (k, &i) in picks.iter().enumerate() {
-                let (x, y) = route[i.min(route.len() - 1)];
+            for (k, &(x, y)) in places.iter().enumerate() {
                 let (nx, ny) = gaussian_pair(&mut rng);
                 csv += &format!("{k},{:.3},{:.3}\n", x + GNSS_SIGMA_M * nx, y + GNSS_SIGMA_M * ny);
             }
@@ -178,8 +190,7 @@ impl Variant {
         }
         let (mut x, mut y, mut prev) = (0.0f64, 0.0f64, None);
         let mut csv = String::from("frame,x,y\n");
-        for (k, &i) in self.query.iter().enumerate() {
-            let at = route[i.min(route.len() - 1)];
+        for (k, &at) in query.iter().enumerate() {
             if let Some((px, py)) = prev {
                 let (dx, dy): (f64, f64) = (at.0 - px, at.1 - py);
                 let heading = dy.atan2(dx) + ODOMETRY_DRIFT * k as f64;
@@ -192,10 +203,62 @@ impl Variant {
         }
         let path = out.join("query_odometry.csv");
         std::fs::write(&path, csv).map_err(|e| Error::io(&path, e))?;
+        let query_rate = FRAME_RATE_HZ * self.kind.frame_rate();
+        let mut csv = String::from("traverse,frame,place,t_s,x,y\n");
+        for (traverse, picks, places, rate) in
+            [("reference", &self.reference, &reference, FRAME_RATE_HZ), ("query", &self.query, &query, query_rate)]
+        {
+            for (k, (&i, (x, y))) in picks.iter().zip(places).enumerate() {
+                csv += &format!("{traverse},{k},{i},{:.4},{x:.3},{y:.3}\n", k as f64 / rate);
+            }
+        }
+        let path = out.join("route.csv");
+        std::fs::write(&path, csv).map_err(|e| Error::io(&path, e))?;
         Ok(())
+    }
+
+    /// True east and north of every reference and query frame, metres: the original
+    /// frames lie along a synthetic curved route [`SPACING_M`] apart; query frames of a
+    /// detour (original frames the reference left out) are moved off the route, up to
+    /// [`DETOUR_M`] sideways, so that a detour is off the map in metres as it is in the
+    /// ground truth.
+    pub fn true_positions(&self, frames: usize) -> (Vec<Point>, Vec<Point>) {
+        let route = route(frames.max(self.query.iter().chain(&self.reference).max().map_or(0, |m| m + 1)));
+        let at = |i: usize| route[i.min(route.len() - 1)];
+        let reference: Vec<(f64, f64)> = self.reference.iter().map(|&i| at(i)).collect();
+        let mut held = vec![false; route.len()];
+        self.reference.iter().for_each(|&i| held[i] = true);
+        let mut query: Vec<(f64, f64)> = self.query.iter().map(|&i| at(i)).collect();
+        let mut k = 0;
+        while k < query.len() {
+            if held[self.query[k]] {
+                k += 1;
+                continue;
+            }
+            let end = (k..query.len()).find(|&j| held[self.query[j]]).unwrap_or(query.len());
+            let len = (end - k) as f64;
+            for (j, q) in query.iter_mut().enumerate().take(end).skip(k) {
+                let i = self.query[j].min(route.len() - 2);
+                let (a, b) = (route[i], route[i + 1]);
+                let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+                let norm = dx.hypot(dy).max(f64::EPSILON);
+                let side = DETOUR_M * (std::f64::consts::PI * (j - k + 1) as f64 / (len + 1.0)).sin();
+                q.0 -= side * dy / norm;
+                q.1 += side * dx / norm;
+            }
+            k = end;
+        }
+        (reference, query)
     }
 }
 
+/// East and north, metres.
+pub type Point = (f64, f64);
+
+/// Frames per second of the reference and of a query at the original frame rate.
+pub const FRAME_RATE_HZ: f64 = 10.0;
+/// How far a detour leaves the route, metres, at its middle.
+pub const DETOUR_M: f64 = 150.0;
 /// Metres between consecutive places of the original traverses on the variants' route.
 pub const SPACING_M: f64 = 10.0;
 /// GNSS-like noise of the variants' positions, metres per axis.
@@ -276,6 +339,17 @@ mod tests {
         let detours = Variant::make(Kind::Detours, 999, 2, 7);
         let lost = detours.ground_truth.iter().filter(|g| g.is_empty()).count();
         assert!((3 * 36..=4 * 80).contains(&lost), "{lost} detour frames");
+        // Detours leave the route: their middles are far from every reference position,
+        // while every frame the map holds lies on it.
+        let (refs, queries) = detours.true_positions(999);
+        let nearest = |q: (f64, f64)| refs.iter().map(|r| (r.0 - q.0).hypot(r.1 - q.1)).fold(f64::INFINITY, f64::min);
+        let far = queries.iter().filter(|&&q| nearest(q) > 50.0).count();
+        assert!(far > lost / 2 && far < lost, "{far} of {lost} detour frames far off the map");
+        for (k, g) in detours.ground_truth.iter().enumerate() {
+            if detours.query[k] == detours.reference[g.first().copied().unwrap_or(0)] {
+                assert!(nearest(queries[k]) < 1e-9, "query {k} on the route");
+            }
+        }
         let half = Variant::make(Kind::FrameRate(0.5), 999, 2, 7);
         assert_eq!(half.query[..3], [0, 2, 4]);
         let double = Variant::make(Kind::FrameRate(2.0), 999, 2, 7);

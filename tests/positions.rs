@@ -237,3 +237,51 @@ fn the_sample_drive_follows_its_odometry_and_gnss_is_not_odometry() {
     );
     assert!(!ok && err.contains("[poses]"), "{err}");
 }
+
+/// A drive variant of nordland-dev (varying speed with stops) written as a pair of MCAP
+/// logs by `tools/variant_logs.py` (the official ROS 2 writer: images, 5 Hz GNSS, 20 Hz
+/// odometry): camal evaluates it from the logs' own GNSS, and its odometry moves the
+/// sequence stage, which follows the drive better with it than without.
+#[test]
+fn a_drive_variant_as_mcap_logs_is_evaluated_from_its_gnss_and_followed_with_its_odometry() {
+    let Some(shared) = common::shared() else { return };
+    let Ok(py) = std::env::var("CAMAL_PYTHON") else {
+        eprintln!("skipped: CAMAL_PYTHON is not set (.ci/run sets it to a venv with mcap-ros2-support and pyproj)");
+        return;
+    };
+    let (summer, winter) = (shared.join("data/nordland-dev/summer"), shared.join("data/nordland-dev/winter"));
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("variants/speed");
+    let v = camal::variants::Variant::make(camal::variants::Kind::Speed, 400, 2, 3);
+    v.write(&summer, &winter, &dir).unwrap();
+    let status = std::process::Command::new(py)
+        .arg(repo().join("tools/variant_logs.py"))
+        .args([s(&out.path().join("variants")), "--reference", s(&summer)])
+        .status()
+        .unwrap();
+    assert!(status.success(), "tools/variant_logs.py failed");
+    let (reference, query) = (dir.join("reference.mcap"), dir.join("query.mcap"));
+    let (ok, info, err) = run(&["info", s(&query)], repo());
+    assert!(ok && info.contains("/gnss") && info.contains("/odom"), "{info}{err}");
+    let mut r1 = Vec::new();
+    for odometry in [false, true] {
+        let o = out.path().join(format!("o{odometry}"));
+        let mut args = vec!["run", "pipelines/camal.toml", "--reference", s(&reference), "--query", s(&query)];
+        args.extend(["--poses", "/gnss", "--radius", "25", "--no-rerun", "--no-mcap", "-o", s(&o)]);
+        if odometry {
+            args.extend(["--odometry", "/odom"]);
+        }
+        let (ok, _, err) = run(&args, repo());
+        assert!(ok, "{err}");
+        let sm = json(&o.join("summary.json"));
+        assert_eq!(sm["positions"]["query"]["with_position"], v.query.len(), "{}", sm["positions"]);
+        assert_eq!(sm["positions"]["reference"]["with_position"], 400, "{}", sm["positions"]);
+        if odometry {
+            let used = &sm["sequence"]["odometry_frames"];
+            assert!(used["used"].as_u64().unwrap() + 1 >= v.query.len() as u64, "{used}");
+        }
+        r1.push(sm["recall_at"]["1"].as_f64().unwrap());
+    }
+    eprintln!("sequence R@1 without / with odometry: {r1:?}");
+    assert!(r1[0] >= 0.8 && r1[1] >= r1[0], "sequence R@1 without / with odometry: {r1:?}");
+}

@@ -1202,12 +1202,15 @@ def stamp(t):
     return {"sec": t // 1_000_000_000, "nanosec": t % 1_000_000_000}
 
 
-def write_mcap(path, jpegs, start_ns, fixes, odom=None):
-    """The traverse's images, GNSS fixes and (query) odometry, in log-time order."""
+def write_mcap(path, jpegs, start_ns, fixes, odom=None, times=None, image_format="jpeg"):
+    """The traverse's images (at FPS from start_ns, or at the log times given), GNSS fixes
+    and (query) odometry, in log-time order."""
     from mcap_ros2.writer import Writer
 
     period = 1_000_000_000 // FPS
-    events = [(start_ns + i * period, 0, i) for i in range(len(jpegs))]
+    if times is None:
+        times = [start_ns + i * period for i in range(len(jpegs))]
+    events = [(int(t), 0, i) for i, t in enumerate(times)]
     events += [(int(t), 1, j) for j, t in enumerate(fixes[0])]
     if odom is not None:
         events += [(int(t), 2, j) for j, t in enumerate(odom[0])]
@@ -1220,7 +1223,7 @@ def write_mcap(path, jpegs, start_ns, fixes, odom=None):
         seq = [0, 0, 0]
         for t, kind, j in events:
             if kind == 0:
-                msg = {"header": {"stamp": stamp(t), "frame_id": "camera"}, "format": "jpeg", "data": jpegs[j]}
+                msg = {"header": {"stamp": stamp(t), "frame_id": "camera"}, "format": image_format, "data": jpegs[j]}
                 topic, schema = TOPIC, image_schema
             elif kind == 1:
                 cov = [GNSS_SIGMA ** 2, 0, 0, 0, GNSS_SIGMA ** 2, 0, 0, 0, 1.5 ** 2]

@@ -31,8 +31,9 @@ const STOP_PENALTY: f32 = 1.0;
 /// Weight of a place's own mass in the ranking key (see `SequenceMatcher::win`).
 const CENTRE_SHARE: f64 = 1e-3;
 
-/// Odometry as evidence on the speed states: a speed `s` against the `u` places the
-/// odometry says the robot advanced gets `ODO_FLOOR + exp(-((s - u) / sigma)^2 / 2)`,
+/// Odometry moves the belief by the `u` places it says the robot advanced (see
+/// `SequenceMatcher::step`), and is evidence on the speed states, so that they carry on at
+/// its speed where it stops: a speed `s` gets `ODO_FLOOR + exp(-((s - u) / sigma)^2 / 2)`,
 /// `sigma = ODO_SIGMA + ODO_SCALE * u`. The floor keeps every speed alive (wheels slip,
 /// odometry is recalibrated), ODO_SIGMA the speed grid's spacing (the default grid has no
 /// speed between 2 and 3) and slip, ODO_SCALE the odometry's scale error (about 5 %). The
@@ -41,6 +42,9 @@ const CENTRE_SHARE: f64 = 1e-3;
 const ODO_FLOOR: f32 = 0.02;
 const ODO_SIGMA: f32 = 0.5;
 const ODO_SCALE: f32 = 0.05;
+
+/// Most places one frame's odometry may move the belief (the speeds' own bound).
+const MAX_MOVE: f32 = 64.0;
 
 /// One frame's input: a full score row, or sparse candidates.
 #[derive(Debug, Clone, Copy)]
@@ -101,6 +105,9 @@ pub struct SequenceMatcher {
     /// Per slot and speed: the factor of the speed state's likelihood (the stop penalty
     /// and the odometry's evidence), `[slot * nv + v]`.
     speed_lik: Vec<f32>,
+    /// Per slot: the places the odometry says the robot advanced into that frame (NaN:
+    /// none); where known, every speed state moves by it (see `step`).
+    moved: Vec<f32>,
     pushed: usize,
     emitted: usize,
     /// Scratch (speed-major) and per-place buffers, reused every frame.
@@ -161,6 +168,7 @@ impl SequenceMatcher {
             lik_off: vec![0.0; slots],
             weight: vec![1.0; slots],
             speed_lik: vec![1.0; slots * nv],
+            moved: vec![f32::NAN; slots],
             pushed: 0,
             emitted: 0,
             buf_a: vec![0.0; nv * r],
@@ -209,7 +217,8 @@ impl SequenceMatcher {
         self.lik_off[s] = lik_off;
         self.weight[s] = w;
         let stop = (-STOP_PENALTY * w).exp();
-        let advanced = advanced.filter(|u| u.is_finite() && *u >= 0.0);
+        let advanced = advanced.filter(|u| u.is_finite() && *u >= 0.0).map(|u| u.min(MAX_MOVE));
+        self.moved[s] = advanced.unwrap_or(f32::NAN);
         let odo = |speed: f32| match advanced {
             Some(u) => {
                 let d = (speed - u) / (ODO_SIGMA + ODO_SCALE * u);
@@ -247,7 +256,7 @@ impl SequenceMatcher {
             let mut tmp = std::mem::take(&mut self.buf_b);
             let mut total = std::mem::take(&mut self.total);
             let prev = &self.alpha[ps * n..(ps + 1) * n];
-            let mut off = self.predict(prev, prev_off, &mut pred, &mut tmp, &mut total);
+            let mut off = self.predict(s, prev, prev_off, &mut pred, &mut tmp, &mut total);
             if w < 1.0 {
                 for (q, &a) in pred.iter_mut().zip(prev) {
                     *q = w * *q + (1.0 - w) * a;
@@ -513,7 +522,15 @@ impl SequenceMatcher {
 
     /// One transition: `pred = T prev` (speed change, move, jump / leave the map); returns
     /// the predicted off-map mass. `tmp` and `total` are scratch.
-    fn predict(&self, prev: &[f32], prev_off: f32, pred: &mut [f32], tmp: &mut [f32], total: &mut [f32]) -> f32 {
+    fn predict(
+        &self,
+        s: usize,
+        prev: &[f32],
+        prev_off: f32,
+        pred: &mut [f32],
+        tmp: &mut [f32],
+        total: &mut [f32],
+    ) -> f32 {
         let (r, nv, p) = (self.r, self.nv, &self.p);
         // Speed change: tmp[v'] = sum_v M[v, v'] prev[v].
         let reset = p.speed_reset / nv as f32;
@@ -531,25 +548,34 @@ impl SequenceMatcher {
         let entry = ((p.jump as f64 * mass_on + (1.0 - p.lost_stay as f64) * prev_off as f64) / r as f64) as f32;
         let e = entry / nv as f32;
         for v in 0..nv {
-            move_forward(
-                &mut pred[v * r..(v + 1) * r],
-                &tmp[v * r..(v + 1) * r],
-                self.lo[v],
-                self.fr[v],
-                p.back,
-                stay,
-                e,
-            );
+            let (lo, fr) = self.step(s, v);
+            move_forward(&mut pred[v * r..(v + 1) * r], &tmp[v * r..(v + 1) * r], lo, fr, p.back, stay, e);
         }
         (p.leave as f64 * mass_on + p.lost_stay as f64 * prev_off as f64) as f32
     }
 
+    /// How far speed state `v` moves into the frame of slot `s`: integer places and the
+    /// fraction of the mass that goes one further. Where the frame has odometry, every
+    /// state moves by what it measured (SMART's idea: the motion model centred on the
+    /// odometry, the split between two places and the image evidence absorbing its scale
+    /// error and slip); the speed states still track it through their evidence, so that
+    /// where the odometry stops the motion model carries on at the speed it last said.
+    fn step(&self, s: usize, v: usize) -> (usize, f32) {
+        let u = self.moved[s];
+        if u.is_nan() {
+            (self.lo[v], self.fr[v])
+        } else {
+            (u.floor() as usize, u - u.floor())
+        }
+    }
+
     /// The transposed transition: `b = T^T y`; returns the off-map entry. `tmp` and
     /// `total` are scratch.
-    fn back_step(&self, y: &[f32], yo: f32, b: &mut [f32], tmp: &mut [f32], total: &mut [f32]) -> f32 {
+    fn back_step(&self, sk: usize, y: &[f32], yo: f32, b: &mut [f32], tmp: &mut [f32], total: &mut [f32]) -> f32 {
         let (r, nv, p) = (self.r, self.nv, &self.p);
         for v in 0..nv {
-            move_backward(&mut tmp[v * r..(v + 1) * r], &y[v * r..(v + 1) * r], self.lo[v], self.fr[v], p.back);
+            let (lo, fr) = self.step(sk, v);
+            move_backward(&mut tmp[v * r..(v + 1) * r], &y[v * r..(v + 1) * r], lo, fr, p.back);
         }
         let ym = (sum_f64(y) / nv as f64 / r as f64) as f32;
         let stay = 1.0 - p.jump - p.leave;
@@ -584,7 +610,7 @@ impl SequenceMatcher {
             }
         }
         let yo = bo * self.lik_off[sk];
-        let mut nbo = self.back_step(&y, yo, b, &mut tmp, &mut total);
+        let mut nbo = self.back_step(sk, &y, yo, b, &mut tmp, &mut total);
         let w = self.weight[sk];
         if w < 1.0 {
             // A still frame is mostly "no transition": the message passes through.

@@ -141,33 +141,37 @@ fn defaults_validate_and_bad_values_name_their_key() {
 fn transition_is_stochastic_and_backward_is_its_transpose() {
     let r = 9;
     let p = SequenceParams { speeds: vec![0.0, 0.5, 1.0, 2.5, 12.0], back: 0.05, ..Default::default() };
-    let m = SequenceMatcher::new(&p, r, 3);
-    let n = m.nv * r;
-    let mut t = vec![vec![0.0f64; n + 1]; n + 1]; // t[to][from]
-    let (mut pred, mut tmp, mut tot) = (vec![0.0; n], vec![0.0; n], vec![0.0; r]);
-    for from in 0..=n {
-        let mut a = vec![0.0f32; n];
-        let off = if from == n { 1.0 } else { 0.0 };
-        if from < n {
-            a[from] = 1.0;
+    // Without odometry (each speed state its own move) and with it (all move by it).
+    for moved in [f32::NAN, 1.37, 0.0] {
+        let mut m = SequenceMatcher::new(&p, r, 3);
+        m.moved[0] = moved;
+        let n = m.nv * r;
+        let mut t = vec![vec![0.0f64; n + 1]; n + 1]; // t[to][from]
+        let (mut pred, mut tmp, mut tot) = (vec![0.0; n], vec![0.0; n], vec![0.0; r]);
+        for from in 0..=n {
+            let mut a = vec![0.0f32; n];
+            let off = if from == n { 1.0 } else { 0.0 };
+            if from < n {
+                a[from] = 1.0;
+            }
+            let po = m.predict(0, &a, off, &mut pred, &mut tmp, &mut tot);
+            for to in 0..n {
+                t[to][from] = pred[to] as f64;
+            }
+            t[n][from] = po as f64;
+            let col: f64 = (0..=n).map(|to| t[to][from]).sum();
+            assert!((col - 1.0).abs() < 1e-5, "moved {moved}: column {from} sums to {col}");
         }
-        let po = m.predict(&a, off, &mut pred, &mut tmp, &mut tot);
-        for to in 0..n {
-            t[to][from] = pred[to] as f64;
+        let mut rng = Rng(7);
+        let y: Vec<f32> = (0..n).map(|_| rng.uniform() as f32).collect();
+        let yo = 0.3f32;
+        let mut b = vec![0.0f32; n];
+        let bo = m.back_step(0, &y, yo, &mut b, &mut tmp, &mut tot);
+        for from in 0..=n {
+            let want: f64 = (0..n).map(|to| t[to][from] * y[to] as f64).sum::<f64>() + t[n][from] * yo as f64;
+            let got = if from < n { b[from] } else { bo } as f64;
+            assert!((want - got).abs() < 1e-5, "moved {moved}: state {from}: {got} vs {want}");
         }
-        t[n][from] = po as f64;
-        let col: f64 = (0..=n).map(|to| t[to][from]).sum();
-        assert!((col - 1.0).abs() < 1e-5, "column {from} sums to {col}");
-    }
-    let mut rng = Rng(7);
-    let y: Vec<f32> = (0..n).map(|_| rng.uniform() as f32).collect();
-    let yo = 0.3f32;
-    let mut b = vec![0.0f32; n];
-    let bo = m.back_step(&y, yo, &mut b, &mut tmp, &mut tot);
-    for from in 0..=n {
-        let want: f64 = (0..n).map(|to| t[to][from] * y[to] as f64).sum::<f64>() + t[n][from] * yo as f64;
-        let got = if from < n { b[from] } else { bo } as f64;
-        assert!((want - got).abs() < 1e-5, "state {from}: {got} vs {want}");
     }
 }
 
