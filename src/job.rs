@@ -507,10 +507,10 @@ impl Job {
     pub fn train_projection(&self, cb: &Arc<Codebook>, images: &dyn FrameSource, dims: usize) -> Result<Projection> {
         let frames = self.pipeline.projection_frames;
         let n = images.len_hint().unwrap_or(frames).max(1);
-        let step = n.div_ceil(frames).max(1);
         let input = cb.descriptor_len();
         let mut kept: Vec<half::f16> = Vec::new();
-        let (res, _) = self.stream(images, &|i| i % step == 0, Product::Descriptor(cb.clone()), "projection", |item| {
+        let pick = |i: usize| evenly_spaced(i, n, frames);
+        let (res, _) = self.stream(images, &pick, Product::Descriptor(cb.clone()), "projection", |item| {
             if kept.len() / input < frames {
                 let at = kept.len();
                 kept.resize(at + input, half::f16::ZERO);
@@ -756,5 +756,34 @@ impl Job {
         db.save(path)?;
         eprintln!("database: {} references encoded in {:.1} s, saved to {}", db.len(), times.wall_s, path.display());
         Ok(db)
+    }
+}
+
+/// Whether frame `i` of `n` is one of `frames` evenly spaced ones (every frame when
+/// `n <= frames`): frame `i` is kept when `i * frames / n` steps up, so exactly
+/// `min(n, frames)` frames are kept, at most one apart more than the others. (A stride of
+/// `ceil(n / frames)` kept 1,289 of 2,577 frames for 2,048 asked: the projection learned
+/// from half the reference it was meant to.)
+pub(crate) fn evenly_spaced(i: usize, n: usize, frames: usize) -> bool {
+    if n <= frames {
+        return true;
+    }
+    i < n && (i * frames).div_ceil(n) != ((i + 1) * frames).div_ceil(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::evenly_spaced;
+
+    #[test]
+    fn the_projection_learns_from_as_many_frames_as_asked_evenly_spaced() {
+        for (n, frames) in [(2577, 2048), (999, 400), (999, 998), (5, 2), (10, 10), (7, 100), (1_000_000, 2048)] {
+            let kept: Vec<usize> = (0..n).filter(|&i| evenly_spaced(i, n, frames)).collect();
+            assert_eq!(kept.len(), frames.min(n), "{n} frames, {frames} asked");
+            assert_eq!(kept[0], 0);
+            let gaps: Vec<usize> = kept.windows(2).map(|w| w[1] - w[0]).collect();
+            let (lo, hi) = (gaps.iter().min().copied().unwrap_or(1), gaps.iter().max().copied().unwrap_or(1));
+            assert!(hi - lo <= 1, "{n} frames, {frames} asked: gaps {lo}..{hi}");
+        }
     }
 }
