@@ -42,6 +42,39 @@ fn run(args: &[&str]) -> std::process::Output {
     out
 }
 
+/// The projection of real descriptors (nordland-dev, every 8th frame) against numpy,
+/// learned from fewer frames than the map holds: `train_frames` evenly spaced ones, the
+/// others projected as queries are.
+#[test]
+fn the_projection_of_real_descriptors_matches_numpy_learned_from_evenly_spaced_frames() {
+    let Some(shared) = common::shared() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let summer = shared.join("data/nordland-dev/summer");
+    let write = |name: &str, extra: &str| {
+        let text = format!(
+            "[input]\nreference = {summer:?}\n[model]\npath = \"default\"\n\
+             [[layers]]\nname = \"b9.dw\"\nscale = 30.0\n[[layers]]\nname = \"b10.dw\"\nscale = 30.0\n\
+             [regions]\nn = 300\n[vlad]\nwords = 32\n[output]\ndir = {:?}\nmcap = false\n{extra}",
+            d.join("out")
+        );
+        std::fs::write(d.join(name), text).unwrap();
+        d.join(name)
+    };
+    let full = write("full.toml", "");
+    let proj = write("proj.toml", "[descriptor]\ndims = 32\ntrain_frames = 60\n");
+    let (full_db, proj_db) = (d.join("full.camaldb"), d.join("proj.camaldb"));
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    run(&["index", &s(&full), "--every", "8", "--database", &s(&full_db)]);
+    let out = run(&["index", &s(&proj), "--every", "8", "--database", &s(&proj_db)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    // 60 of the 125 frames (a stride of 3 would have given 42).
+    assert!(err.contains("from 60 frames"), "{err}");
+    let whitening = camal::projection::WHITENING.to_string();
+    let args = [full_db.as_os_str(), proj_db.as_os_str(), whitening.as_ref(), "60".as_ref()];
+    common::python_check("check_projection.py", &args);
+}
+
 const PROJECTED: &str = "[descriptor]\ndims = 48\n";
 const INDEXED: &str = "[descriptor]\ndims = 48\n[index]\npq_bytes = 8\nnprobe = 4\ncandidates = 64\n";
 
