@@ -63,6 +63,15 @@ fn rerun_flags_explain_themselves() {
 /// sent after `after` when given; returns (exit code, stderr, out dir), killing it and
 /// failing if it has not ended within two minutes.
 fn connect_run(url: &str, signal: Option<(i32, std::time::Duration)>) -> (Option<i32>, String, tempfile::TempDir) {
+    let (code, err, dir, _) = connect_run_timed(url, signal);
+    (code, err, dir)
+}
+
+/// [`connect_run`], also returning how long the run took.
+fn connect_run_timed(
+    url: &str,
+    signal: Option<(i32, std::time::Duration)>,
+) -> (Option<i32>, String, tempfile::TempDir, std::time::Duration) {
     let dir = tempfile::tempdir().unwrap();
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut child = camal()
@@ -79,7 +88,7 @@ fn connect_run(url: &str, signal: Option<(i32, std::time::Duration)>) -> (Option
         if let Some(status) = child.try_wait().unwrap() {
             let mut err = String::new();
             std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
-            return (status.code(), err, dir);
+            return (status.code(), err, dir, started.elapsed());
         }
         if let Some((sig, after)) = signal.filter(|_| !signalled) {
             if started.elapsed() >= after {
@@ -124,6 +133,9 @@ fn a_viewer_that_is_not_there_is_a_warning_and_a_signal_always_ends_the_run() {
     let (code, err, dir) = connect_run(&url, None);
     assert_eq!(code, Some(0), "{err}");
     assert!(dir.path().join("summary.json").exists(), "{err}");
-    let (code, err, _dir) = connect_run(&url, Some((libc::SIGTERM, std::time::Duration::from_secs(3))));
-    assert!(code == Some(143) || code == Some(0), "ended by the signal (or done before it): {code:?} {err}");
+    // A viewer that never answers holds the end of the run for 10 s: at 3 s the run is
+    // still going, and the signal must end it at once, as interrupted.
+    let (code, err, _dir, took) = connect_run_timed(&url, Some((libc::SIGTERM, std::time::Duration::from_secs(3))));
+    assert_eq!(code, Some(143), "ended by the signal: {err}");
+    assert!(took < std::time::Duration::from_secs(8), "the signal ended it {took:?} after the start: {err}");
 }

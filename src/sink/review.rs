@@ -114,8 +114,16 @@ impl Worker {
             // A viewer that went away must not hold the run (or a signal) up: the gRPC
             // client waits for ever on a full queue. Give it a while, then leave its
             // thread behind; the process ends without it.
-            let deadline = std::time::Instant::now() + LIVE_CLOSE;
-            while !h.is_finished() && std::time::Instant::now() < deadline {
+            // After a signal the user is waiting for the process to end: a second at most.
+            let start = std::time::Instant::now();
+            let limit = || {
+                if crate::pipeline::INTERRUPTED.load(std::sync::atomic::Ordering::Relaxed) {
+                    LIVE_CLOSE_SIGNALLED
+                } else {
+                    LIVE_CLOSE
+                }
+            };
+            while !h.is_finished() && start.elapsed() < limit() {
                 std::thread::sleep(std::time::Duration::from_millis(20));
             }
             if !h.is_finished() {
@@ -123,7 +131,7 @@ impl Worker {
                     "warning: Rerun ({}): the viewer did not take the end of the recording within {} s (is it still \
                      running?); every other output is complete",
                     self.what,
-                    LIVE_CLOSE.as_secs()
+                    limit().as_secs()
                 );
                 return Some(Ok(0));
             }
@@ -150,6 +158,10 @@ impl Drop for Worker {
 /// How long a live recording may take to close once the run is over.
 #[cfg(feature = "rerun")]
 const LIVE_CLOSE: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// How long, after a signal.
+#[cfg(feature = "rerun")]
+const LIVE_CLOSE_SIGNALLED: std::time::Duration = std::time::Duration::from_secs(1);
 
 /// Whether a viewer listens where `url` (a `rerun+http://HOST:PORT/proxy` URL; None:
 /// the local default) points: a TCP connection within a second, else why not. A
