@@ -24,7 +24,7 @@ use crate::cnn::Workspace;
 use crate::encoder::EncoderNetwork;
 use crate::error::{Error, Result};
 use crate::regions::{LayerRegions, RegionExtractor};
-use crate::source::{decode, Frame, FrameSource, RawFrame};
+use crate::source::{decode_for, Fit, Frame, FrameSource, RawFrame};
 use crate::timing::{ms_since as ms, FrameTimes};
 use crate::vlad::{Codebook, VladEncoder};
 
@@ -132,7 +132,11 @@ impl Options {
             (n, _) => n,
         };
         Options {
-            decoders: decoders.max(1),
+            // One decoder per core: a decoder waiting for a frame costs nothing, and the
+            // bounded channels keep decoding from running ahead of the CNN; with HD
+            // frames (a JPEG decode costs about a CNN worker's frame), as many run as
+            // the cores the CNN leaves allow.
+            decoders: if decoders == 0 { cores } else { decoders },
             cnn,
             regions: regions.max(1),
             vlad: vlad.max(1),
@@ -264,16 +268,18 @@ pub fn run(
         }
         drop(pool_rx);
 
+        // Frames much larger than the CNN's input are reduced while decoding.
+        let fit = Fit { width: spec.input.width, height: spec.input.height };
         stage(
             s,
             opts.decoders,
             job_rx,
             dec_tx,
             || (),
-            |_, item: &mut EncodedFrame| {
+            move |_, item: &mut EncodedFrame| {
                 let t = Instant::now();
                 let raw = item.raw.take().expect("source sets raw");
-                decode(&raw, &mut item.frame)?;
+                decode_for(&raw, &mut item.frame, Some(fit))?;
                 item.times.decode = ms(t);
                 Ok(())
             },
@@ -520,7 +526,7 @@ mod tests {
     fn cnn_modes_split_the_cores_and_explicit_counts_win() {
         let cores = cores();
         let t = Options::new(CnnMode::Throughput, [0; 5], false);
-        assert_eq!((t.cnn, t.cnn_threads, t.decoders), (cores, 1, 1));
+        assert_eq!((t.cnn, t.cnn_threads, t.decoders), (cores, 1, cores));
         let l = Options::new(CnnMode::Latency, [0; 5], false);
         assert_eq!((l.cnn, l.cnn_threads), (1, cores));
         let set = Options::new(CnnMode::Latency, [0, 3, 0, 0, 5], false);

@@ -951,3 +951,274 @@ fn png_palettes_not_made_of_rgb_triples_are_refused() {
         }
     }
 }
+
+// Camera-size frames (issue 31): decoded for the CNN's input, against a full decode and
+// an exact area resize written here.
+
+const FIT: camal::source::Fit = camal::source::Fit { width: 224, height: 224 };
+
+fn decoded_for(kind: ImageKind, data: &[u8]) -> Frame {
+    let mut frame = Frame::default();
+    decode_for(kind, data, &mut frame, Some(FIT)).unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+    frame
+}
+
+/// The exact area resize: each output pixel is the mean of the source area it covers,
+/// partly covered source pixels weighted by the part (OpenCV's INTER_AREA).
+fn area_reference(rgb: &[u8], (sw, sh): (usize, usize), (dw, dh): (usize, usize)) -> Vec<f64> {
+    let spans = |n: usize, d: usize| -> Vec<Vec<(usize, f64)>> {
+        let f = n as f64 / d as f64;
+        (0..d)
+            .map(|o| {
+                let (a, b) = (o as f64 * f, (o + 1) as f64 * f);
+                (a.floor() as usize..(b.ceil() as usize).min(n))
+                    .map(|i| (i, ((i + 1) as f64).min(b) - (i as f64).max(a)))
+                    .filter(|&(_, w)| w > 0.0)
+                    .collect()
+            })
+            .collect()
+    };
+    let (xs, ys) = (spans(sw, dw), spans(sh, dh));
+    let mut out = vec![0.0; dw * dh * 3];
+    for (oy, ry) in ys.iter().enumerate() {
+        for (ox, rx) in xs.iter().enumerate() {
+            let mut acc = [0.0f64; 3];
+            let mut total = 0.0;
+            for &(y, wy) in ry {
+                for &(x, wx) in rx {
+                    let p = &rgb[(y * sw + x) * 3..][..3];
+                    for c in 0..3 {
+                        acc[c] += wx * wy * f64::from(p[c]);
+                    }
+                    total += wx * wy;
+                }
+            }
+            for c in 0..3 {
+                out[(oy * dw + ox) * 3 + c] = acc[c] / total;
+            }
+        }
+    }
+    out
+}
+
+/// Mean and largest absolute difference, in 8-bit levels.
+fn difference(got: &[u8], want: &[f64]) -> (f64, f64) {
+    assert_eq!(got.len(), want.len());
+    let d: Vec<f64> = got.iter().zip(want).map(|(&g, &w)| (f64::from(g) - w).abs()).collect();
+    (d.iter().sum::<f64>() / d.len() as f64, d.iter().cloned().fold(0.0, f64::max))
+}
+
+/// A camera-like picture: gradients, texture at several scales, edges and a little noise.
+fn scene(w: usize, h: usize) -> Vec<u8> {
+    let mut rgb = Vec::with_capacity(w * h * 3);
+    let mut state = 0x2545F491u32;
+    for y in 0..h {
+        for x in 0..w {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            let noise = f64::from(state % 9) - 4.0;
+            let (fx, fy) = (x as f64, y as f64);
+            let texture = 40.0 * (fx / 23.0).sin() * (fy / 31.0).cos() + 20.0 * (fx / 5.3 + fy / 7.1).sin();
+            let edge = if (x / 97 + y / 61) % 2 == 0 { 30.0 } else { -30.0 };
+            let base = 120.0 + 60.0 * fx / w as f64 - 40.0 * fy / h as f64;
+            let v = |k: f64| (base + k * texture + edge + noise).clamp(0.0, 255.0) as u8;
+            rgb.extend([v(1.0), v(0.6), v(-0.8)]);
+        }
+    }
+    rgb
+}
+
+fn jpeg_q(rgb: &[u8], w: usize, h: usize, quality: u8) -> Vec<u8> {
+    let img = image::RgbImage::from_raw(w as u32, h as u32, rgb.to_vec()).unwrap();
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality).encode_image(&img).unwrap();
+    out
+}
+
+#[test]
+fn large_raw_images_in_every_encoding_are_reduced_as_an_exact_area_resize_of_their_pixels() {
+    let (w, h) = (1280, 720);
+    let rgb = scene(w, h);
+    let target = FIT.target(w, h);
+    assert_eq!(target, (398, 224));
+    let encodings = [
+        "rgb8", "bgr8", "8UC3", "rgba8", "bgra8", "8UC4", "mono8", "8UC1", "mono16", "16UC1", "rgb16", "bgr16",
+        "rgba16", "bgra16",
+    ];
+    for encoding in encodings {
+        let row = w * bytes_per_pixel(encoding);
+        for (step, big) in [(row, false), (row + 8, true)] {
+            let raw = Raw {
+                width: w as u32,
+                height: h as u32,
+                encoding: encoding.into(),
+                big_endian: big,
+                step: step as u32,
+                data: pack(encoding, &rgb, w, h, big, step, false),
+            };
+            let message = ros2_image(big, "camera", &raw);
+            let (full, _) = decoded(ImageKind::Ros2Image, &message);
+            let frame = decoded_for(ImageKind::Ros2Image, &message);
+            assert_eq!((frame.width, frame.height), target, "{encoding}");
+            assert_eq!((frame.source_width, frame.source_height), (w, h), "{encoding}");
+            let (mean, max) = difference(&frame.rgb, &area_reference(&full.rgb, (w, h), target));
+            // A tent filter is not an exact area resize: up to 20 levels apart at the hard
+            // edges of this scene, under 1 on average.
+            assert!(mean < 1.0 && max <= 20.0, "{encoding} step {step}: mean {mean:.3}, max {max}");
+        }
+    }
+    // YUV 4:2:2, filtered as pixel pairs before the conversion: against the converted
+    // image's exact area resize, the rounding of the mean of two Ys and the clamping.
+    for encoding in ["uyvy", "yuyv"] {
+        let mut data = Vec::with_capacity(w * h * 2);
+        for p in rgb.chunks_exact(6) {
+            let y =
+                |q: &[u8]| (16.0 + 0.257 * f64::from(q[0]) + 0.504 * f64::from(q[1]) + 0.098 * f64::from(q[2])) as u8;
+            let (y0, y1) = (y(&p[..3]), y(&p[3..]));
+            let (u, v) = (128u8.wrapping_add((p[2] / 8) % 16), 128u8.wrapping_sub((p[0] / 8) % 16));
+            data.extend(if encoding == "uyvy" { [u, y0, v, y1] } else { [y0, u, y1, v] });
+        }
+        let raw = Raw {
+            width: w as u32,
+            height: h as u32,
+            encoding: encoding.into(),
+            big_endian: false,
+            step: 2 * w as u32,
+            data,
+        };
+        let message = ros2_image(false, "camera", &raw);
+        let (full, _) = decoded(ImageKind::Ros2Image, &message);
+        let frame = decoded_for(ImageKind::Ros2Image, &message);
+        assert_eq!((frame.width, frame.height), target, "{encoding}");
+        let (mean, max) = difference(&frame.rgb, &area_reference(&full.rgb, (w, h), target));
+        assert!(mean < 2.0 && max <= 32.0, "{encoding}: mean {mean:.3}, max {max}");
+    }
+}
+
+#[test]
+fn a_large_jpeg_decoded_at_a_dct_scale_is_close_to_a_full_decode_and_an_exact_area_resize() {
+    // 1080p, and odd sizes: 1921x1081, one direction below the input (no DCT scale, the
+    // long side filtered), large enough for 1/8.
+    for (w, h, target) in [
+        (1920, 1080, (398, 224)),
+        (1921, 1081, (398, 224)),
+        (3000, 200, (448, 200)),
+        (1800, 1800, (224, 224)),
+        (1799, 1797, (224, 224)),
+        (700, 500, (314, 224)),
+    ] {
+        let rgb = scene(w, h);
+        let jpeg = jpeg_q(&rgb, w, h, 90);
+        for (kind, message) in compressed_in_every_kind("jpeg", &jpeg).into_iter().take(1) {
+            let (full, _) = decoded(kind, &message);
+            let frame = decoded_for(kind, &message);
+            assert_eq!((frame.width, frame.height), target, "{w}x{h}");
+            assert_eq!((frame.source_width, frame.source_height), (w, h));
+            let (mean, max) = difference(&frame.rgb, &area_reference(&full.rgb, (w, h), target));
+            // Against the original pixels too: the scaled decode is no further from them
+            // than the full decode is.
+            let (mean_orig, _) = difference(&frame.rgb, &area_reference(&rgb, (w, h), target));
+            let (mean_full, _) = difference(&full.rgb, &rgb.iter().map(|&v| f64::from(v)).collect::<Vec<_>>());
+            eprintln!("{w}x{h}: scaled vs full+area mean {mean:.3} max {max}; vs original+area {mean_orig:.3}; full decode vs original {mean_full:.3}");
+            // The scaled IDCT keeps the lowest frequencies of each block, the tent filter
+            // spreads wider than a box: measured 1.7 levels on average at 1/4, 1.0 at full
+            // decode (the wide case); the full decode itself is 1.9 from the original.
+            assert!(mean < 2.5 && max <= 28.0, "{w}x{h}: mean {mean:.3}, max {max}");
+            assert!(mean_orig < 2.5, "{w}x{h}: {mean_orig:.3}");
+        }
+    }
+}
+
+#[test]
+fn frames_at_most_twice_the_input_decode_bit_for_bit_as_before_and_tiny_ones_too() {
+    for (w, h) in [(1, 1), (192, 144), (64, 32), (448, 448), (448, 100)] {
+        let rgb = scene(w, h);
+        let jpeg = jpeg_q(&rgb, w, h, 90);
+        let png = rgb_png(&rgb, w as u32, h as u32);
+        let raw = Raw {
+            width: w as u32,
+            height: h as u32,
+            encoding: "bgr8".into(),
+            big_endian: false,
+            step: 3 * w as u32,
+            data: pack("bgr8", &rgb, w, h, false, 3 * w, false),
+        };
+        let messages = [
+            (ImageKind::Ros2CompressedImage, ros2_compressed(false, "c", "jpeg", &jpeg)),
+            (ImageKind::Ros2CompressedImage, ros2_compressed(false, "c", "png", &png)),
+            (ImageKind::Ros2Image, ros2_image(false, "c", &raw)),
+        ];
+        for (kind, message) in messages {
+            let (full, _) = decoded(kind, &message);
+            let frame = decoded_for(kind, &message);
+            assert_eq!(
+                (frame.width, frame.height, &frame.rgb),
+                (full.width, full.height, &full.rgb),
+                "{w}x{h} {kind:?}"
+            );
+        }
+    }
+}
+
+/// Every EXIF orientation on a JPEG of odd size (the DCT-scaled decode's partial last
+/// column and row land on another side once turned): the scaled decode is turned upright
+/// before the filter, as the full decode is.
+#[test]
+fn exif_orientation_is_applied_to_a_dct_scaled_decode() {
+    let (w, h) = (1921, 1081);
+    let rgb = scene(w, h);
+    let jpeg = jpeg_q(&rgb, w, h, 90);
+    for orientation in 1u8..=8 {
+        let mut exif = b"Exif\0\0II*\0\x08\0\0\0\x01\0\x12\x01\x03\0\x01\0\0\0\x06\0\0\0\0\0\0\0".to_vec();
+        exif[24] = orientation;
+        let mut rotated = jpeg[..2].to_vec();
+        rotated.extend([0xFF, 0xE1]);
+        rotated.extend(((exif.len() + 2) as u16).to_be_bytes());
+        rotated.append(&mut exif);
+        rotated.extend_from_slice(&jpeg[2..]);
+        let message = ros2_compressed(false, "c", "jpeg", &rotated);
+        let (full, _) = decoded(ImageKind::Ros2CompressedImage, &message);
+        let upright = if orientation >= 5 { (h, w) } else { (w, h) };
+        assert_eq!((full.width, full.height), upright, "orientation {orientation}");
+        let frame = decoded_for(ImageKind::Ros2CompressedImage, &message);
+        let target = FIT.target(upright.0, upright.1);
+        assert_eq!((frame.width, frame.height), target);
+        assert_eq!((frame.source_width, frame.source_height), upright);
+        let (mean, max) = difference(&frame.rgb, &area_reference(&full.rgb, upright, target));
+        assert!(mean < 2.5 && max <= 28.0, "orientation {orientation}: mean {mean:.3}, max {max}");
+    }
+}
+
+/// A JPEG cut short or corrupted, at every DCT scale (sizes that decode at 1, 1/2 and 1/4,
+/// and one reduced by the area filter alone): the same warning, or the same error, as
+/// the full decode gives.
+#[test]
+fn damaged_jpegs_get_the_same_warning_or_error_at_every_scale() {
+    for (w, h) in [(300, 300), (700, 600), (1000, 1000), (3000, 200)] {
+        let jpeg = jpeg_q(&scene(w, h), w, h, 90);
+        let cut = &jpeg[..jpeg.len() / 2];
+        let message = ros2_compressed(false, "c", "jpeg", cut);
+        let (full, _) = decoded(ImageKind::Ros2CompressedImage, &message);
+        let frame = decoded_for(ImageKind::Ros2CompressedImage, &message);
+        assert!(full.warning.as_deref().is_some_and(|w| w.contains("cut short")), "{w}x{h}: {:?}", full.warning);
+        assert_eq!(frame.warning, full.warning, "{w}x{h}");
+        assert_eq!((frame.width, frame.height), FIT.target(w, h));
+        // The header cut inside the frame header, and garbage in place of the scan.
+        let sof = jpeg.windows(2).position(|p| p == [0xFF, 0xC0]).unwrap();
+        let sos = jpeg.windows(2).position(|p| p == [0xFF, 0xDA]).unwrap();
+        let mut garbage = jpeg.clone();
+        for (i, b) in garbage[sos + 20..].iter_mut().enumerate() {
+            *b = if i % 7 == 0 { 0xFF } else { (i * 131) as u8 };
+        }
+        for bad in [&jpeg[..sof + 6], &garbage[..]] {
+            let message = ros2_compressed(false, "c", "jpeg", bad);
+            let mut a = Frame::default();
+            let mut b = Frame::default();
+            let full = decode(ImageKind::Ros2CompressedImage, &message, &mut a).map(|_| a.warning.clone());
+            let fitted =
+                decode_for(ImageKind::Ros2CompressedImage, &message, &mut b, Some(FIT)).map(|_| b.warning.clone());
+            assert_eq!(fitted, full, "{w}x{h}");
+        }
+    }
+}

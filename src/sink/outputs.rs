@@ -199,10 +199,11 @@ impl<'a> Outputs<'a> {
     pub fn query(&mut self, q: &QueryFrame<'_>) -> Result<()> {
         self.review.query(q);
         if self.mcap.is_some() {
-            let f = q.frame;
+            // In the image's own pixels: the boxes overlay the log's image topic.
+            let (w, h) = q.frame.source_size();
             let mut boxes = Vec::new();
             for (layer, (l, s)) in q.layers.iter().zip(&self.shapes).enumerate() {
-                let (sx, sy) = (f.width as f32 / s.w.max(1) as f32, f.height as f32 / s.h.max(1) as f32);
+                let (sx, sy) = (w as f32 / s.w.max(1) as f32, h as f32 / s.h.max(1) as f32);
                 boxes.extend(l.regions.iter().take(super::mcap::ANNOTATED_BOXES).map(|r| {
                     let [y0, x0, y1, x1] = r.bbox.map(f32::from);
                     ([x0 * sx, y0 * sy, x1 * sx, y1 * sy], layer)

@@ -118,11 +118,17 @@ impl FrameSource for ImageFolder {
     }
 }
 
-/// Decodes PNG or JPEG bytes to RGB8 in `frame.rgb`.
+/// Decodes PNG or JPEG bytes to RGB8 in `frame.rgb`, at full size.
 pub fn decode_into(bytes: &[u8], path: &Path, frame: &mut Frame) -> Result<()> {
+    decode_into_for(bytes, path, frame, None)
+}
+
+/// Decodes PNG or JPEG bytes to RGB8 in `frame.rgb`, reduced towards `fit` where the
+/// image is more than twice it.
+pub fn decode_into_for(bytes: &[u8], path: &Path, frame: &mut Frame, fit: Option<super::Fit>) -> Result<()> {
     // The same decoder as image messages: bounded allocation, EXIF orientation applied,
     // truncated JPEGs reported.
-    super::messages::decode_compressed("", bytes, frame)
+    super::messages::decode_compressed("", bytes, frame, fit)
         .map_err(|reason| Error::Image { path: path.to_path_buf(), reason })?;
     if frame.width == 0 || frame.height == 0 {
         return Err(Error::Image { path: path.to_path_buf(), reason: "image has no pixels".into() });

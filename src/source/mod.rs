@@ -4,6 +4,7 @@
 //! bytes); decode workers turn each into pixels with [`decode`]. Sources never hold
 //! more than the frame being emitted, so memory does not grow with the log.
 
+pub mod fit;
 pub mod images;
 pub mod mcap;
 pub mod messages;
@@ -11,6 +12,7 @@ pub mod messages;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+pub use fit::Fit;
 pub use images::{ImageFolder, IMAGE_EXTENSIONS};
 pub use mcap::{McapLog, Selection, StampSource};
 pub use messages::IMAGE_SCHEMAS;
@@ -26,8 +28,13 @@ pub struct Frame {
     pub stamp_ns: i64,
     /// File name or topic.
     pub name: String,
+    /// The size of `rgb`: the image's own, or less where it was decoded for a [`Fit`].
     pub width: usize,
     pub height: usize,
+    /// The image's own size, as the log or file has it (upright): what overlays on the
+    /// original image (region boxes in `/camal/annotations`) are scaled to.
+    pub source_width: usize,
+    pub source_height: usize,
     /// `height x width x 3`, interleaved.
     pub rgb: Vec<u8>,
     /// Milliseconds spent reading and decoding it.
@@ -35,6 +42,17 @@ pub struct Frame {
     /// Something the user should hear about that did not stop the decoding (a JPEG
     /// cut short), naming the file or message.
     pub warning: Option<String>,
+}
+
+impl Frame {
+    /// The image's own size (upright), `width x height` for a frame made by hand.
+    pub fn source_size(&self) -> (usize, usize) {
+        if self.source_width == 0 || self.source_height == 0 {
+            (self.width, self.height)
+        } else {
+            (self.source_width, self.source_height)
+        }
+    }
 }
 
 /// What a frame's pixels are, before decoding.
@@ -99,8 +117,16 @@ fn hash_file_identity(h: &mut sha2::Sha256, path: &Path) {
     }
 }
 
-/// Decodes a raw frame's pixels into `frame` (reusing its buffer).
+/// Decodes a raw frame's pixels into `frame` (reusing its buffer), at full size.
 pub fn decode(raw: &RawFrame, frame: &mut Frame) -> Result<()> {
+    decode_for(raw, frame, None)
+}
+
+/// Decodes a raw frame's pixels into `frame` (reusing its buffer), reduced towards `fit`
+/// where the image is more than twice it (a DCT-scaled JPEG decode, an area filter): what
+/// the pipeline's decode stage does for the CNN's input. Smaller images decode exactly
+/// as [`decode`] decodes them.
+pub fn decode_for(raw: &RawFrame, frame: &mut Frame, fit: Option<Fit>) -> Result<()> {
     frame.index = raw.index;
     frame.stamp_ns = raw.stamp_ns;
     frame.name.clear();
@@ -112,14 +138,14 @@ pub fn decode(raw: &RawFrame, frame: &mut Frame) -> Result<()> {
             // an undecodable one: it stops the run, or is skipped and counted.
             let bytes = std::fs::read(path)
                 .map_err(|e| Error::Image { path: path.clone(), reason: format!("cannot read it: {e}") })?;
-            images::decode_into(&bytes, path, frame)?;
+            images::decode_into_for(&bytes, path, frame, fit)?;
             if let Some(w) = &mut frame.warning {
                 *w = format!("{}: {w}", path.display());
             }
             Ok(())
         }
         Payload::Message { kind, data, log, log_time, use_header_stamp } => {
-            let stamp = messages::decode(*kind, data, frame).map_err(|reason| Error::Message {
+            let stamp = messages::decode_for(*kind, data, frame, fit).map_err(|reason| Error::Message {
                 path: log.to_path_buf(),
                 topic: raw.name.to_string(),
                 log_time: *log_time,

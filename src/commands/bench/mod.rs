@@ -7,6 +7,7 @@
 //! the whole pipeline, and `report` lays the figures out; what they share (the sample
 //! statistics, the timer, the random databases) is here.
 
+mod frames;
 mod input;
 mod large;
 mod machine;
@@ -31,6 +32,7 @@ use machine::{cpu_model, read_bandwidth, sgemm_gflops};
 use model::{bench_model, sample_frames, Setup};
 use stream::bench_stream;
 
+pub(crate) use frames::FrameBench;
 pub(crate) use large::LargeMapBench;
 pub(crate) use machine::peak_rss_mib;
 pub(crate) use model::ModelBench;
@@ -109,6 +111,8 @@ pub(crate) struct Bench {
     /// Read bandwidth of one pass over a buffer larger than the caches, all cores.
     pub memory_read_gb_s: f64,
     pub models: Vec<ModelBench>,
+    /// Decoding and resizing the log's frames.
+    pub frame_costs: FrameBench,
     /// The streaming pipeline in each CNN mode, throughput first.
     pub stream: Vec<StreamBench>,
     /// The sequence stage (M_s) at R = 1622 and R = 100,000.
@@ -139,7 +143,6 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let peak1 = sgemm_gflops(1024, 1);
     // The size of the largest benchmark database: far beyond the caches.
     let bandwidth = read_bandwidth(256 << 20);
-    let frames = sample_frames(&input.path, args.frames.max(4))?;
 
     let mut models = Vec::new();
     let layers = |names: &[&str], scale: f32| -> Vec<LayerSetting> {
@@ -148,7 +151,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     eprintln!("default model ...");
     let model = Model::embedded()?;
     let spec = Arc::new(EncoderNetwork::new(&model, &layers(&["b9.dw", "b10.dw"], 30.0), 300, None)?);
+    // Decoded as the pipeline decodes them: camera-size frames reduced for the input.
+    let fit = crate::source::Fit { width: spec.input.width, height: spec.input.height };
+    let frames = sample_frames(&input.path, args.frames.max(4), fit)?;
     let setup = Setup { frames: &frames, words: 128, peak, bandwidth, quick };
+    eprintln!("decoding the log's frames ...");
+    let frame_costs = frames::bench_frames(&input.path, &spec.input, quick)?;
     models.push(bench_model("camal default (EfficientNet-Lite0 b9.dw + b10.dw)", spec.clone(), &setup)?);
 
     eprintln!("HybridNet architecture ...");
@@ -188,6 +196,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         sgemm_gflops_one_thread: peak1,
         memory_read_gb_s: bandwidth,
         models,
+        frame_costs,
         stream,
         sequence,
         large_map,

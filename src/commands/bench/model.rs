@@ -67,13 +67,13 @@ pub(crate) struct ModelBench {
     pub battery_mah: f64,
 }
 
-/// Up to `count` decoded frames of the drive at `path` (every third).
-pub(super) fn sample_frames(path: &Path, count: usize) -> Result<Vec<Frame>> {
+/// Up to `count` decoded frames of the drive at `path` (every third), reduced for `fit`.
+pub(super) fn sample_frames(path: &Path, count: usize, fit: source::Fit) -> Result<Vec<Frame>> {
     let drive = source::open(path, &source::Selection { every: 1, ..Default::default() })?;
     let mut frames = Vec::new();
     drive.stream(&|i| i % 3 == 0, &mut |raw| {
         let mut f = Frame::default();
-        if source::decode(&raw, &mut f).is_ok() {
+        if source::decode_for(&raw, &mut f, Some(fit)).is_ok() {
             frames.push(f);
         }
         frames.len() < count

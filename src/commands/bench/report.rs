@@ -78,6 +78,17 @@ pub(crate) fn table(b: &Bench) -> String {
             b.cores, m.t_e.median, m.t_e.min, m.t_e.max, m.m_f.median
         );
     }
+    let f = &b.frame_costs;
+    s += &format!(
+        "\nframes of the log ({}): decoding {:.2} ms a frame ({} reduced to {} for the CNN; a full-size decode {:.2} ms), resizing into the CNN's input {:.2} ms (from full size {:.2} ms)\n",
+        b.stream.first().map_or("", |st| st.log.as_str()),
+        f.decode_ms.median,
+        f.source,
+        f.decoded,
+        f.full_decode_ms.median,
+        f.resize_ms.median,
+        f.full_resize_ms.median
+    );
     for st in &b.stream {
         let cnn = format!("{}x{} thread(s)", st.workers["cnn"], st.cnn_threads);
         s += &format!(
@@ -92,7 +103,7 @@ pub(crate) fn table(b: &Bench) -> String {
         );
         let stages: Vec<String> =
             st.stage_ms.iter().map(|(k, v)| format!("{k} {v:.2} ms x{}", st.workers[k])).collect();
-        s += &format!("  stages: {}\n", stages.join(", "));
+        s += &format!("  stages: {}; {:.2} of {} cores busy\n", stages.join(", "), st.cores_busy, b.cores);
     }
     for q in &b.sequence {
         s += &format!(

@@ -30,6 +30,8 @@ pub(crate) struct StreamBench {
     /// 1 / max(stage time / workers): what perfect overlap would give.
     pub bound_frames_per_second: f64,
     pub share_of_bound: f64,
+    /// CPU time of the whole process over wall time, in cores (of `cores()`).
+    pub cores_busy: f64,
     /// 1 / sum of stage times: no overlap at all.
     pub serial_frames_per_second: f64,
 }
@@ -76,8 +78,10 @@ pub(super) fn bench_stream(
         Ok(())
     };
     let pass = EncodePass { source: &*log, keep: &|_| true, spec: spec.clone(), product: Product::Descriptor(cb) };
+    let cpu0 = super::machine::cpu_seconds();
     let stats =
         pipeline::run(pass, &opts, |it| matcher.push(&db, &it.descriptor, it.times, &mut matched), &mut |_| {})?;
+    let cpu_s = super::machine::cpu_seconds() - cpu0;
     matcher.flush(&db, &mut matched)?;
     let mut stage_ms = std::collections::BTreeMap::new();
     let mut workers = std::collections::BTreeMap::new();
@@ -102,5 +106,6 @@ pub(super) fn bench_stream(
         cnn_threads: opts.cnn_threads,
         bound_frames_per_second: bound,
         share_of_bound: if bound > 0.0 { fps / bound } else { 0.0 },
+        cores_busy: if stats.wall_s > 0.0 { cpu_s / stats.wall_s } else { 0.0 },
     })
 }

@@ -6,6 +6,7 @@ use std::io::Cursor;
 use image::{ColorType, ImageDecoder, ImageFormat, ImageReader};
 
 use super::{pixel_count, Frame};
+use crate::source::fit::{self, Fit};
 
 /// Picks the decoder for a compressed image. The format string is free-form: "jpeg",
 /// "png", or image_transport's "bgr8; jpeg compressed bgr8", "rgb8; compressed bgr8".
@@ -31,8 +32,123 @@ fn compressed_format(format: &str, data: &[u8]) -> Result<ImageFormat, String> {
     Err(format!("unsupported compressed image format {format:?} (camal reads JPEG and PNG), and the data is neither"))
 }
 
-/// Decodes JPEG or PNG bytes into `frame` as RGB8, decoding straight into its buffer.
-pub(crate) fn decode_compressed(format: &str, data: &[u8], frame: &mut Frame) -> Result<(), String> {
+/// Decodes JPEG or PNG bytes into `frame` as RGB8, reduced towards `fit` where the image
+/// is more than twice it (see [`fit`]); `frame.source_width` and `source_height` keep
+/// the image's own size.
+pub(crate) fn decode_compressed(format: &str, data: &[u8], frame: &mut Frame, fit: Option<Fit>) -> Result<(), String> {
+    if let Some(fit) = fit {
+        if jpeg_scaled(format, data, frame, fit)? {
+            return Ok(());
+        }
+    }
+    decode_full(format, data, frame)?;
+    (frame.source_width, frame.source_height) = (frame.width, frame.height);
+    if let Some(fit) = fit {
+        (frame.width, frame.height) = fit::reduce_rgb(&mut frame.rgb, (frame.width, frame.height), fit)?;
+    }
+    Ok(())
+}
+
+/// A JPEG large enough to decode at a DCT scale, decoded so and reduced into `frame`;
+/// false for any other image, and for a JPEG that libjpeg-turbo finds damaged (decoded
+/// as a small one, it gets the same error or warning as before).
+fn jpeg_scaled(format: &str, data: &[u8], frame: &mut Frame, fit: Fit) -> Result<bool, String> {
+    if compressed_format(format, data)? != ImageFormat::Jpeg {
+        return Ok(false);
+    }
+    // The header alone: the size, and the EXIF orientation that says which way is up.
+    let Ok(mut decoder) = ImageReader::with_format(Cursor::new(data), ImageFormat::Jpeg).into_decoder() else {
+        return Ok(false);
+    };
+    let orientation = decoder.orientation().unwrap_or(image::metadata::Orientation::NoTransforms);
+    let (w, h) = decoder.dimensions();
+    let (w, h) = (w as usize, h as usize);
+    let pixels = pixel_count(w, h, || "jpeg image".into())?;
+    if pixels > data.len().saturating_mul(64 * 8) {
+        return Ok(false);
+    }
+    let turned = matches!(
+        orientation,
+        image::metadata::Orientation::Rotate90
+            | image::metadata::Orientation::Rotate270
+            | image::metadata::Orientation::Rotate90FlipH
+            | image::metadata::Orientation::Rotate270FlipH
+    );
+    let upright = if turned { (h, w) } else { (w, h) };
+    let denominator = fit.jpeg_denominator(upright.0, upright.1);
+    if denominator == 1 || !fit.reduces(upright.0, upright.1) {
+        return Ok(false);
+    }
+    let target = fit.target(upright.0, upright.1);
+    let reduced = fit::with_scratch(|scratch| -> Result<bool, String> {
+        let Ok((sw, sh)) = fit::jpeg_scaled(data, denominator, scratch) else { return Ok(false) };
+        // The last column and row of a DCT-scaled decode stand for the source's remainder
+        // (1921 = 4 x 480 + 1: column 480 is a quarter wide), so the area filter reads the
+        // decoded image up to w / d, not to its last whole pixel.
+        let d = denominator as f64;
+        let mut crop = [0.0, 0.0, w as f64 / d, h as f64 / d];
+        let (mut sw, mut sh) = (sw, sh);
+        if orientation != image::metadata::Orientation::NoTransforms {
+            let img = image::RgbImage::from_raw(sw as u32, sh as u32, std::mem::take(scratch))
+                .ok_or("decoded size does not match the image")?;
+            let mut img = image::DynamicImage::ImageRgb8(img);
+            img.apply_orientation(orientation);
+            let img = img.into_rgb8();
+            crop = oriented_crop(orientation, (sw as f64, sh as f64), crop);
+            (sw, sh) = (img.width() as usize, img.height() as usize);
+            *scratch = img.into_raw();
+        }
+        let whole = crop == [0.0, 0.0, sw as f64, sh as f64];
+        if target == (sw, sh) && whole {
+            frame.rgb.clear();
+            frame.rgb.extend_from_slice(&scratch[..sw * sh * 3]);
+        } else {
+            let pixel = fast_image_resize::PixelType::U8x3;
+            fit::area_of(&scratch[..sw * sh * 3], (sw, sh), Some(crop), pixel, target, &mut frame.rgb)?;
+        }
+        Ok(true)
+    })?;
+    if !reduced {
+        return Ok(false);
+    }
+    let (tw, th) = target;
+    (frame.width, frame.height) = (tw, th);
+    (frame.source_width, frame.source_height) = upright;
+    cut_short_warning(data, frame);
+    Ok(true)
+}
+
+/// Where the part `[left, top, width, height]` of a `w x h` image lies once the image is
+/// turned as `orientation` says: the corners' images, ordered.
+fn oriented_crop(orientation: image::metadata::Orientation, (w, h): (f64, f64), crop: [f64; 4]) -> [f64; 4] {
+    use image::metadata::Orientation as O;
+    let turn = |(x, y): (f64, f64)| match orientation {
+        O::NoTransforms => (x, y),
+        O::FlipHorizontal => (w - x, y),
+        O::FlipVertical => (x, h - y),
+        O::Rotate180 => (w - x, h - y),
+        O::Rotate90 => (h - y, x),
+        O::Rotate270 => (y, w - x),
+        O::Rotate90FlipH => (y, x),
+        O::Rotate270FlipH => (h - y, w - x),
+    };
+    let [left, top, width, height] = crop;
+    let (a, b) = (turn((left, top)), turn((left + width, top + height)));
+    [a.0.min(b.0), a.1.min(b.1), (a.0 - b.0).abs(), (a.1 - b.1).abs()]
+}
+
+/// The JPEG decoders fill what is missing with grey rather than failing: a file cut
+/// short would silently become a different image.
+fn cut_short_warning(data: &[u8], frame: &mut Frame) {
+    if !data[data.len().saturating_sub(32)..].windows(2).any(|w| w == [0xFF, 0xD9]) {
+        frame.warning =
+            Some("JPEG data is cut short (no end-of-image marker): the missing part decodes as grey".into());
+    }
+}
+
+/// Decodes JPEG or PNG bytes into `frame` as RGB8 at full size, decoding straight into
+/// its buffer.
+fn decode_full(format: &str, data: &[u8], frame: &mut Frame) -> Result<(), String> {
     let image_format = compressed_format(format, data)?;
     let label = if image_format == ImageFormat::Png { "png" } else { "jpeg" };
     let fail = |e: image::ImageError| format!("cannot decode {label}: {e}");
@@ -74,12 +190,8 @@ pub(crate) fn decode_compressed(format: &str, data: &[u8], frame: &mut Frame) ->
         (frame.width, frame.height) = (img.width() as usize, img.height() as usize);
         frame.rgb = img.into_raw();
     }
-    // The JPEG decoder fills what is missing with grey rather than failing: a file cut
-    // short would silently become a different image.
-    if image_format == ImageFormat::Jpeg && !data[data.len().saturating_sub(32)..].windows(2).any(|w| w == [0xFF, 0xD9])
-    {
-        frame.warning =
-            Some("JPEG data is cut short (no end-of-image marker): the missing part decodes as grey".into());
+    if image_format == ImageFormat::Jpeg {
+        cut_short_warning(data, frame);
     }
     Ok(())
 }

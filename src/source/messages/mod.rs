@@ -14,6 +14,9 @@ use base64::Engine as _;
 use prost::Message as _;
 use serde::Deserialize;
 
+use fast_image_resize::PixelType;
+
+use super::fit::{self, Fit};
 use super::Frame;
 
 mod compressed;
@@ -117,19 +120,25 @@ fn foxglove_kind(schema_name: &str, encoding: Encoding) -> Option<ImageKind> {
 /// what the image crate's JPEG/PNG decoders do (and, for JSON, serde_json). On `Err`
 /// the frame's pixels are unspecified.
 pub fn decode(kind: ImageKind, data: &[u8], frame: &mut Frame) -> Result<Option<i64>, String> {
+    decode_for(kind, data, frame, None)
+}
+
+/// [`decode`], with the image reduced towards `fit` where it is more than twice it (see
+/// [`crate::source::fit`]).
+pub fn decode_for(kind: ImageKind, data: &[u8], frame: &mut Frame, fit: Option<Fit>) -> Result<Option<i64>, String> {
     match kind {
         ImageKind::Ros2Image => {
             let mut r = Reader::cdr(data)?;
             let stamp = r.ros2_header()?;
             let image = r.ros_image()?;
-            image.to_rgb8(kind, frame)?;
+            image.to_rgb8(kind, frame, fit)?;
             Ok(stamp)
         }
         ImageKind::Ros1Image => {
             let mut r = Reader::ros1(data);
             let stamp = r.ros1_header()?;
             let image = r.ros_image()?;
-            image.to_rgb8(kind, frame)?;
+            image.to_rgb8(kind, frame, fit)?;
             Ok(stamp)
         }
         ImageKind::Ros2CompressedImage => {
@@ -137,7 +146,7 @@ pub fn decode(kind: ImageKind, data: &[u8], frame: &mut Frame) -> Result<Option<
             let stamp = r.ros2_header()?;
             let format = r.string("format")?;
             let bytes = r.bytes("data")?;
-            decode_compressed(&String::from_utf8_lossy(format), bytes, frame)?;
+            decode_compressed(&String::from_utf8_lossy(format), bytes, frame, fit)?;
             Ok(stamp)
         }
         ImageKind::Ros1CompressedImage => {
@@ -145,7 +154,7 @@ pub fn decode(kind: ImageKind, data: &[u8], frame: &mut Frame) -> Result<Option<
             let stamp = r.ros1_header()?;
             let format = r.string("format")?;
             let bytes = r.bytes("data")?;
-            decode_compressed(&String::from_utf8_lossy(format), bytes, frame)?;
+            decode_compressed(&String::from_utf8_lossy(format), bytes, frame, fit)?;
             Ok(stamp)
         }
         ImageKind::FoxgloveRawImage(Encoding::Protobuf) => PROTO_RAW.with_borrow_mut(|msg| {
@@ -161,14 +170,14 @@ pub fn decode(kind: ImageKind, data: &[u8], frame: &mut Frame) -> Result<Option<
                 step: msg.step,
                 data: &msg.data,
             };
-            image.to_rgb8(kind, frame)?;
+            image.to_rgb8(kind, frame, fit)?;
             Ok(stamp.flatten())
         }),
         ImageKind::FoxgloveCompressedImage(Encoding::Protobuf) => PROTO_COMPRESSED.with_borrow_mut(|msg| {
             msg.clear();
             msg.merge(data).map_err(|e| format!("cannot decode foxglove.CompressedImage protobuf: {e}"))?;
             let stamp = msg.timestamp.as_ref().map(|t| stamp_ns(t.seconds, i64::from(t.nanos))).transpose()?;
-            decode_compressed(&msg.format, &msg.data, frame)?;
+            decode_compressed(&msg.format, &msg.data, frame, fit)?;
             Ok(stamp.flatten())
         }),
         ImageKind::FoxgloveRawImage(Encoding::Json) => {
@@ -186,7 +195,7 @@ pub fn decode(kind: ImageKind, data: &[u8], frame: &mut Frame) -> Result<Option<
                     step: msg.step,
                     data: bytes,
                 };
-                image.to_rgb8(kind, frame)
+                image.to_rgb8(kind, frame, fit)
             })?;
             Ok(stamp.flatten())
         }
@@ -196,7 +205,7 @@ pub fn decode(kind: ImageKind, data: &[u8], frame: &mut Frame) -> Result<Option<
             let stamp = msg.timestamp.map(JsonTime::stamp_ns).transpose()?;
             BASE64_SCRATCH.with_borrow_mut(|bytes| {
                 decode_base64(&msg.data, bytes)?;
-                decode_compressed(&msg.format, bytes, frame)
+                decode_compressed(&msg.format, bytes, frame, fit)
             })?;
             Ok(stamp.flatten())
         }
@@ -425,7 +434,7 @@ fn pixel_count(width: usize, height: usize, what: impl FnOnce() -> String) -> Re
 }
 
 impl RawImage<'_> {
-    fn to_rgb8(&self, kind: ImageKind, frame: &mut Frame) -> Result<(), String> {
+    fn to_rgb8(&self, kind: ImageKind, frame: &mut Frame, fit: Option<Fit>) -> Result<(), String> {
         let name = kind.name();
         let encoding = String::from_utf8_lossy(self.encoding);
         let pixel = Pixel::parse(self.encoding).ok_or_else(|| format!("unsupported pixel encoding {encoding:?}"))?;
@@ -450,8 +459,26 @@ impl RawImage<'_> {
                 self.data.len()
             ));
         }
-        frame.rgb.resize(pixels * 3, 0);
+        (frame.source_width, frame.source_height) = (width, height);
         let hi = if self.big_endian { 0 } else { 1 };
+        if let Some(fit) = fit.filter(|f| f.reduces(width, height)) {
+            if self.reduce_fused(pixel, step == row, fit, frame)? {
+                return Ok(());
+            }
+            // Conversion first, into the thread's scratch image, then the area filter.
+            fit::with_scratch(|rgb| {
+                rgb.resize(pixels * 3, 0);
+                for (src, out) in self.data.chunks(step).zip(rgb.chunks_exact_mut(width * 3)) {
+                    convert_row(pixel, hi, &src[..row], out);
+                }
+                let target = fit.target(width, height);
+                fit::area(&rgb[..pixels * 3], (width, height), PixelType::U8x3, target, &mut frame.rgb)?;
+                (frame.width, frame.height) = target;
+                Ok::<(), String>(())
+            })?;
+            return Ok(());
+        }
+        frame.rgb.resize(pixels * 3, 0);
         for (src, out) in self.data.chunks(step).zip(frame.rgb.chunks_exact_mut(width * 3)) {
             convert_row(pixel, hi, &src[..row], out);
         }
@@ -459,6 +486,64 @@ impl RawImage<'_> {
         frame.height = height;
         Ok(())
     }
+
+    /// The area filter run on the message's own pixels, 8-bit layouts whose rows are
+    /// contiguous, then the conversion of the small result only (colour conversion is
+    /// per pixel and YUV's is affine, so filtering first changes nothing but rounding).
+    /// YUV 4:2:2 is filtered as pairs of pixels (Y0 U Y1 V), each pair becoming one pixel
+    /// of the mean of its two Ys. False where it does not apply.
+    fn reduce_fused(&self, pixel: Pixel, contiguous: bool, fit: Fit, frame: &mut Frame) -> Result<bool, String> {
+        let (width, height) = (self.width as usize, self.height as usize);
+        let (tw, th) = fit.target(width, height);
+        let (layout, src_w) = match pixel {
+            Pixel::Rgb8 | Pixel::Bgr8 => (PixelType::U8x3, width),
+            Pixel::Rgba8 | Pixel::Bgra8 => (PixelType::U8x4, width),
+            Pixel::Mono8 => (PixelType::U8, width),
+            // A pair per output pixel: only where pairs still outnumber output columns.
+            Pixel::Uyvy | Pixel::Yuyv if width / 2 >= tw => (PixelType::U8x4, width / 2),
+            _ => return Ok(false),
+        };
+        if !contiguous {
+            return Ok(false);
+        }
+        let bytes = src_w * height * layout.size();
+        let reduced = fit::with_scratch(|small| -> Result<(), String> {
+            fit::area(&self.data[..bytes], (src_w, height), layout, (tw, th), small)?;
+            frame.rgb.resize(tw * th * 3, 0);
+            let row = tw * layout.size();
+            for (src, out) in small.chunks_exact(row).zip(frame.rgb.chunks_exact_mut(tw * 3)) {
+                match pixel {
+                    Pixel::Uyvy => {
+                        for (s, o) in src.chunks_exact(4).zip(out.chunks_exact_mut(3)) {
+                            yuv_one(mean(s[1], s[3]), s[0], s[2], o);
+                        }
+                    }
+                    Pixel::Yuyv => {
+                        for (s, o) in src.chunks_exact(4).zip(out.chunks_exact_mut(3)) {
+                            yuv_one(mean(s[0], s[2]), s[1], s[3], o);
+                        }
+                    }
+                    _ => convert_row(pixel, 0, src, out),
+                }
+            }
+            Ok(())
+        });
+        reduced?;
+        (frame.width, frame.height) = (tw, th);
+        Ok(true)
+    }
+}
+
+/// The rounded mean of two samples.
+fn mean(a: u8, b: u8) -> u8 {
+    (u16::from(a) + u16::from(b)).div_ceil(2) as u8
+}
+
+/// One pixel of Y, U, V to RGB, as [`yuv_pair`] converts each of its two.
+fn yuv_one(y: u8, u: u8, v: u8, out: &mut [u8]) {
+    let mut pair = [0u8; 6];
+    yuv_pair(y, y, u, v, &mut pair);
+    out.copy_from_slice(&pair[..3]);
 }
 
 /// Converts one row to RGB8. `hi` is the index of the high byte in a 16-bit sample;
