@@ -450,7 +450,8 @@ pub enum BadFrames {
 #[derive(Debug, Clone, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct RuntimeSection {
-    /// Workers per stage (0: automatic).
+    /// Workers per stage (0: automatic: decoders and CNN workers one per core, the
+    /// others 1).
     #[serde(default)]
     pub decoders: usize,
     #[serde(default)]

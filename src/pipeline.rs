@@ -279,7 +279,9 @@ pub fn run(
             move |_, item: &mut EncodedFrame| {
                 let t = Instant::now();
                 let raw = item.raw.take().expect("source sets raw");
-                decode_for(&raw, &mut item.frame, Some(fit))?;
+                let decoded = decode_for(&raw, &mut item.frame, Some(fit));
+                crate::source::recycle(raw);
+                decoded?;
                 item.times.decode = ms(t);
                 Ok(())
             },

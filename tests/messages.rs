@@ -963,43 +963,9 @@ fn decoded_for(kind: ImageKind, data: &[u8]) -> Frame {
     frame
 }
 
-/// The exact area resize: each output pixel is the mean of the source area it covers,
-/// partly covered source pixels weighted by the part (OpenCV's INTER_AREA).
-fn area_reference(rgb: &[u8], (sw, sh): (usize, usize), (dw, dh): (usize, usize)) -> Vec<f64> {
-    let spans = |n: usize, d: usize| -> Vec<Vec<(usize, f64)>> {
-        let f = n as f64 / d as f64;
-        (0..d)
-            .map(|o| {
-                let (a, b) = (o as f64 * f, (o + 1) as f64 * f);
-                (a.floor() as usize..(b.ceil() as usize).min(n))
-                    .map(|i| (i, ((i + 1) as f64).min(b) - (i as f64).max(a)))
-                    .filter(|&(_, w)| w > 0.0)
-                    .collect()
-            })
-            .collect()
-    };
-    let (xs, ys) = (spans(sw, dw), spans(sh, dh));
-    let mut out = vec![0.0; dw * dh * 3];
-    for (oy, ry) in ys.iter().enumerate() {
-        for (ox, rx) in xs.iter().enumerate() {
-            let mut acc = [0.0f64; 3];
-            let mut total = 0.0;
-            for &(y, wy) in ry {
-                for &(x, wx) in rx {
-                    let p = &rgb[(y * sw + x) * 3..][..3];
-                    for c in 0..3 {
-                        acc[c] += wx * wy * f64::from(p[c]);
-                    }
-                    total += wx * wy;
-                }
-            }
-            for c in 0..3 {
-                out[(oy * dw + ox) * 3 + c] = acc[c] / total;
-            }
-        }
-    }
-    out
-}
+/// The exact area resize (OpenCV's INTER_AREA), written apart from the filters it
+/// measures.
+use camal::source::fit::area_exact as area_reference;
 
 /// Mean and largest absolute difference, in 8-bit levels.
 fn difference(got: &[u8], want: &[f64]) -> (f64, f64) {

@@ -4,20 +4,23 @@ Every figure of camal's own data comes from small frames (the sample drive is 19
 nordland-dev 64x32); real cameras record 1280x720 to 1920x1200. This renders the sample
 drive's night query (tools/make_sample_logs.py: the same procedural street, lamps, shot
 and read noise) at camera resolution, natively (no upscaling: facade texture, window
-grids, trees and noise at every pixel), and writes it as ROS 2 logs with the official
-writer (mcap-ros2-support):
+grids, trees and noise at every pixel), and writes each resolution as two ROS 2 logs
+with the official writer (mcap-ros2-support):
 
   OUT/query-1080p-jpeg.mcap   sensor_msgs/msg/CompressedImage, 1920x1080 JPEG, quality 90
                               (Pillow/libjpeg, 4:2:0, as camera drivers and
-                              compressed_image_transport write: about 500 KB a frame)
-  OUT/query-720p-bgr8.mcap    sensor_msgs/msg/Image, 1280x720 bgr8 (2.7 MB a frame),
-                              rendered at 720p
+                              compressed_image_transport write): about 500 KB a frame
+  OUT/query-1080p-bgr8.mcap   sensor_msgs/msg/Image, 1920x1080 bgr8: 6.2 MB a frame
+  OUT/query-720p-jpeg.mcap    the same at 1280x720 (rendered at 720p): about 250 KB
+  OUT/query-720p-bgr8.mcap    2.7 MB a frame
 
-Both at 30 Hz, FRAMES frames each (query frames 0.. of the sample drive), in zstd-compressed
-chunks with CRCs (the official writer's defaults; --uncompressed writes plain chunks, as
-rosbag2's "fastwrite" profile does, for the cost of the log alone). Deterministic:
-the same seeds as the sample drive. About 1.5 s a 1080p frame and 0.7 s a 720p frame to
-render, so the default 90 frames take about 3.5 minutes on one core.
+All at 30 Hz, FRAMES frames each (query frames 0.. of the sample drive), in
+zstd-compressed chunks with CRCs: the official writers' defaults (rosbag2's MCAP plugin
+too, unless a profile says otherwise). --uncompressed writes plain chunks, as rosbag2's
+"fastwrite" profile does (names end in -plain), to measure the decoding apart from the
+log's own decompression. Deterministic: the same seeds as the sample drive. About 1.5 s
+to render a 1080p frame and 0.7 s a 720p one, so the default 90 frames take about 4
+minutes on one core.
 
 Usage: python3 tools/make_hd_logs.py OUT [--frames 90] [--uncompressed] [--only 1080p|720p]
 """
@@ -90,33 +93,28 @@ def main():
     ap.add_argument("--uncompressed", action="store_true", help="plain chunks (file names end in -plain)")
     ap.add_argument("--only", choices=["1080p", "720p"])
     args = ap.parse_args()
-    suffix = "-plain" if args.uncompressed else ""
     os.makedirs(args.out, exist_ok=True)
     wd = sample.build_world(np.random.default_rng(sample.SEED))
 
-    sizes = []
-
-    def jpegs():
-        for arr in frames(wd, args.frames, 1920, 1080):
+    suffix = "-plain" if args.uncompressed else ""
+    for name, (w, h) in (("1080p", (1920, 1080)), ("720p", (1280, 720))):
+        if args.only not in (None, name):
+            continue
+        rendered = list(frames(wd, args.frames, w, h))
+        jpegs = []
+        for arr in rendered:
             buf = io.BytesIO()
             Image.fromarray(arr, "RGB").save(buf, format="JPEG", quality=90)
-            sizes.append(len(buf.getvalue()))
-            yield {"format": "jpeg", "data": buf.getvalue()}
-
-    if args.only != "720p":
-        path = os.path.join(args.out, f"query-1080p-jpeg{suffix}.mcap")
-        write(path, jpegs(), "sensor_msgs/msg/CompressedImage", sample.COMPRESSED_IMAGE_MSGDEF, not args.uncompressed)
-        print(f"{path}: {args.frames} frames 1920x1080 JPEG q90, {np.mean(sizes) / 1024:.0f} KB a frame")
-
-    def raw():
-        for arr in frames(wd, args.frames, 1280, 720):
-            yield {"height": 720, "width": 1280, "encoding": "bgr8", "is_bigendian": 0, "step": 1280 * 3,
-                   "data": np.ascontiguousarray(arr[:, :, ::-1]).tobytes()}
-
-    if args.only != "1080p":
-        path = os.path.join(args.out, f"query-720p-bgr8{suffix}.mcap")
-        write(path, raw(), "sensor_msgs/msg/Image", IMAGE_MSGDEF, not args.uncompressed)
-        print(f"{path}: {args.frames} frames 1280x720 bgr8")
+            jpegs.append(buf.getvalue())
+        path = os.path.join(args.out, f"query-{name}-jpeg{suffix}.mcap")
+        write(path, ({"format": "jpeg", "data": j} for j in jpegs), "sensor_msgs/msg/CompressedImage",
+              sample.COMPRESSED_IMAGE_MSGDEF, not args.uncompressed)
+        print(f"{path}: {args.frames} frames {w}x{h} JPEG q90, {np.mean([len(j) for j in jpegs]) / 1024:.0f} KB a frame")
+        raw = ({"height": h, "width": w, "encoding": "bgr8", "is_bigendian": 0, "step": w * 3,
+                "data": np.ascontiguousarray(arr[:, :, ::-1]).tobytes()} for arr in rendered)
+        path = os.path.join(args.out, f"query-{name}-bgr8{suffix}.mcap")
+        write(path, raw, "sensor_msgs/msg/Image", IMAGE_MSGDEF, not args.uncompressed)
+        print(f"{path}: {args.frames} frames {w}x{h} bgr8")
 
 
 if __name__ == "__main__":

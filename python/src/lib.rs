@@ -270,6 +270,7 @@ impl Pipeline {
                 times: Vec::new(),
                 renderer: AttentionRenderer::new(),
                 attention: Vec::new(),
+                reduced: Vec::new(),
             }),
         })
     }
@@ -309,6 +310,8 @@ struct EncoderState {
     renderer: AttentionRenderer,
     /// The last call's attention heatmaps (JPEG), when asked for.
     attention: Vec<Vec<u8>>,
+    /// A camera-size frame reduced for the CNN's input.
+    reduced: Vec<u8>,
 }
 
 impl EncoderState {
@@ -323,9 +326,20 @@ impl EncoderState {
         self.vlad.resize(frames.len() * d, 0.0);
         self.times.clear();
         self.attention.clear();
+        let input = &self.stages.spec().input;
+        let fit = camal::source::Fit { width: input.width, height: input.height };
         for (f, out) in frames.iter().zip(self.vlad.chunks_mut(d)) {
             let mut times = FrameTimes::default();
-            self.stages.encode(&f.rgb, f.width, f.height, &self.codebook, out, &mut times);
+            // A camera-size frame is reduced as the CLI's decode stage reduces it, so the
+            // descriptors are the CLI's (a frame at most twice the input is used as is).
+            let (rgb, w, h) = if fit.reduces(f.width, f.height) {
+                let (w, h) = camal::source::fit::reduce(&f.rgb, (f.width, f.height), fit, &mut self.reduced)
+                    .map_err(|reason| camal::Error::Image { path: "frame".into(), reason })?;
+                (&self.reduced[..], w, h)
+            } else {
+                (&f.rgb[..], f.width, f.height)
+            };
+            self.stages.encode(rgb, w, h, &self.codebook, out, &mut times);
             self.times.extend([times.cnn, times.regions, times.vlad]);
             if attention {
                 let layers: Vec<_> = self.stages.layer_regions().iter().collect();

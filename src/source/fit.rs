@@ -123,6 +123,21 @@ pub(super) fn reduce_rgb(rgb: &mut Vec<u8>, (w, h): (usize, usize), fit: Fit) ->
     })
 }
 
+/// Reduces the RGB8 `w x h` image `rgb` towards `fit` into `out`, as the decode stage
+/// reduces a raw image (the antialiasing filter to [`Fit::target`]); returns the size of
+/// `out`, which is a copy of `rgb` where the image is at most twice the input. For
+/// callers that bring decoded pixels of their own (the Python bindings' encoder), so
+/// that a camera-size frame gets the CLI's numerics.
+pub fn reduce(rgb: &[u8], (w, h): (usize, usize), fit: Fit, out: &mut Vec<u8>) -> Result<(usize, usize), String> {
+    let target = fit.target(w, h);
+    if target == (w, h) {
+        out.clear();
+        out.extend_from_slice(&rgb[..w * h * 3]);
+        return Ok(target);
+    }
+    area(&rgb[..w * h * 3], (w, h), PixelType::U8x3, target, out).map(|()| target)
+}
+
 /// With the thread's scratch buffer.
 pub(super) fn with_scratch<T>(f: impl FnOnce(&mut Vec<u8>) -> T) -> T {
     SCRATCH.with_borrow_mut(f)
@@ -153,6 +168,45 @@ pub(super) fn jpeg_scaled(data: &[u8], denominator: usize, out: &mut Vec<u8>) ->
         tj.decompress(data, image).map_err(|e| e.to_string())?;
         Ok((w, h))
     })
+}
+
+/// The exact area resize of an RGB8 image: each output pixel the mean of the source area
+/// it covers, partly covered pixels weighted by the part (OpenCV's INTER_AREA). Slow and
+/// allocating: the reference that the filters are measured against (tests/messages.rs,
+/// examples/hd_descriptors.rs), not a pipeline step.
+pub fn area_exact(rgb: &[u8], (sw, sh): (usize, usize), (dw, dh): (usize, usize)) -> Vec<f64> {
+    let spans = |n: usize, d: usize| -> Vec<Vec<(usize, f64)>> {
+        let f = n as f64 / d as f64;
+        (0..d)
+            .map(|o| {
+                let (a, b) = (o as f64 * f, (o + 1) as f64 * f);
+                (a.floor() as usize..(b.ceil() as usize).min(n))
+                    .map(|i| (i, ((i + 1) as f64).min(b) - (i as f64).max(a)))
+                    .filter(|&(_, w)| w > 0.0)
+                    .collect()
+            })
+            .collect()
+    };
+    let (xs, ys) = (spans(sw, dw), spans(sh, dh));
+    let mut out = vec![0.0; dw * dh * 3];
+    for (oy, ry) in ys.iter().enumerate() {
+        for (ox, rx) in xs.iter().enumerate() {
+            let (mut acc, mut total) = ([0.0f64; 3], 0.0);
+            for &(y, wy) in ry {
+                for &(x, wx) in rx {
+                    let p = &rgb[(y * sw + x) * 3..][..3];
+                    for (a, &v) in acc.iter_mut().zip(p) {
+                        *a += wx * wy * f64::from(v);
+                    }
+                    total += wx * wy;
+                }
+            }
+            for (o, a) in out[(oy * dw + ox) * 3..][..3].iter_mut().zip(acc) {
+                *o = a / total;
+            }
+        }
+    }
+    out
 }
 
 #[cfg(test)]

@@ -87,6 +87,16 @@ pub struct McapLog {
     /// Chunks skipped because they failed their CRC or did not decompress: which one,
     /// its time range and message count, and why.
     damaged: std::sync::Mutex<Vec<String>>,
+    /// The decompressed chunk being read, and the zstd context: kept from chunk to
+    /// chunk, since a fresh multi-megabyte buffer for each chunk of camera-size raw
+    /// frames cost more in page faults than the decompression itself.
+    chunk: std::sync::Mutex<ChunkBuffer>,
+}
+
+#[derive(Default)]
+struct ChunkBuffer {
+    zstd: Option<zstd::bulk::Decompressor<'static>>,
+    data: Vec<u8>,
 }
 
 fn log_err(path: &Path, reason: impl std::fmt::Display) -> Error {
@@ -141,6 +151,7 @@ impl McapLog {
             summary,
             summary_problem,
             damaged: Default::default(),
+            chunk: Default::default(),
             channels: Vec::new(),
             selected: BTreeMap::new(),
             selection: Selection { every: 1, ..Default::default() },
@@ -358,7 +369,19 @@ impl McapLog {
         visit: &mut dyn FnMut(&mcap::Message<'_>) -> bool,
         lost: &mut dyn FnMut(u16, u64) -> bool,
     ) -> Result<bool> {
-        let data = match verified_chunk(&self.map, c) {
+        // A walk inside another walk of the same log (none today) gets a buffer of its
+        // own rather than waiting for its caller's.
+        let mut own = ChunkBuffer::default();
+        let mut kept = match self.chunk.try_lock() {
+            Ok(guard) => Some(guard),
+            Err(std::sync::TryLockError::Poisoned(p)) => Some(p.into_inner()),
+            Err(std::sync::TryLockError::WouldBlock) => None,
+        };
+        let buffer = match kept.as_deref_mut() {
+            Some(b) => b,
+            None => &mut own,
+        };
+        let data = match verified_chunk(&self.map, c, buffer) {
             Ok(d) => d,
             Err(why) => {
                 // The chunk's message indexes (outside it, in the data section) say
@@ -388,7 +411,7 @@ impl McapLog {
             }
         };
         let bad = |e: mcap::McapError| Error::Log { path: self.path.clone(), reason: e.to_string() };
-        for record in mcap::read::LinearReader::sans_magic(&data) {
+        for record in mcap::read::LinearReader::sans_magic(data) {
             if let mcap::records::Record::Message { header, data } = record.map_err(bad)? {
                 let Some(channel) = s.channels.get(&header.channel_id) else {
                     return Err(bad(mcap::McapError::UnknownChannel(header.sequence, header.channel_id)));
@@ -587,7 +610,7 @@ impl FrameSource for McapLog {
                 name,
                 payload: Payload::Message {
                     kind,
-                    data: m.data.to_vec(),
+                    data: super::payload(&m.data),
                     log: self.arc_path.clone(),
                     log_time: m.log_time,
                     use_header_stamp: header,
@@ -664,7 +687,11 @@ fn summary_crc_problem(map: &[u8]) -> Option<String> {
 
 /// The uncompressed records of the chunk that `c` indexes, after checking its CRC (when
 /// the writer recorded one), or why it cannot be used.
-fn verified_chunk<'a>(map: &'a [u8], c: &mcap::records::ChunkIndex) -> std::result::Result<Cow<'a, [u8]>, String> {
+fn verified_chunk<'a>(
+    map: &'a [u8],
+    c: &mcap::records::ChunkIndex,
+    buffer: &'a mut ChunkBuffer,
+) -> std::result::Result<&'a [u8], String> {
     let start = c.chunk_start_offset as usize;
     let end = start
         .checked_add(c.chunk_length as usize)
@@ -681,14 +708,28 @@ fn verified_chunk<'a>(map: &'a [u8], c: &mcap::records::ChunkIndex) -> std::resu
     if size > MAX_CHUNK {
         return Err(format!("it claims {size} bytes uncompressed"));
     }
-    let raw: Cow<'a, [u8]> = match (header.compression.as_str(), data) {
-        ("", d) => d,
-        ("zstd", d) => Cow::Owned(zstd::bulk::decompress(&d, size).map_err(|e| format!("zstd: {e}"))?),
+    let ChunkBuffer { zstd, data: out } = buffer;
+    let raw: &'a [u8] = match (header.compression.as_str(), data) {
+        ("", Cow::Borrowed(d)) => d,
+        ("", Cow::Owned(d)) => {
+            *out = d;
+            out
+        }
+        ("zstd", d) => {
+            let dctx = match zstd {
+                Some(z) => z,
+                None => zstd.insert(zstd::bulk::Decompressor::new().map_err(|e| format!("zstd: {e}"))?),
+            };
+            out.clear();
+            out.reserve(size);
+            dctx.decompress_to_buffer(&d, out).map_err(|e| format!("zstd: {e}"))?;
+            out
+        }
         ("lz4", d) => {
-            let mut out = Vec::with_capacity(size);
-            std::io::Read::read_to_end(&mut lz4::Decoder::new(&d[..]).map_err(|e| format!("lz4: {e}"))?, &mut out)
+            out.clear();
+            std::io::Read::read_to_end(&mut lz4::Decoder::new(&d[..]).map_err(|e| format!("lz4: {e}"))?, out)
                 .map_err(|e| format!("lz4: {e}"))?;
-            Cow::Owned(out)
+            out
         }
         (other, _) => return Err(format!("unknown compression {other:?}")),
     };
@@ -696,7 +737,7 @@ fn verified_chunk<'a>(map: &'a [u8], c: &mcap::records::ChunkIndex) -> std::resu
         return Err(format!("it decompresses to {} bytes, its header says {size}", raw.len()));
     }
     if header.uncompressed_crc != 0 {
-        let crc = crc32fast::hash(&raw);
+        let crc = crc32fast::hash(raw);
         if crc != header.uncompressed_crc {
             return Err(format!("CRC {crc:08x} where the chunk says {:08x}", header.uncompressed_crc));
         }

@@ -92,6 +92,31 @@ pub trait FrameSource: Sync {
     }
 }
 
+/// Message buffers the decode stage has finished with, for the source to fill again: a
+/// camera-size raw frame is megabytes, and a fresh allocation for each frame cost its
+/// page faults, more than reading it. Bounded: about the frames a pipeline has in
+/// flight.
+static PAYLOADS: std::sync::Mutex<Vec<Vec<u8>>> = std::sync::Mutex::new(Vec::new());
+const PAYLOADS_KEPT: usize = 16;
+
+/// A copy of a message's bytes, in a recycled buffer where one is free.
+fn payload(bytes: &[u8]) -> Vec<u8> {
+    let mut v = PAYLOADS.lock().unwrap_or_else(|p| p.into_inner()).pop().unwrap_or_default();
+    v.clear();
+    v.extend_from_slice(bytes);
+    v
+}
+
+/// Hands a decoded frame's message buffer back for the source to reuse.
+pub fn recycle(raw: RawFrame) {
+    if let Payload::Message { data, .. } = raw.payload {
+        let mut kept = PAYLOADS.lock().unwrap_or_else(|p| p.into_inner());
+        if kept.len() < PAYLOADS_KEPT && data.capacity() > 0 {
+            kept.push(data);
+        }
+    }
+}
+
 /// The order in which the CLI reads frames known only by their stamps and names (rows
 /// that a distributed reader returned in no particular order): by log time, ties by
 /// name, as a log written in time order streams them; an image folder's frames (no

@@ -21,6 +21,11 @@ impl Drop for BenchInput {
 }
 
 impl BenchInput {
+    /// Frames made up here, not a drive.
+    pub(super) fn is_generated(&self) -> bool {
+        self.generated
+    }
+
     /// `log` if given, else the checkout's `sample_logs/query.mcap`, else 120 generated
     /// frames.
     pub(super) fn find(log: Option<&Path>) -> Result<BenchInput> {

@@ -38,7 +38,7 @@ pub(crate) use machine::peak_rss_mib;
 pub(crate) use model::ModelBench;
 pub(crate) use report::table;
 pub(crate) use sequence::SequenceBench;
-pub(crate) use stream::StreamBench;
+pub(crate) use stream::{StreamBench, VersusSample};
 
 /// Median, min and max of a sample, in milliseconds.
 #[derive(Debug, Clone, Copy, Serialize, Default)]
@@ -115,11 +115,17 @@ pub(crate) struct Bench {
     pub frame_costs: FrameBench,
     /// The streaming pipeline in each CNN mode, throughput first.
     pub stream: Vec<StreamBench>,
+    /// `--log` streamed in turns with the sample drive (when it is another log).
+    pub versus_sample: Option<VersusSample>,
     /// The sequence stage (M_s) at R = 1622 and R = 100,000.
     pub sequence: Vec<SequenceBench>,
     /// Synthetic large maps (`--large-map`), one entry per size.
     pub large_map: Vec<LargeMapBench>,
     pub peak_rss_mib: f64,
+}
+
+fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
+    matches!((std::fs::canonicalize(a), std::fs::canonicalize(b)), (Ok(x), Ok(y)) if x == y)
 }
 
 /// Runs the command.
@@ -181,6 +187,17 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             stream.push(bench_stream(&input.path, spec.clone(), mode, Options::new(mode, [0; 5], false), 128)?);
         }
     }
+    // A log of the user's own against the sample drive, in turns: its frames/s as a
+    // share of the sample's, which these noisy shared machines keep where they do not
+    // keep the frames/s themselves.
+    let mut versus_sample = None;
+    if let (Some(log), false) = (&args.log, args.no_stream) {
+        let sample = input::BenchInput::find(None)?;
+        if !sample.is_generated() && !same_file(log, &sample.path) {
+            eprintln!("the log against the sample drive, in turns ...");
+            versus_sample = Some(stream::versus_sample(log, &sample.path, spec.clone(), if quick { 3 } else { 5 })?);
+        }
+    }
     eprintln!("sequence stage ...");
     let (m_m, t_e) = (models[0].m_m_single.median, models[0].t_e.median);
     let sequence = [1622, 100_000].iter().map(|&r| sequence::bench_sequence(r, m_m, t_e, quick)).collect();
@@ -198,6 +215,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         models,
         frame_costs,
         stream,
+        versus_sample,
         sequence,
         large_map,
         peak_rss_mib: peak_rss_mib(),

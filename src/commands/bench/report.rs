@@ -105,6 +105,20 @@ pub(crate) fn table(b: &Bench) -> String {
             st.stage_ms.iter().map(|(k, v)| format!("{k} {v:.2} ms x{}", st.workers[k])).collect();
         s += &format!("  stages: {}; {:.2} of {} cores busy\n", stages.join(", "), st.cores_busy, b.cores);
     }
+    if let Some(v) = &b.versus_sample {
+        let list = |x: &[f64]| x.iter().map(|f| format!("{f:.1}")).collect::<Vec<_>>().join(", ");
+        s += &format!(
+            "\nthe log against the sample drive ({}), streamed in turns: {:.2} of its frames/s (median of {} turns; log {} frames/s, sample {}); CPU per frame: log {} ms, sample {} ms, so {:.2} of its frames/s where the cores are the stream's alone\n",
+            v.sample,
+            v.ratio,
+            v.log_frames_per_second.len(),
+            list(&v.log_frames_per_second),
+            list(&v.sample_frames_per_second),
+            list(&v.log_cpu_ms_per_frame),
+            list(&v.sample_cpu_ms_per_frame),
+            v.cpu_ratio
+        );
+    }
     for q in &b.sequence {
         s += &format!(
             "\nsequence stage (lag {}) at R = {}: M_s {:.3} ms/query ({:.3}..{:.3}) = {:.1}% of M_m x R, {:.1}% of M_q",

@@ -109,3 +109,58 @@ pub(super) fn bench_stream(
         cores_busy: if stats.wall_s > 0.0 { cpu_s / stats.wall_s } else { 0.0 },
     })
 }
+
+/// The log against the sample drive, streamed in turns in the same run (throughput
+/// mode): on a shared machine the other tenants' load moves both alike, and the ratio
+/// is what stays.
+#[derive(Debug, Serialize)]
+pub(crate) struct VersusSample {
+    pub sample: String,
+    /// Frames per second of the sample drive and of the log, turn by turn.
+    pub sample_frames_per_second: Vec<f64>,
+    pub log_frames_per_second: Vec<f64>,
+    /// The median over turns of log / sample.
+    pub ratio: f64,
+    /// CPU milliseconds (all threads) per frame, turn by turn: what the stream costs,
+    /// whatever share of the cores the machine's other tenants leave it.
+    pub sample_cpu_ms_per_frame: Vec<f64>,
+    pub log_cpu_ms_per_frame: Vec<f64>,
+    /// The median over turns of sample / log CPU per frame: the log's frames/s as a
+    /// share of the sample's where the pipeline keeps every core busy.
+    pub cpu_ratio: f64,
+}
+
+pub(super) fn versus_sample(
+    path: &Path,
+    sample: &Path,
+    spec: Arc<EncoderNetwork>,
+    turns: usize,
+) -> Result<VersusSample> {
+    let opts = Options::new(CnnMode::Throughput, [0; 5], false);
+    let (mut s, mut l, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut sc, mut lc, mut cpu_ratios) = (Vec::new(), Vec::new(), Vec::new());
+    let cpu_ms =
+        |b: &StreamBench| if b.frames_per_second > 0.0 { 1e3 * b.cores_busy / b.frames_per_second } else { 0.0 };
+    for _ in 0..turns {
+        let a = bench_stream(sample, spec.clone(), CnnMode::Throughput, opts, 128)?;
+        let b = bench_stream(path, spec.clone(), CnnMode::Throughput, opts, 128)?;
+        s.push(a.frames_per_second);
+        l.push(b.frames_per_second);
+        ratios.push(if a.frames_per_second > 0.0 { b.frames_per_second / a.frames_per_second } else { 0.0 });
+        let (ca, cb) = (cpu_ms(&a), cpu_ms(&b));
+        sc.push(ca);
+        lc.push(cb);
+        cpu_ratios.push(if cb > 0.0 { ca / cb } else { 0.0 });
+    }
+    ratios.sort_by(f64::total_cmp);
+    cpu_ratios.sort_by(f64::total_cmp);
+    Ok(VersusSample {
+        sample: sample.display().to_string(),
+        sample_frames_per_second: s,
+        log_frames_per_second: l,
+        ratio: crate::timing::median(&ratios),
+        sample_cpu_ms_per_frame: sc,
+        log_cpu_ms_per_frame: lc,
+        cpu_ratio: crate::timing::median(&cpu_ratios),
+    })
+}
