@@ -123,6 +123,27 @@ fn help_explains_every_command() {
     }
 }
 
+/// `--log` of another drive: streamed in turns with the sample drive, its frames/s as a
+/// share of the sample's, and the CPU per frame of each (structure, not speed).
+#[test]
+fn bench_compares_a_log_with_the_sample_drive_in_turns() {
+    let run = camal()
+        .args(["bench", "--quick", "--frames", "3", "--json", "--log", "sample_logs/reference.mcap"])
+        .current_dir(repo())
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let b: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let v = &b["versus_sample"];
+    assert!(v["sample"].as_str().unwrap().ends_with("sample_logs/query.mcap"), "{v}");
+    for k in ["sample_frames_per_second", "log_frames_per_second", "sample_cpu_ms_per_frame", "log_cpu_ms_per_frame"] {
+        let turns = v[k].as_array().unwrap();
+        assert!(turns.len() == 3 && turns.iter().all(|t| t.as_f64().unwrap() > 0.0), "{k}: {v}");
+    }
+    assert!(v["ratio"].as_f64().unwrap() > 0.0 && v["cpu_ratio"].as_f64().unwrap() > 0.0, "{v}");
+    assert!(b["stream"].as_array().unwrap().iter().all(|s| s["cores_busy"].as_f64().unwrap() > 0.0), "{b}");
+}
+
 #[test]
 fn bench_reports_every_stage_of_both_models_as_json() {
     // Structure, not speed: each figure is there, positive and consistent (min <=
@@ -150,6 +171,14 @@ fn bench_reports_every_stage_of_both_models_as_json() {
         }
     }
     assert!(b["sgemm_gflops"].as_f64().unwrap() > 0.0);
+    // What the log's frames cost before the CNN: the sample's are small, so decoded as
+    // they are (192x144 both ways).
+    let f = &b["frame_costs"];
+    assert_eq!((f["source"].as_str(), f["decoded"].as_str()), (Some("192x144"), Some("192x144")), "{f}");
+    for k in ["decode_ms", "full_decode_ms", "resize_ms", "full_resize_ms"] {
+        assert!(f[k]["median"].as_f64().unwrap() > 0.0, "{k}: {f}");
+    }
+    assert!(b["versus_sample"].is_null(), "no --log: nothing to compare");
 
     // The probe alone, as tools/peer_bench.py asks for it between its rounds.
     let run = camal().args(["bench", "--core-round-trip", "--json"]).output().unwrap();

@@ -259,9 +259,13 @@ impl RerunRecordings {
             let mut refs = References::default();
             let mut err = None;
             let mut failed = None;
+            // Thumbnails are at most 320 pixels wide: a camera-size reference frame is
+            // decoded for that (a DCT-scaled JPEG, a reduced raw image), at a fraction of
+            // a full decode; smaller frames decode as they are.
+            let thumbnail = source::Fit { width: 320, height: 320 };
             reference.stream(&|_| true, &mut |raw| {
                 let mut f = source::Frame::default();
-                let pushed = match source::decode(&raw, &mut f) {
+                let pushed = match source::decode_for(&raw, &mut f, Some(thumbnail)) {
                     Ok(()) => refs.push(Some(&f)),
                     Err(e) => {
                         // Keep indices aligned with the traverse; the frame has no picture.

@@ -1,12 +1,14 @@
 //! Decoding for the size the model needs. A camera frame (720p to 1200p) is four to
-//! thirty times the pixels of the CNN's input, and decoding it whole and resizing it
-//! with the CNN's bilinear resize costs more than the CNN and aliases (the bilinear
-//! resize reads only the 2x2 pixels around each output pixel).
+//! thirty times the pixels of the CNN's input; decoded whole, a 1080p JPEG costs about
+//! what the CNN costs, and the CNN's bilinear resize of it aliases (it reads only the
+//! 2x2 pixels around each output pixel: the region features moved 5-6%, the descriptors
+//! 16-18%, against an exact area resize; docs/performance.md).
 //!
 //! So a frame more than twice the input in a direction is reduced while it is decoded:
 //! - a JPEG is decoded in the DCT domain at the smallest of 1/4 and 1/2 that still
-//!   covers the input (libjpeg-turbo's scaled decoding: the IDCT of fewer coefficients,
-//!   an area average, several times cheaper than a full decode);
+//!   covers the input (libjpeg-turbo's scaled decoding: the IDCT of the lowest
+//!   coefficients, a local average; the Huffman decoding, most of the cost, stays, so
+//!   a 1080p frame takes 0.6-0.8 of a full decode, and no full-size image is made);
 //! - what is still more than twice the input goes through an antialiasing filter
 //!   (`fast_image_resize`'s tent convolution, SIMD) to the least size that covers the
 //!   input, aspect ratio kept;
