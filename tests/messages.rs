@@ -195,6 +195,12 @@ fn compressed_in_every_kind(format: &str, data: &[u8]) -> Vec<(ImageKind, Vec<u8
     ]
 }
 
+/// Every pixel-packed encoding (all but YUV 4:2:2), as `pack` writes them.
+const PACKED_ENCODINGS: [&str; 14] = [
+    "rgb8", "bgr8", "8UC3", "rgba8", "bgra8", "8UC4", "mono8", "8UC1", "mono16", "16UC1", "rgb16", "bgr16", "rgba16",
+    "bgra16",
+];
+
 /// A test pattern where neighbouring pixels and channels all differ.
 fn pattern(w: usize, h: usize) -> Vec<u8> {
     let mut rgb = Vec::with_capacity(w * h * 3);
@@ -445,10 +451,7 @@ fn ros2_image_every_alignment_phase_both_byte_orders() {
 fn raw_encodings_decode_exactly_in_every_kind() {
     let (w, h) = (7, 4);
     let rgb = pattern(w, h);
-    let encodings = [
-        "rgb8", "bgr8", "8UC3", "rgba8", "bgra8", "8UC4", "mono8", "8UC1", "mono16", "16UC1", "rgb16", "bgr16",
-        "rgba16", "bgra16",
-    ];
+    let encodings = PACKED_ENCODINGS;
     for encoding in encodings {
         let row = w * bytes_per_pixel(encoding);
         for big in [false, true] {
@@ -1008,10 +1011,7 @@ fn large_raw_images_in_every_encoding_are_reduced_as_an_exact_area_resize_of_the
     let rgb = scene(w, h);
     let target = FIT.target(w, h);
     assert_eq!(target, (398, 224));
-    let encodings = [
-        "rgb8", "bgr8", "8UC3", "rgba8", "bgra8", "8UC4", "mono8", "8UC1", "mono16", "16UC1", "rgb16", "bgr16",
-        "rgba16", "bgra16",
-    ];
+    let encodings = PACKED_ENCODINGS;
     for encoding in encodings {
         let row = w * bytes_per_pixel(encoding);
         for (step, big) in [(row, false), (row + 8, true)] {

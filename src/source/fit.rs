@@ -145,6 +145,19 @@ pub(super) fn with_scratch<T>(f: impl FnOnce(&mut Vec<u8>) -> T) -> T {
     SCRATCH.with_borrow_mut(f)
 }
 
+/// A JPEG's size from its header (libjpeg-turbo's, which allocates nothing), as stored
+/// (before any EXIF orientation); None where the header does not read.
+pub(super) fn jpeg_size(data: &[u8]) -> Option<(usize, usize)> {
+    TURBO.with_borrow_mut(|slot| {
+        let tj = match slot {
+            Some(tj) => tj,
+            None => slot.insert(turbojpeg::Decompressor::new().ok()?),
+        };
+        tj.set_scaling_factor(turbojpeg::ScalingFactor::ONE).ok()?;
+        tj.read_header(data).ok().map(|h| (h.width, h.height))
+    })
+}
+
 /// Decodes a JPEG at 1/`denominator` of its size (libjpeg-turbo's DCT scaling) into
 /// `out` as RGB8; returns the decoded size. Any error or warning of libjpeg-turbo is an
 /// `Err`: the caller then decodes the frame as a small one, which reports a damaged

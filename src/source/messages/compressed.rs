@@ -56,7 +56,13 @@ fn jpeg_scaled(format: &str, data: &[u8], frame: &mut Frame, fit: Fit) -> Result
     if compressed_format(format, data)? != ImageFormat::Jpeg {
         return Ok(false);
     }
-    // The header alone: the size, and the EXIF orientation that says which way is up.
+    // Most frames are small: a look at the header, allocating nothing, sends them on to
+    // the full decode, before the image decoder's setup (which copies the data) is paid.
+    let Some((w0, h0)) = fit::jpeg_size(data) else { return Ok(false) };
+    if !fit.reduces(w0, h0) && !fit.reduces(h0, w0) {
+        return Ok(false);
+    }
+    // The header again: the EXIF orientation that says which way is up.
     let Ok(mut decoder) = ImageReader::with_format(Cursor::new(data), ImageFormat::Jpeg).into_decoder() else {
         return Ok(false);
     };
