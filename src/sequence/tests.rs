@@ -135,42 +135,86 @@ fn defaults_validate_and_bad_values_name_their_key() {
     }
 }
 
+/// Makes slot `s` support every place with states `a` (place-major), background `bg`
+/// and off-map mass `off`, with neutral evidence.
+fn set_slot(m: &mut SequenceMatcher, s: usize, a: &[f32], bg: f32, off: f32) {
+    let (r, nv) = (m.r, m.nv);
+    let slot = &mut m.slots[s];
+    slot.clear();
+    for j in 0..r {
+        slot.places.push(j as u32);
+        slot.pos[j] = j as u32 + 1;
+    }
+    slot.a = a.to_vec();
+    slot.lik = vec![1.0; r];
+    slot.bg = vec![bg; nv];
+    slot.off = off;
+    slot.l_bg = 1.0;
+    slot.l_off = 1.0;
+    slot.weight = 1.0;
+    slot.speed_lik = vec![1.0; nv];
+}
+
 /// The backward step must be the exact transpose of the (stochastic) forward step,
-/// or the smoothed posteriors are wrong.
+/// or the smoothed posteriors are wrong: checked state by state on a map of two drives,
+/// and the motion never crosses from one drive into the other.
 #[test]
 fn transition_is_stochastic_and_backward_is_its_transpose() {
     let r = 9;
     let p = SequenceParams { speeds: vec![0.0, 0.5, 1.0, 2.5, 12.0], back: 0.05, ..Default::default() };
     // Without odometry (each speed state its own move) and with it (all move by it).
     for moved in [f32::NAN, 1.37, 0.0] {
-        let mut m = SequenceMatcher::new(&p, r, 3);
-        m.moved[0] = moved;
-        let n = m.nv * r;
-        let mut t = vec![vec![0.0f64; n + 1]; n + 1]; // t[to][from]
-        let (mut pred, mut tmp, mut tot) = (vec![0.0; n], vec![0.0; n], vec![0.0; r]);
-        for from in 0..=n {
-            let mut a = vec![0.0f32; n];
-            let off = if from == n { 1.0 } else { 0.0 };
-            if from < n {
-                a[from] = 1.0;
+        for drives in [vec![], vec![4]] {
+            let mut m = SequenceMatcher::new(&p, r, 3).with_drives(&drives);
+            let nv = m.nv;
+            let n = nv * r;
+            let mut t = vec![vec![0.0f64; n + 1]; n + 1]; // t[to][from]
+            for from in 0..=n {
+                let mut a = vec![0.0f32; n];
+                let off = if from == n { 1.0 } else { 0.0 };
+                if from < n {
+                    a[from] = 1.0;
+                }
+                set_slot(&mut m, 0, &a, 0.0, off);
+                let mut slot = std::mem::take(&mut m.slots[1]);
+                slot.clear();
+                slot.moved = moved;
+                let (pred_bg, po) = m.predict(&mut slot, 0);
+                for to in 0..n {
+                    let (j, v) = (to / nv, to % nv);
+                    t[to][from] = slot.idx(j).map_or(pred_bg[v], |k| m.pred[k * nv + v]) as f64;
+                }
+                t[n][from] = po as f64;
+                m.slots[1] = slot;
+                let col: f64 = (0..=n).map(|to| t[to][from]).sum();
+                assert!((col - 1.0).abs() < 1e-5, "moved {moved}: column {from} sums to {col}");
+                if from < n && drives == [4] {
+                    let (j, v) = (from / nv, from % nv);
+                    let moved_out = (0..n).filter(|&to| t[to][from] > 1e-6 && ((to / nv) < 4) != (j < 4)).count();
+                    // Only the uniform jump reaches the other drive.
+                    let jump = p.jump as f64 / n as f64 * 1.01;
+                    let across = (0..n).filter(|&to| ((to / nv) < 4) != (j < 4)).map(|to| t[to][from]).fold(0.0, f64::max);
+                    assert!(across <= jump, "state ({j}, {v}) moves {across} into the other drive ({moved_out} states)");
+                }
             }
-            let po = m.predict(0, &a, off, &mut pred, &mut tmp, &mut tot);
-            for to in 0..n {
-                t[to][from] = pred[to] as f64;
+            let mut rng = Rng(7);
+            let y: Vec<f32> = (0..n).map(|_| rng.uniform() as f32).collect();
+            let yo = 0.3f32;
+            set_slot(&mut m, 0, &vec![1.0; n], 1.0, 1.0);
+            set_slot(&mut m, 1, &vec![1.0; n], 1.0, 1.0);
+            m.slots[1].moved = moved;
+            m.beta = y.clone();
+            let mut bg = vec![0.0f32; nv];
+            let bo = m.back_through(1, 0, &mut bg, yo);
+            // back_through rescales by the largest entry: compare up to that factor.
+            let want: Vec<f64> = (0..=n)
+                .map(|from| (0..n).map(|to| t[to][from] * y[to] as f64).sum::<f64>() + t[n][from] * yo as f64)
+                .collect();
+            let scale = want.iter().fold(0.0f64, |a, &b| a.max(b));
+            for from in 0..=n {
+                let got = if from < n { m.beta[from] } else { bo } as f64 * scale;
+                assert!((want[from] - got).abs() < 1e-5, "moved {moved}: state {from}: {got} vs {}", want[from]);
             }
-            t[n][from] = po as f64;
-            let col: f64 = (0..=n).map(|to| t[to][from]).sum();
-            assert!((col - 1.0).abs() < 1e-5, "moved {moved}: column {from} sums to {col}");
-        }
-        let mut rng = Rng(7);
-        let y: Vec<f32> = (0..n).map(|_| rng.uniform() as f32).collect();
-        let yo = 0.3f32;
-        let mut b = vec![0.0f32; n];
-        let bo = m.back_step(0, &y, yo, &mut b, &mut tmp, &mut tot);
-        for from in 0..=n {
-            let want: f64 = (0..n).map(|to| t[to][from] * y[to] as f64).sum::<f64>() + t[n][from] * yo as f64;
-            let got = if from < n { b[from] } else { bo } as f64;
-            assert!((want - got).abs() < 1e-5, "moved {moved}: state {from}: {got} vs {want}");
         }
     }
 }
@@ -469,3 +513,4 @@ fn odometry_steers_the_speed_and_wrong_odometry_degrades_gracefully() {
     let lied = accuracy(&run_moved(&p, r, &rows, &lying), &path, 10);
     assert!(lied >= without - 0.1, "lying odometry {lied}, without {without}");
 }
+
