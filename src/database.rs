@@ -84,6 +84,14 @@ pub struct ShardOf {
     pub rows: usize,
 }
 
+/// One drive of a map: its rows start at `first_row` of the whole map and run to the next
+/// drive's (or the map's end); `source` is the reference input it was encoded from.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Drive {
+    pub first_row: usize,
+    pub source: String,
+}
+
 /// Descriptors of a reference traverse, in reference order.
 #[derive(Debug, Clone, Default)]
 pub struct Database {
@@ -113,6 +121,9 @@ pub struct Database {
     pub codebook: String,
     /// The identity of its projection ("" when none, or not recorded).
     pub projection: String,
+    /// The drives its rows came from, in row order (empty in maps written before maps
+    /// recorded them: one drive). Rows are the whole map's, also in a shard.
+    pub drives: Vec<Drive>,
     /// Per-block CRCs of a mapped file's rows, and which blocks are checked.
     checks: Checks,
 }
@@ -197,6 +208,15 @@ impl Database {
         self.names.push(name.to_string());
     }
 
+    /// Whether it holds its rows (a shard set's catalogue names the references only).
+    pub fn has_rows(&self) -> bool {
+        let n = self.len() * self.dim;
+        match &self.descriptors {
+            Rows::F16(h) => h.len() == n,
+            Rows::I8 { values, scales } => values.len() == n && scales.len() == self.len(),
+        }
+    }
+
     /// The half-precision descriptors as a `references x dim` matrix view (None when
     /// held as 8-bit integers).
     pub fn descriptors_f16(&self) -> Option<ndarray::ArrayView2<'_, f16>> {
@@ -238,6 +258,7 @@ impl Database {
         d.source = self.source.clone();
         d.codebook = self.codebook.clone();
         d.projection = self.projection.clone();
+        d.drives = self.drives.clone();
         d.descriptors = match &self.descriptors {
             Rows::F16(h) => Rows::F16(Slab::Owned(h[range.start * self.dim..range.end * self.dim].to_vec())),
             Rows::I8 { values, scales } => Rows::I8 {
@@ -283,6 +304,9 @@ impl Database {
         }
         meta.insert("camal.codebook".into(), self.codebook.clone());
         meta.insert("camal.projection".into(), self.projection.clone());
+        if !self.drives.is_empty() {
+            meta.insert("camal.drives".into(), drives_json(&self.drives));
+        }
         meta.insert("camal.version".into(), env!("CARGO_PKG_VERSION").into());
         let bad = |e: safetensors::SafeTensorError| Error::Encode { what: "database", reason: e.to_string() };
         let mut views: Vec<(&str, TensorView<'_>)> = Vec::new();
@@ -442,7 +466,8 @@ impl Database {
             .ok_or_else(|| kind.error(path, "missing metadata key \"camal.identity\""))?;
         let source = get("camal.source");
         let (codebook, projection) = (get("camal.codebook"), get("camal.projection"));
-        let placed = placement(&identity, &source, first_row, shard_of.as_ref(), &codebook, &projection);
+        let drives_text = get("camal.drives");
+        let placed = placement(&identity, &source, first_row, shard_of.as_ref(), &codebook, &projection, &drives_text);
         match meta.get("camal.checksum") {
             Some(c) if *c == checksum(&crcs64, &frame_indices, &stamps_ns, names_bytes, n, dim, &placed) => {}
             _ => {
@@ -458,9 +483,23 @@ impl Database {
         if names.len() != n {
             return Err(kind.error(path, format!("{n} descriptors but {} names", names.len())));
         }
+        let drives: Vec<Drive> = if drives_text.is_empty() {
+            Vec::new()
+        } else {
+            serde_json::from_str(&drives_text)
+                .map_err(|e| kind.error(path, format!("its table of drives does not read ({e})")))?
+        };
+        let map_rows = shard_of.as_ref().map_or(first_row + n, |s| s.rows);
+        if drives.first().is_some_and(|d| d.first_row != 0)
+            || drives.windows(2).any(|w| w[0].first_row >= w[1].first_row)
+            || drives.last().is_some_and(|d| d.first_row >= map_rows)
+        {
+            return Err(kind.error(path, "its table of drives is not in row order within the map"));
+        }
         let crcs: Vec<u32> = crcs64.iter().map(|&c| c as u32).collect();
         let done = (0..crcs.len().div_ceil(64)).map(|_| AtomicU64::new(0)).collect();
         Ok(Database {
+            drives,
             dim,
             descriptors,
             frame_indices,
@@ -487,6 +526,7 @@ impl Database {
         c.codebook = first.codebook.clone();
         c.projection = first.projection.clone();
         c.first_row = first.first_row;
+        c.drives = first.drives.clone();
         for s in shards {
             c.frame_indices.extend_from_slice(&s.frame_indices);
             c.stamps_ns.extend_from_slice(&s.stamps_ns);
@@ -519,12 +559,42 @@ impl Database {
             self.shard_of.as_ref(),
             &self.codebook,
             &self.projection,
+            &if self.drives.is_empty() { String::new() } else { drives_json(&self.drives) },
         )
     }
 
+    /// The first rows (of this database) of its drives after the first: where the
+    /// sequence stage must not step across.
+    pub fn drive_starts(&self) -> Vec<usize> {
+        let (a, b) = (self.first_row, self.first_row + self.len());
+        self.drives.iter().filter(|d| d.first_row > a && d.first_row < b).map(|d| d.first_row - a).collect()
+    }
+
+    /// Every drive of the map (one when none is recorded) with its rows (in the whole
+    /// map): `(drive, rows)`.
+    pub fn drive_rows(&self) -> Vec<(Drive, std::ops::Range<usize>)> {
+        let end = self.shard_of.as_ref().map_or(self.first_row + self.len(), |s| s.rows);
+        if self.drives.is_empty() {
+            return vec![(Drive { first_row: 0, source: String::new() }, 0..end)];
+        }
+        let ends = self.drives.iter().skip(1).map(|d| d.first_row).chain(std::iter::once(end));
+        self.drives.iter().zip(ends).map(|(d, e)| (d.clone(), d.first_row..e)).collect()
+    }
+
     /// Appends every row of `other` (same dimensions), its frames placed after this
-    /// traverse's (positions offset by [`Database::traverse_len`]).
+    /// traverse's (positions offset by [`Database::traverse_len`]), as a new drive.
     pub fn extend(&mut self, other: &Database) {
+        if self.drives.is_empty() {
+            self.drives.push(Drive { first_row: 0, source: String::new() });
+        }
+        let first = self.first_row + self.len();
+        let mut added: Vec<Drive> = other.drives.iter().map(|d| Drive { first_row: first + d.first_row, ..d.clone() }).collect();
+        if added.is_empty() {
+            added.push(Drive { first_row: first, source: String::new() });
+        }
+        if other.len() > 0 {
+            self.drives.extend(added);
+        }
         let offset = self.traverse_len() as i64;
         let mut row = vec![0f32; self.dim];
         for i in 0..other.len() {
@@ -604,9 +674,20 @@ fn placement(
     shard_of: Option<&ShardOf>,
     codebook: &str,
     projection: &str,
+    drives: &str,
 ) -> String {
     let of = shard_of.map_or_else(String::new, |s| format!("{}/{}", s.map, s.rows));
-    serde_json::json!([identity, source, first_row, of, codebook, projection]).to_string()
+    // Maps written before drives were recorded keep their checksum.
+    if drives.is_empty() {
+        serde_json::json!([identity, source, first_row, of, codebook, projection]).to_string()
+    } else {
+        serde_json::json!([identity, source, first_row, of, codebook, projection, drives]).to_string()
+    }
+}
+
+/// The drives table as the file's metadata holds it.
+fn drives_json(drives: &[Drive]) -> String {
+    serde_json::to_string(drives).unwrap_or_default()
 }
 
 /// SHA-256 over the small tables a database file holds (the CRC table covers the

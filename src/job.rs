@@ -693,6 +693,8 @@ impl Job {
         let proj = projection.map(|p| &**p);
         let mut db = self.new_database(cb, proj);
         db.source = reference.fingerprint();
+        let input = self.pipeline.reference.as_ref().map(|p| p.display().to_string()).unwrap_or_default();
+        db.drives = vec![crate::database::Drive { first_row: 0, source: input }];
         let mut times = Times::default();
         let mut block = Projected::new(projection.cloned());
         let mut add = |d: &[f32], (i, t, name): (i64, i64, String)| -> Result<()> {

@@ -421,3 +421,52 @@ fn check_shard_set(shards: &mut [(PathBuf, Shard)]) -> Result<()> {
     }
     Ok(())
 }
+
+/// Rows of a drive's end that must agree with the rows before its twin for a link.
+const LINK_STRETCH: usize = 4;
+
+/// Links between the drives of a map, for the sequence stage: where a drive ends, the row
+/// of another drive that shows the same place, so that a query driving on past the end
+/// is followed along the other drive. A link needs the end row and its twin to be mutual
+/// nearest neighbours (within a row), and the `LINK_STRETCH` rows before them to match in
+/// the same order (all but one): a consistent stretch, not one look-alike. Costs a few
+/// exhaustive scans per drive when the map is opened; none for a map of one drive, or a
+/// shard set's catalogue (which has no rows to scan).
+pub fn drive_links(db: &Database) -> Vec<(usize, usize)> {
+    let starts = db.drive_starts();
+    if starts.is_empty() || !db.has_rows() {
+        return Vec::new();
+    }
+    let mut bounds = vec![0];
+    bounds.extend(starts);
+    bounds.push(db.len());
+    let drives: Vec<std::ops::Range<usize>> = bounds.windows(2).map(|w| w[0]..w[1]).collect();
+    let drive_of = |row: usize| drives.iter().position(|d| d.contains(&row)).unwrap_or(0);
+    let mut scores = Vec::new();
+    let mut best = |row: usize, within: &dyn Fn(usize) -> bool| -> Option<usize> {
+        crate::matcher::score_one(db, &db.descriptor_f32(row), &mut scores);
+        (0..db.len()).filter(|&j| within(j)).max_by(|&a, &b| scores[a].total_cmp(&scores[b]).then(b.cmp(&a)))
+    };
+    let mut links = Vec::new();
+    for d in &drives {
+        let end = d.end - 1;
+        let Some(twin) = best(end, &|j| !d.contains(&j)) else { continue };
+        let td = drives[drive_of(twin)].clone();
+        if best(twin, &|j| d.contains(&j)).is_none_or(|e| e.abs_diff(end) > 1) {
+            continue;
+        }
+        let mut agree = 0;
+        for i in 1..=LINK_STRETCH {
+            if end < d.start + i || twin < td.start + i {
+                break;
+            }
+            if best(end - i, &|j| td.contains(&j)).is_some_and(|b| b.abs_diff(twin - i) <= 1) {
+                agree += 1;
+            }
+        }
+        if agree + 1 >= LINK_STRETCH {
+            links.push((end, twin));
+        }
+    }
+    links
+}

@@ -233,6 +233,9 @@ pub struct Matched<'a, T> {
     pub top: &'a [Candidate],
     /// This query's share of the block's matching time.
     pub ms: f64,
+    /// The query's descriptor as the database's rows are (projected when they are), for
+    /// scoring more rows exactly.
+    pub query: &'a [f32],
 }
 
 /// What a [`BlockMatcher`] scores its queries against: one of three modes.
@@ -387,25 +390,27 @@ impl<T> BlockMatcher<T> {
             }
         }
         let ms = t.elapsed().as_secs_f64() * 1e3 / m as f64;
-        self.block.clear();
         let refs = db.len();
+        let dim = queries.len() / m;
         let mut first_error = None;
         for (i, tag) in self.tags.drain(..).enumerate() {
             if first_error.is_some() {
                 continue;
             }
+            let query = &queries[i * dim..(i + 1) * dim];
             let result = if candidates_only {
                 let c = &self.found[i];
-                done(Matched { tag, scores: &[], candidates: c, top: &c[..self.top_k.min(c.len())], ms })
+                done(Matched { tag, scores: &[], candidates: c, top: &c[..self.top_k.min(c.len())], ms, query })
             } else {
                 let row = &self.scores[i * refs..(i + 1) * refs];
                 top_k(row, self.top_k, &mut self.order, &mut self.top);
-                done(Matched { tag, scores: row, candidates: &[], top: &self.top, ms })
+                done(Matched { tag, scores: row, candidates: &[], top: &self.top, ms, query })
             };
             if let Err(e) = result {
                 first_error = Some(e);
             }
         }
+        self.block.clear();
         first_error.map_or(Ok(()), Err)
     }
 }
@@ -441,30 +446,45 @@ fn search_each(
 /// checked against the file's CRC the first time it is used.
 pub fn rerank(db: &Database, query: &[f32], candidates: &[(u32, f32)], out: &mut Vec<Candidate>) -> crate::Result<()> {
     out.clear();
-    let dim = db.dim;
     for &(r, _) in candidates {
         let r = r as usize;
         if r >= db.len() {
             continue;
         }
-        db.verify_rows(r..r + 1)?;
-        let score = match &db.descriptors {
-            Rows::F16(h) => {
-                let row = &h[r * dim..(r + 1) * dim];
-                dot2_f16(row, row, query).0
-            }
-            Rows::I8 { values, scales } => {
-                let row = &values[r * dim..(r + 1) * dim];
-                QUERY16.with_borrow_mut(|q16| {
-                    let qs = quantise_i16(query, q16);
-                    dot2_i8(row, row, q16).0 * scales[r] * qs
-                })
-            }
-        };
-        out.push(Candidate { reference: r, score });
+        out.push(Candidate { reference: r, score: exact_score(db, query, r)? });
     }
     out.sort_unstable_by(|a, b| b.score.total_cmp(&a.score).then(a.reference.cmp(&b.reference)));
     Ok(())
+}
+
+/// Exact scores of database rows against `query`, in the order given (the kernel of
+/// [`rerank`], so they are the candidates' scores bit for bit); rows out of range, or
+/// of a database without its rows (a shard set's catalogue), score NaN.
+pub fn score_rows(db: &Database, query: &[f32], rows: &[usize], out: &mut Vec<f32>) -> crate::Result<()> {
+    out.clear();
+    for &r in rows {
+        out.push(if r < db.len() && db.has_rows() { exact_score(db, query, r)? } else { f32::NAN });
+    }
+    Ok(())
+}
+
+/// One row's exact score, its block checked against the file's CRC the first time.
+fn exact_score(db: &Database, query: &[f32], r: usize) -> crate::Result<f32> {
+    let dim = db.dim;
+    db.verify_rows(r..r + 1)?;
+    Ok(match &db.descriptors {
+        Rows::F16(h) => {
+            let row = &h[r * dim..(r + 1) * dim];
+            dot2_f16(row, row, query).0
+        }
+        Rows::I8 { values, scales } => {
+            let row = &values[r * dim..(r + 1) * dim];
+            QUERY16.with_borrow_mut(|q16| {
+                let qs = quantise_i16(query, q16);
+                dot2_i8(row, row, q16).0 * scales[r] * qs
+            })
+        }
+    })
 }
 
 /// One shard of a map: a database of consecutive rows of it (from `first_row` on) and,

@@ -236,7 +236,14 @@ fn stream_and_report(
             (query_path.clone(), topics)
         }),
     };
-    let mut sequence = p.sequence.as_ref().map(|params| SequenceStage::new(params, db.len(), p.top_k, matcher::BLOCK));
+    let mut sequence = p
+        .sequence
+        .as_ref()
+        .map(|params| {
+            SequenceStage::new(params, db.len(), p.top_k, matcher::BLOCK)
+                .with_drives(&db.drive_starts())
+                .with_links(&crate::map::drive_links(db))
+        });
     if let Some(odo) = p.sequence.as_ref().and_then(|s| s.odometry.as_ref()) {
         let spacing = spacing.ok_or_else(|| Error::Config {
             path: p.source.clone(),
@@ -365,7 +372,7 @@ struct AnswerChain<'a> {
 impl AnswerChain<'_> {
     /// A scored query from the matcher.
     fn matched(&mut self, m: Matched<'_, Answer>) -> Result<()> {
-        let Matched { tag: mut answer, scores, candidates, top, ms } = m;
+        let Matched { tag: mut answer, scores, candidates, top, ms, query } = m;
         if !scores.is_empty() {
             self.outputs.scores(answer.seq, scores);
         } else {
@@ -381,7 +388,19 @@ impl AnswerChain<'_> {
         let outputs = &mut self.outputs;
         match &mut self.sequence {
             None => outputs.answer(&answer),
-            Some(s) => s.push(answer, scores, candidates, &|row| db.frame_index(row), outputs),
+            Some(s) => {
+                // The belief's own places scored exactly from the map (a damaged row is
+                // the run's error, as it is when a candidate's is).
+                let mut failed = None;
+                let mut score = |rows: &[usize], out: &mut Vec<f32>| {
+                    if let Err(e) = matcher::score_rows(db, query, rows, out) {
+                        failed.get_or_insert(e);
+                    }
+                };
+                let scorer: Option<crate::sequence::Scorer<'_>> = db.has_rows().then_some(&mut score);
+                s.push(answer, scores, candidates, scorer, &|row| db.frame_index(row), outputs)?;
+                failed.map_or(Ok(()), Err)
+            }
         }
     }
 

@@ -71,8 +71,23 @@ struct MapInfo {
     file_bytes: u64,
     first_row: usize,
     settings: String,
+    /// The drives the map was built from (`camal index`, then each `--append`).
+    drives: Vec<DriveInfo>,
     #[serde(skip_serializing_if = "Option::is_none")]
     index: Option<IndexInfo>,
+}
+
+/// One drive of a map.
+#[derive(Serialize)]
+struct DriveInfo {
+    first_row: usize,
+    rows: usize,
+    /// The reference input it was encoded from ("" in maps written before maps recorded it).
+    source: String,
+    /// Its frames' time span (stamps in ns; 0 when the frames have none).
+    first_stamp_ns: i64,
+    last_stamp_ns: i64,
+    span_s: f64,
 }
 
 #[derive(Serialize)]
@@ -100,7 +115,26 @@ fn map_info(args: &InfoArgs) -> Result<()> {
     } else {
         None
     };
+    let drives = db
+        .drive_rows()
+        .into_iter()
+        .map(|(d, rows)| {
+            // A shard holds the stamps of its own rows only.
+            let local = rows.start.max(db.first_row) - db.first_row..rows.end.min(db.first_row + db.len()) - db.first_row;
+            let stamps = db.stamps_ns.get(local).unwrap_or_default();
+            let (first, last) = (stamps.iter().copied().min().unwrap_or(0), stamps.iter().copied().max().unwrap_or(0));
+            DriveInfo {
+                first_row: rows.start,
+                rows: rows.len(),
+                source: d.source,
+                first_stamp_ns: first,
+                last_stamp_ns: last,
+                span_s: (last - first) as f64 / 1e9,
+            }
+        })
+        .collect();
     let info = MapInfo {
+        drives,
         path: args.log.display().to_string(),
         references: db.len(),
         dims: db.dim,
@@ -136,6 +170,16 @@ fn map_info(args: &InfoArgs) -> Result<()> {
             if ix.current { "" } else { " (STALE: it indexes another database; rebuild with `camal index`)" }
         ),
         None => println!("  no index beside it (matching is exhaustive)"),
+    }
+    for (k, d) in info.drives.iter().enumerate() {
+        let src = if d.source.is_empty() { "source not recorded".to_string() } else { d.source.clone() };
+        println!(
+            "  drive {k}: rows {}..{} ({} frames, {:.1} s), from {src}",
+            d.first_row,
+            d.first_row + d.rows,
+            d.rows,
+            d.span_s
+        );
     }
     println!("  settings: {}", info.settings);
     Ok(())

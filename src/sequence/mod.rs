@@ -172,6 +172,9 @@ pub struct SequenceMatcher {
     top_k: usize,
     /// First row of each drive (starts with 0), sorted.
     drives: Vec<usize>,
+    /// (last row of a drive, the row of another drive showing the same place): a move
+    /// past the drive's end continues from there.
+    links: Vec<(usize, usize)>,
     /// Per speed: integer part, fractional part, 1 / number of neighbouring speeds.
     lo: Vec<usize>,
     fr: Vec<f32>,
@@ -255,6 +258,7 @@ impl SequenceMatcher {
             nv,
             top_k,
             drives: vec![0],
+            links: Vec::new(),
             lo,
             fr,
             inv_n,
@@ -300,6 +304,19 @@ impl SequenceMatcher {
             }
         }
         self.drives = d;
+        self
+    }
+
+    /// Links between drives: each `(end, twin)` says that the last row `end` of a drive
+    /// shows the place of row `twin` of another drive, so that the motion carries on
+    /// along that drive where the first one ends (a route stitched from two drives is
+    /// followed across the seam). Others are ignored.
+    pub fn with_links(mut self, links: &[(usize, usize)]) -> SequenceMatcher {
+        self.links = links
+            .iter()
+            .copied()
+            .filter(|&(e, t)| e < self.r && t < self.r && self.drive(e).1 == e && self.drive(t).0 != self.drive(e).0)
+            .collect();
         self
     }
 
@@ -485,18 +502,22 @@ impl SequenceMatcher {
         }
     }
 
-    /// Where a move of `d` places (d = -1: one back) from `place` lands: a drive's last
-    /// row keeps what moves past it (the route ends, the robot doesn't vanish), its first
-    /// row what steps back from it.
-    fn dest(place: usize, d: isize, drive: (usize, usize)) -> usize {
+    /// Where a move of `d` places (d = -1: one back) from `place` lands: past a drive's
+    /// last row the motion carries on along a linked drive, or stays at the last row (the
+    /// route ends, the robot doesn't vanish); a drive's first row keeps what steps back.
+    fn dest(&self, place: usize, d: isize, drive: (usize, usize)) -> usize {
         if d < 0 {
             if place > drive.0 {
                 place - 1
             } else {
                 place
             }
+        } else if place + d as usize <= drive.1 {
+            place + d as usize
+        } else if let Some(&(_, twin)) = self.links.iter().find(|l| l.0 == drive.1) {
+            (twin + (place + d as usize - drive.1)).min(self.drive(twin).1)
         } else {
-            (place + d as usize).min(drive.1)
+            drive.1
         }
     }
 
@@ -593,7 +614,7 @@ impl SequenceMatcher {
             let pl = pl as usize;
             let d = self.drive(pl);
             for &m in &moves[..nm] {
-                let q = Self::dest(pl, m, d);
+                let q = self.dest(pl, m, d);
                 if slot.pos[q] == 0 {
                     slot.places.push(q as u32);
                     slot.pos[q] = slot.places.len() as u32;
@@ -616,12 +637,12 @@ impl SequenceMatcher {
                 }
                 let (lo, f) = self.step(slot.moved, v);
                 let at = |q: usize| (slot.pos[q] as usize - 1) * nv + v;
-                pred[at(Self::dest(pl, lo as isize, d))] += stay * (1.0 - back) * (1.0 - f) * x;
+                pred[at(self.dest(pl, lo as isize, d))] += stay * (1.0 - back) * (1.0 - f) * x;
                 if f > 0.0 {
-                    pred[at(Self::dest(pl, lo as isize + 1, d))] += stay * (1.0 - back) * f * x;
+                    pred[at(self.dest(pl, lo as isize + 1, d))] += stay * (1.0 - back) * f * x;
                 }
                 if back > 0.0 {
-                    pred[at(Self::dest(pl, -1, d))] += stay * back * x;
+                    pred[at(self.dest(pl, -1, d))] += stay * back * x;
                 }
             }
         }
@@ -1004,12 +1025,12 @@ impl SequenceMatcher {
             let d = self.drive(pl);
             for (v, tv) in t[..nv].iter_mut().enumerate() {
                 let (lo, f) = self.step(slot.moved, v);
-                let mut x = (1.0 - back) * (1.0 - f) * at(Self::dest(pl, lo as isize, d), v);
+                let mut x = (1.0 - back) * (1.0 - f) * at(self.dest(pl, lo as isize, d), v);
                 if f > 0.0 {
-                    x += (1.0 - back) * f * at(Self::dest(pl, lo as isize + 1, d), v);
+                    x += (1.0 - back) * f * at(self.dest(pl, lo as isize + 1, d), v);
                 }
                 if back > 0.0 {
-                    x += back * at(Self::dest(pl, -1, d), v);
+                    x += back * at(self.dest(pl, -1, d), v);
                 }
                 *tv = x;
             }
@@ -1193,6 +1214,7 @@ mod stage;
 
 use motion::*;
 pub use params::{SequenceParams, MAX_LAG, MAX_SPEEDS};
+
 pub use stage::SequenceStage;
 
 #[cfg(test)]

@@ -5,7 +5,7 @@
 use std::collections::VecDeque;
 use std::time::Instant;
 
-use super::{Observation, SequenceMatcher, SequenceParams, SequenceResult};
+use super::{Observation, Scorer, SequenceMatcher, SequenceParams, SequenceResult};
 use crate::answer::{Answer, AnswerSink, SequenceAnswer};
 use crate::error::Result;
 use crate::matcher::Candidate;
@@ -34,6 +34,19 @@ impl SequenceStage {
         }
     }
 
+    /// The stage over a map of several drives (`starts`: the first rows of the drives
+    /// after the first), which it never steps across.
+    pub fn with_drives(mut self, starts: &[usize]) -> SequenceStage {
+        self.filter = self.filter.with_drives(starts);
+        self
+    }
+
+    /// The stage with links between the drives (see [`SequenceMatcher::with_links`]).
+    pub fn with_links(mut self, links: &[(usize, usize)]) -> SequenceStage {
+        self.filter = self.filter.with_links(links);
+        self
+    }
+
     /// The stage with the query's odometry: each frame's advance steers the motion model.
     pub fn with_odometry(mut self, odometry: crate::positions::Odometry) -> SequenceStage {
         self.odometry = Some(odometry);
@@ -46,14 +59,16 @@ impl SequenceStage {
     }
 
     /// A query's answer from the matcher, with its evidence: `scores` against every
-    /// database row, or (when empty) an index's `candidates`. Completed answers go to
-    /// `out` in frame order; `position` turns a database row into its position in the
-    /// reference traverse.
+    /// database row, or (when empty) an index's `candidates`, and `score`, which scores
+    /// rows exactly (the places the belief holds that the index did not propose).
+    /// Completed answers go to `out` in frame order; `position` turns a database row into
+    /// its position in the reference traverse.
     pub fn push(
         &mut self,
         mut answer: Answer,
         scores: &[f32],
         candidates: &[Candidate],
+        score: Option<Scorer<'_>>,
         position: &dyn Fn(usize) -> usize,
         out: &mut dyn AnswerSink,
     ) -> Result<()> {
@@ -62,9 +77,9 @@ impl SequenceStage {
         if scores.is_empty() {
             self.sparse.clear();
             self.sparse.extend(candidates.iter().map(|c| (c.reference, c.score)));
-            self.filter.push_moved(Observation::Candidates(&self.sparse), moved, &mut self.results);
+            self.filter.push_with(Observation::Candidates(&self.sparse), moved, score, &mut self.results);
         } else {
-            self.filter.push_moved(Observation::Row(scores), moved, &mut self.results);
+            self.filter.push_with(Observation::Row(scores), moved, None, &mut self.results);
         }
         answer.times.sequence = crate::timing::ms_since(t);
         self.waiting.push_back(answer);
