@@ -588,11 +588,12 @@ impl Database {
             self.drives.push(Drive { first_row: 0, source: String::new() });
         }
         let first = self.first_row + self.len();
-        let mut added: Vec<Drive> = other.drives.iter().map(|d| Drive { first_row: first + d.first_row, ..d.clone() }).collect();
+        let mut added: Vec<Drive> =
+            other.drives.iter().map(|d| Drive { first_row: first + d.first_row, ..d.clone() }).collect();
         if added.is_empty() {
             added.push(Drive { first_row: first, source: String::new() });
         }
-        if other.len() > 0 {
+        if !other.is_empty() {
             self.drives.extend(added);
         }
         let offset = self.traverse_len() as i64;

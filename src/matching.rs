@@ -236,14 +236,11 @@ fn stream_and_report(
             (query_path.clone(), topics)
         }),
     };
-    let mut sequence = p
-        .sequence
-        .as_ref()
-        .map(|params| {
-            SequenceStage::new(params, db.len(), p.top_k, matcher::BLOCK)
-                .with_drives(&db.drive_starts())
-                .with_links(&crate::map::drive_links(db))
-        });
+    let mut sequence = p.sequence.as_ref().map(|params| {
+        SequenceStage::new(params, db.len(), p.top_k, matcher::BLOCK)
+            .with_drives(&db.drive_starts())
+            .with_links(&crate::map::drive_links(db))
+    });
     if let Some(odo) = p.sequence.as_ref().and_then(|s| s.odometry.as_ref()) {
         let spacing = spacing.ok_or_else(|| Error::Config {
             path: p.source.clone(),

@@ -98,7 +98,11 @@ fn a_query_is_followed_across_two_appended_drives() {
     // Where drive A ends the answers carry on along drive B, at the place A's end shows
     // (B's frame 300 is summer frame 650).
     let first_b = (600..700).find(|&t| answers[t] >= 650).expect("the answers never move to drive B");
-    assert!(answers[first_b].abs_diff(650 + first_b - 350) <= 3, "frame {first_b}: drive B row {}", answers[first_b] - 650);
+    assert!(
+        answers[first_b].abs_diff(650 + first_b - 350) <= 3,
+        "frame {first_b}: drive B row {}",
+        answers[first_b] - 650
+    );
     let on_b = (first_b..first_b + 40).filter(|&t| answers[t] >= 650).count();
     assert!(on_b >= 38, "{on_b} of the 40 frames after the seam answered in drive B");
     // The single-drive map of the whole traverse, the same query.

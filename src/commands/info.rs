@@ -120,7 +120,8 @@ fn map_info(args: &InfoArgs) -> Result<()> {
         .into_iter()
         .map(|(d, rows)| {
             // A shard holds the stamps of its own rows only.
-            let local = rows.start.max(db.first_row) - db.first_row..rows.end.min(db.first_row + db.len()) - db.first_row;
+            let local =
+                rows.start.max(db.first_row) - db.first_row..rows.end.min(db.first_row + db.len()) - db.first_row;
             let stamps = db.stamps_ns.get(local).unwrap_or_default();
             let (first, last) = (stamps.iter().copied().min().unwrap_or(0), stamps.iter().copied().max().unwrap_or(0));
             DriveInfo {

@@ -320,6 +320,14 @@ impl SequenceMatcher {
         self
     }
 
+    /// Places the newest filtered belief supports (0 before the first frame).
+    pub fn support(&self) -> usize {
+        match self.pushed {
+            0 => 0,
+            n => self.slots[(n - 1) % self.slots.len()].places.len(),
+        }
+    }
+
     /// The parameters in use (after range forcing).
     pub fn params(&self) -> &SequenceParams {
         &self.p
@@ -593,7 +601,8 @@ impl SequenceMatcher {
         let bg_sum: f64 = prev.bg.iter().map(|&x| x as f64).sum();
         let mass_on = sum_f64(&prev.a) + (r - n_prev) as f64 * bg_sum;
         let stay = 1.0 - p.jump - p.leave;
-        let e = ((p.jump as f64 * mass_on + (1.0 - p.lost_stay as f64) * prev.off as f64) / r as f64 / nv as f64) as f32;
+        let e =
+            ((p.jump as f64 * mass_on + (1.0 - p.lost_stay as f64) * prev.off as f64) / r as f64 / nv as f64) as f32;
         let mut pred_bg = [0f32; MAX_SPEEDS];
         for v in 0..nv {
             pred_bg[v] = stay * tmp_bg[v] + e;
@@ -684,7 +693,14 @@ impl SequenceMatcher {
 
     /// Completes the slot: the candidates that are not supported join, the still frame's
     /// blend, the evidence, pruning to the support and normalisation.
-    fn update(&mut self, slot: &mut Slot, pred_bg: &[f32; MAX_SPEEDS], pred_off: f32, speed_lik: &[f32], prev: Option<usize>) {
+    fn update(
+        &mut self,
+        slot: &mut Slot,
+        pred_bg: &[f32; MAX_SPEEDS],
+        pred_off: f32,
+        speed_lik: &[f32],
+        prev: Option<usize>,
+    ) {
         let (nv, r) = (self.nv, self.r);
         let mut pred = std::mem::take(&mut self.pred);
         if prev.is_none() {
@@ -716,8 +732,8 @@ impl SequenceMatcher {
                     *q = w * *q + (1.0 - w) * x;
                 }
             }
-            for v in 0..nv {
-                pbg[v] = w * pbg[v] + (1.0 - w) * pv.bg[v];
+            for (b, &x) in pbg.iter_mut().zip(&pv.bg) {
+                *b = w * *b + (1.0 - w) * x;
             }
             poff = w * poff + (1.0 - w) * pv.off;
         }
@@ -872,8 +888,12 @@ impl SequenceMatcher {
         let (m, sd) = self.qq_fit(cands)?;
         let r = self.r;
         self.cz.clear();
-        self.cz
-            .extend(cands.iter().filter(|(j, s)| *j < r && s.is_finite()).map(|&(j, s)| (j as u32, ((s as f64 - m) / sd) as f32)));
+        self.cz.extend(
+            cands
+                .iter()
+                .filter(|(j, s)| *j < r && s.is_finite())
+                .map(|&(j, s)| (j as u32, ((s as f64 - m) / sd) as f32)),
+        );
         // One entry per place, its best.
         self.cz.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(b.1.total_cmp(&a.1)));
         self.cz.dedup_by_key(|c| c.0);
@@ -1019,18 +1039,64 @@ impl SequenceMatcher {
         next.clear();
         next.resize(prev.places.len() * nv, 0.0);
         let mut t = [0f32; MAX_SPEEDS];
-        let at = |q: usize, v: usize| slot.idx(q).map_or(y_bg[v], |k| y[k * nv + v]);
+        // Each place's destinations are looked up by walking the sorted support (the
+        // previous frame's places are sorted too, so the walk only moves forward): the
+        // per-reference index of a large map is touched only where a move is clamped or
+        // crosses a link.
+        let (moves, nm) = self.moves(slot.moved);
+        let mut order = [0usize; 2 * MAX_SPEEDS + 2];
+        for (k, o) in order[..nm].iter_mut().enumerate() {
+            *o = k;
+        }
+        order[..nm].sort_unstable_by_key(|&k| moves[k]);
+        let which = |d: isize| moves[..nm].iter().position(|&m| m == d).unwrap_or(0);
+        let mut im = [(0usize, 0usize, 0usize); MAX_SPEEDS];
+        for (v, e) in im[..nv].iter_mut().enumerate() {
+            let (lo, f) = self.step(slot.moved, v);
+            *e = (which(lo as isize), if f > 0.0 { which(lo as isize + 1) } else { 0 }, which(-1));
+        }
+        let own = which(0);
+        let places = &slot.places;
+        let n = places.len();
+        let mut ix = [0u32; 2 * MAX_SPEEDS + 2];
+        let mut kb = 0usize;
         for (i, &pl) in prev.places.iter().enumerate() {
             let pl = pl as usize;
             let d = self.drive(pl);
+            let base = if pl > d.0 { pl - 1 } else { pl };
+            while kb < n && (places[kb] as usize) < base {
+                kb += 1;
+            }
+            let mut k = kb;
+            for &m in &order[..nm] {
+                let mv = moves[m];
+                let q = self.dest(pl, mv, d);
+                ix[m] = if mv < 0 || pl + mv as usize <= d.1 {
+                    while k < n && (places[k] as usize) < q {
+                        k += 1;
+                    }
+                    if k < n && places[k] as usize == q {
+                        k as u32 + 1
+                    } else {
+                        0
+                    }
+                } else {
+                    slot.pos[q]
+                };
+            }
+            let at = |m: usize, v: usize| match ix[m] {
+                0 => y_bg[v],
+                k => y[(k as usize - 1) * nv + v],
+            };
             for (v, tv) in t[..nv].iter_mut().enumerate() {
-                let (lo, f) = self.step(slot.moved, v);
-                let mut x = (1.0 - back) * (1.0 - f) * at(self.dest(pl, lo as isize, d), v);
+                let (_, f) = self.step(slot.moved, v);
+                let (m0, m1, mb) = im[v];
+                let mut x = (1.0 - back) * (1.0 - f) * at(m0, v);
                 if f > 0.0 {
-                    x += (1.0 - back) * f * at(self.dest(pl, lo as isize + 1, d), v);
+                    x += (1.0 - back) * f * at(m1, v);
                 }
                 if back > 0.0 {
-                    x += back * at(self.dest(pl, -1, d), v);
+                    x += back * at(mb, v);
                 }
                 *tv = x;
             }
@@ -1039,7 +1105,7 @@ impl SequenceMatcher {
             if w < 1.0 {
                 // A still frame is mostly "no transition": the message passes through.
                 for (v, d) in dst.iter_mut().enumerate() {
-                    *d = w * *d + (1.0 - w) * at(pl, v);
+                    *d = w * *d + (1.0 - w) * at(own, v);
                 }
             }
         }
@@ -1100,7 +1166,8 @@ impl SequenceMatcher {
         let g_bg: f64 = slot.bg.iter().zip(bg_beta).map(|(&x, &y)| x as f64 * y as f64).sum();
         let off = slot.off as f64 * bo as f64;
         let total = g.iter().sum::<f64>() + (r - slot.places.len()) as f64 * g_bg + off;
-        let (off_share, inv) = if total.is_finite() && total > 0.0 { ((off / total) as f32, 1.0 / total) } else { (1.0, 0.0) };
+        let (off_share, inv) =
+            if total.is_finite() && total > 0.0 { ((off / total) as f32, 1.0 / total) } else { (1.0, 0.0) };
         let mut g_bg = g_bg * inv;
         if inv == 0.0 {
             g.iter_mut().for_each(|x| *x = 1.0 / r as f64);
@@ -1175,7 +1242,8 @@ impl SequenceMatcher {
         let mut excess = 0f64;
         let mut next = 0usize;
         for k in 0..n.max(1) {
-            let (centre, d) = if n == 0 { (0, self.drive(0)) } else { (places[k] as usize, self.drive(places[k] as usize)) };
+            let (centre, d) =
+                if n == 0 { (0, self.drive(0)) } else { (places[k] as usize, self.drive(places[k] as usize)) };
             let from = centre.saturating_sub(w).max(d.0).max(next);
             let to = (centre + w).min(d.1);
             for j in from..=to {

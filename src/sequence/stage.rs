@@ -86,6 +86,11 @@ impl SequenceStage {
         self.emit(position, out)
     }
 
+    /// Places the belief supports now (the work per frame follows it).
+    pub fn support(&self) -> usize {
+        self.filter.support()
+    }
+
     /// The end of the stream: the last `lag` answers.
     pub fn finish(&mut self, position: &dyn Fn(usize) -> usize, out: &mut dyn AnswerSink) -> Result<()> {
         self.filter.finish(&mut self.results);

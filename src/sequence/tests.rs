@@ -159,6 +159,7 @@ fn set_slot(m: &mut SequenceMatcher, s: usize, a: &[f32], bg: f32, off: f32) {
 /// or the smoothed posteriors are wrong: checked state by state on a map of two drives,
 /// and the motion never crosses from one drive into the other.
 #[test]
+#[allow(clippy::needless_range_loop)]
 fn transition_is_stochastic_and_backward_is_its_transpose() {
     let r = 9;
     let p = SequenceParams { speeds: vec![0.0, 0.5, 1.0, 2.5, 12.0], back: 0.05, ..Default::default() };
@@ -193,8 +194,12 @@ fn transition_is_stochastic_and_backward_is_its_transpose() {
                     let moved_out = (0..n).filter(|&to| t[to][from] > 1e-6 && ((to / nv) < 4) != (j < 4)).count();
                     // Only the uniform jump reaches the other drive.
                     let jump = p.jump as f64 / n as f64 * 1.01;
-                    let across = (0..n).filter(|&to| ((to / nv) < 4) != (j < 4)).map(|to| t[to][from]).fold(0.0, f64::max);
-                    assert!(across <= jump, "state ({j}, {v}) moves {across} into the other drive ({moved_out} states)");
+                    let across =
+                        (0..n).filter(|&to| ((to / nv) < 4) != (j < 4)).map(|to| t[to][from]).fold(0.0, f64::max);
+                    assert!(
+                        across <= jump,
+                        "state ({j}, {v}) moves {across} into the other drive ({moved_out} states)"
+                    );
                 }
             }
             let mut rng = Rng(7);
@@ -513,4 +518,3 @@ fn odometry_steers_the_speed_and_wrong_odometry_degrades_gracefully() {
     let lied = accuracy(&run_moved(&p, r, &rows, &lying), &path, 10);
     assert!(lied >= without - 0.1, "lying odometry {lied}, without {without}");
 }
-

@@ -41,7 +41,8 @@ use super::{peak_rss_mib, time_ms, Stat};
 use crate::database::{widen, Database};
 use crate::error::{Error, Result};
 use crate::index::{Index, IndexParams, SearchParams, SearchScratch};
-use crate::matcher::{rerank, score_many, score_one, top_k, Candidate, BLOCK};
+use crate::matcher::{rerank, score_many, score_one, top_k, BlockMatcher, Candidate, Search, BLOCK};
+use std::sync::Arc;
 
 /// The widest descriptors a `--map-from` database may hold: projected ones (the map of
 /// 1,000,000 references is built in memory).
@@ -108,6 +109,29 @@ pub(crate) struct LargeMapBench {
     pub threads: usize,
     /// The process's peak resident memory after this size.
     pub peak_rss_mib: f64,
+    /// The query stream against this map (reported in the bench's `end_to_end`).
+    #[serde(skip)]
+    pub end_to_end: EndToEnd,
+}
+
+/// A query drive streamed against one map size: index search and exact re-rank (one
+/// block of queries at a time, as `camal run` does), the sequence stage scoring its own
+/// places from the mapped rows, and the answers.
+#[derive(Debug, Clone, Serialize)]
+pub(crate) struct EndToEnd {
+    pub references: usize,
+    pub frames: usize,
+    /// The sequence stage's time per frame (M_s), mean and distribution.
+    pub sequence_ms_per_frame: f64,
+    pub sequence_ms: Stat,
+    /// Frames per second of the stream from descriptors to answers (matching and the
+    /// sequence stage; the CNN's share is the same at every map size and in `stages`).
+    pub stream_fps: f64,
+    /// The supported places of the stage's belief, mean over the frames.
+    pub support_places: f64,
+    /// The process's resident memory before the stream, and its peak after it.
+    pub rss_before_mb: f64,
+    pub peak_rss_mb: f64,
 }
 
 /// The real descriptors the maps are grown from.
@@ -364,6 +388,7 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
     drop(batch);
     let add_s = t.elapsed().as_secs_f64();
     index.save(&index_path)?;
+    let index = Arc::new(index);
 
     let mut scratch = SearchScratch::default();
     let (mut found, mut ranked): (Vec<(u32, f32)>, Vec<Candidate>) = (Vec::new(), Vec::new());
@@ -395,7 +420,9 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
         });
     }
 
+    let end_to_end = stream(&db, &index, seeds)?;
     let bench = LargeMapBench {
+        end_to_end,
         references,
         dim,
         seed_rows: seeds.len(),
@@ -425,6 +452,103 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
     let _ = std::fs::remove_file(&db_path);
     let _ = std::fs::remove_file(&index_path);
     Ok(bench)
+}
+
+/// The end-to-end lines: per map size, the stream's frames/s (and its share of the
+/// smallest map's), M_s and memory.
+fn end_to_end_table(b: &[LargeMapBench]) -> String {
+    let Some(first) = b.first() else { return String::new() };
+    let mut s = format!(
+        "end to end ({} query frames, index 32/256, sequence stage scoring its own places):\n",
+        first.end_to_end.frames
+    );
+    for m in b {
+        let e = &m.end_to_end;
+        s += &format!(
+            "  R = {:>9}: {:>7.1} frames/s ({:.2} of R = {}), M_s {:.3} ms (median {:.3}), support {:.0} places, \
+             RSS {:.0} MB before, peak {:.0} MB\n",
+            e.references,
+            e.stream_fps,
+            e.stream_fps / first.end_to_end.stream_fps.max(1e-9),
+            first.references,
+            e.sequence_ms_per_frame,
+            e.sequence_ms.median,
+            e.support_places,
+            e.rss_before_mb,
+            e.peak_rss_mb
+        );
+    }
+    s
+}
+
+/// Frames of the end-to-end stream.
+const STREAM_FRAMES: usize = 400;
+
+/// Streams a query drive along the map (one place a frame, from a seeded start) through
+/// the index, the sequence stage and a sink.
+fn stream(db: &Database, index: &Arc<Index>, seeds: &Seeds) -> Result<EndToEnd> {
+    use crate::answer::Answer;
+    use crate::sequence::{SequenceParams, SequenceStage};
+    let dim = db.dim;
+    let r = db.len();
+    let mut synth = Synth::new(seeds, QUERY_SEED ^ 0x5e9);
+    let start = r / 3;
+    let mut queries = vec![0f32; STREAM_FRAMES * dim];
+    for (f, row) in queries.chunks_exact_mut(dim).enumerate() {
+        // The query shows the map's place `start + f` (the rows grow along the pairs).
+        synth.row(start + f, row);
+    }
+    let params = SearchParams { nprobe: 32, candidates: 256 };
+    let mut matcher: BlockMatcher<Answer> =
+        BlockMatcher::new(10, BLOCK).with_search(Search::Index(index.clone(), params));
+    let mut stage = SequenceStage::new(&SequenceParams::default(), r, 10, BLOCK)
+        .with_drives(&db.drive_starts())
+        .with_links(&crate::map::drive_links(db));
+    let mut seq_ms = Vec::with_capacity(STREAM_FRAMES);
+    let mut support = 0usize;
+    let rss_before_mb = rss_mib() * 1.048576;
+    let mut answered = 0usize;
+    let t = Instant::now();
+    {
+        let mut sink = |a: &Answer| -> Result<()> {
+            seq_ms.push(a.times.sequence);
+            answered += 1;
+            Ok(())
+        };
+        let mut done = |m: crate::matcher::Matched<'_, Answer>| -> Result<()> {
+            let mut failed = None;
+            let mut score = |rows: &[usize], out: &mut Vec<f32>| {
+                if let Err(e) = crate::matcher::score_rows(db, m.query, rows, out) {
+                    failed.get_or_insert(e);
+                }
+            };
+            stage.push(m.tag, m.scores, m.candidates, Some(&mut score), &|row| row, &mut sink)?;
+            support += stage.support();
+            failed.map_or(Ok(()), Err)
+        };
+        for (f, q) in queries.chunks_exact(dim).enumerate() {
+            stop_if_interrupted()?;
+            let tag = Answer { seq: f, query_index: f, ..Default::default() };
+            matcher.push(db, q, tag, &mut done)?;
+        }
+        matcher.flush(db, &mut done)?;
+    }
+    stage.finish(&|row| row, &mut |a: &Answer| -> Result<()> {
+        seq_ms.push(a.times.sequence);
+        answered += 1;
+        Ok(())
+    })?;
+    let wall = t.elapsed().as_secs_f64();
+    Ok(EndToEnd {
+        references: r,
+        frames: answered,
+        sequence_ms_per_frame: seq_ms.iter().sum::<f64>() / seq_ms.len().max(1) as f64,
+        sequence_ms: Stat::of(&seq_ms),
+        stream_fps: answered as f64 / wall.max(1e-9),
+        support_places: support as f64 / STREAM_FRAMES as f64,
+        rss_before_mb,
+        peak_rss_mb: peak_rss_mib() * 1.048576,
+    })
 }
 
 /// The section of the text report: one line per size and index setting.
@@ -471,6 +595,7 @@ pub(super) fn table(b: &[LargeMapBench]) -> String {
         }
     }
     s += "exact ms/query: one query (all threads) / batched in blocks of 32, per query. ivf: median of one query at\n";
+    s += &end_to_end_table(b);
     s += "a time on one thread, search plus exact re-rank. bytes/ref(pq): code + row id.\n";
     for m in b {
         s += &format!(

@@ -121,6 +121,8 @@ pub(crate) struct Bench {
     pub sequence: Vec<SequenceBench>,
     /// Synthetic large maps (`--large-map`), one entry per size.
     pub large_map: Vec<LargeMapBench>,
+    /// The query stream against each large map: index, sequence stage, answers.
+    pub end_to_end: Vec<large::EndToEnd>,
     pub peak_rss_mib: f64,
 }
 
@@ -217,6 +219,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         stream,
         versus_sample,
         sequence,
+        end_to_end: large_map.iter().map(|m| m.end_to_end.clone()).collect(),
         large_map,
         peak_rss_mib: peak_rss_mib(),
     };
