@@ -492,7 +492,7 @@ impl Database {
         let map_rows = shard_of.as_ref().map_or(first_row + n, |s| s.rows);
         if drives.first().is_some_and(|d| d.first_row != 0)
             || drives.windows(2).any(|w| w[0].first_row >= w[1].first_row)
-            || drives.last().is_some_and(|d| d.first_row >= map_rows)
+            || drives.iter().skip(1).any(|d| d.first_row >= map_rows)
         {
             return Err(kind.error(path, "its table of drives is not in row order within the map"));
         }
