@@ -433,7 +433,12 @@ const LINK_STRETCH: usize = 4;
 /// exhaustive scans per drive when the map is opened; none for a map of one drive, or a
 /// shard set's catalogue (which has no rows to scan).
 pub fn drive_links(db: &Database) -> Vec<(usize, usize)> {
-    let starts = db.drive_starts();
+    drive_links_at(db, &db.drive_starts())
+}
+
+/// [`drive_links`] for drives starting at `starts` (the first rows after the first).
+pub fn drive_links_at(db: &Database, starts: &[usize]) -> Vec<(usize, usize)> {
+    let starts = starts.to_vec();
     if starts.is_empty() || !db.has_rows() {
         return Vec::new();
     }

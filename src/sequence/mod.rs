@@ -69,6 +69,11 @@ const MAX_MOVE: f32 = 64.0;
 /// relocalisation works as in the full model.
 const PRUNE_SHARE: f64 = 1e-4;
 
+/// The share of a frame's mass over the background that its support sheds once the next
+/// frame has been filtered from it, candidates included: the smoothing then works on the
+/// places that carry the belief, not on every candidate of every frame of the lag.
+const COMPACT_SHARE: f64 = 1e-4;
+
 /// Most places the support holds (the strongest, by their ratio to the background): a
 /// bound on the work per frame whatever the evidence (a row of equal scores makes every
 /// place a candidate).
@@ -76,7 +81,7 @@ pub const BEAM: usize = 4096;
 
 /// Supported places scored exactly each frame (besides the candidates), the most
 /// probable first: those holding at least `LIVE_SHARE` of the most probable one's mass.
-const LIVE_MAX: usize = 256;
+const LIVE_MAX: usize = 64;
 const LIVE_SHARE: f32 = 1e-3;
 
 /// One frame's input: a full score row, or sparse candidates.
@@ -133,23 +138,25 @@ struct Slot {
     speed_lik: Vec<f32>,
     /// Places the odometry says the robot advanced into this frame (NaN: none).
     moved: f32,
-    /// Per reference: index + 1 in `places`, 0 when not supported. Only supported
-    /// entries are ever non-zero, so clearing costs the support, not the map.
-    pos: Vec<u32>,
+    /// How many of `places` are sorted (all, once the frame is filtered; while it is
+    /// built, the candidates that joined follow the sorted moves).
+    sorted: usize,
 }
 
 impl Slot {
+    /// The index of `place` in the support (a binary search: the support is small, and a
+    /// per-reference index would cost a cache miss per lookup on a large map).
     fn idx(&self, place: usize) -> Option<usize> {
-        match self.pos[place] {
-            0 => None,
-            i => Some(i as usize - 1),
-        }
+        let p = place as u32;
+        let sorted = &self.places[..self.sorted];
+        sorted
+            .binary_search(&p)
+            .ok()
+            .or_else(|| self.places[self.sorted..].iter().position(|&q| q == p).map(|i| i + self.sorted))
     }
 
     fn clear(&mut self) {
-        for &p in &self.places {
-            self.pos[p as usize] = 0;
-        }
+        self.sorted = 0;
         self.places.clear();
         self.a.clear();
         self.lik.clear();
@@ -249,7 +256,6 @@ impl SequenceMatcher {
                 weight: 1.0,
                 l_bg: 1.0,
                 l_off: 1.0,
-                pos: vec![0; r],
                 ..Slot::default()
             })
             .collect();
@@ -430,6 +436,14 @@ impl SequenceMatcher {
         }
         self.update(&mut slot, &pred_bg, pred_off, &speed_lik[..self.nv], (t > 0).then(|| (t - 1) % slots));
         self.slots[s] = slot;
+        // The frame before has moved on into this one: from now on only the smoothing
+        // reads it, for which its frame's one-off candidates are background.
+        if t > 0 && self.p.lag > 0 {
+            let ps = (t - 1) % slots;
+            let mut prev = std::mem::take(&mut self.slots[ps]);
+            self.prune(&mut prev, COMPACT_SHARE, false);
+            self.slots[ps] = prev;
+        }
         if t >= self.p.lag {
             let frame = t - self.p.lag;
             let res = self.smoothed(frame, t);
@@ -623,35 +637,61 @@ impl SequenceMatcher {
             let pl = pl as usize;
             let d = self.drive(pl);
             for &m in &moves[..nm] {
-                let q = self.dest(pl, m, d);
-                if slot.pos[q] == 0 {
-                    slot.places.push(q as u32);
-                    slot.pos[q] = slot.places.len() as u32;
-                }
+                slot.places.push(self.dest(pl, m, d) as u32);
             }
         }
+        // Nearly sorted already (the previous support is, and its moves are short).
+        slot.places.sort_unstable();
+        slot.places.dedup();
+        slot.sorted = slot.places.len();
         let mut pred = std::mem::take(&mut self.pred);
         pred.clear();
         for _ in 0..slot.places.len() {
             pred.extend_from_slice(&pred_bg[..nv]);
         }
         let back = p.back;
+        let mut cs = [(0usize, 0f32, 0f32, 0f32); MAX_SPEEDS];
+        for (v, c) in cs[..nv].iter_mut().enumerate() {
+            let (lo, f) = self.step(slot.moved, v);
+            *c = (lo, stay * (1.0 - back) * (1.0 - f), stay * (1.0 - back) * f, stay * back);
+        }
+        // Destinations found by walking the sorted support alongside the sorted previous
+        // one (a clamped or linked move by a search).
+        let places = &slot.places;
+        let find = |from: &mut usize, q: usize, natural: bool| -> usize {
+            if natural {
+                while (places[*from] as usize) < q {
+                    *from += 1;
+                }
+                *from
+            } else {
+                places.binary_search(&(q as u32)).unwrap_or(0)
+            }
+        };
+        let mut kb = 0usize;
         for (i, &pl) in prev.places.iter().enumerate() {
             let pl = pl as usize;
             let d = self.drive(pl);
+            let base = if pl > d.0 { pl - 1 } else { pl };
+            while (places[kb] as usize) < base {
+                kb += 1;
+            }
             for v in 0..nv {
                 let x = tmp[i * nv + v];
                 if x == 0.0 {
                     continue;
                 }
-                let (lo, f) = self.step(slot.moved, v);
-                let at = |q: usize| (slot.pos[q] as usize - 1) * nv + v;
-                pred[at(self.dest(pl, lo as isize, d))] += stay * (1.0 - back) * (1.0 - f) * x;
-                if f > 0.0 {
-                    pred[at(self.dest(pl, lo as isize + 1, d))] += stay * (1.0 - back) * f * x;
-                }
+                let (lo, c0, c1, cb) = cs[v];
+                let mut k = kb;
                 if back > 0.0 {
-                    pred[at(self.dest(pl, -1, d))] += stay * back * x;
+                    let q = self.dest(pl, -1, d);
+                    pred[find(&mut k, q, true) * nv + v] += cb * x;
+                }
+                let q = self.dest(pl, lo as isize, d);
+                pred[find(&mut k, q, pl + lo <= d.1) * nv + v] += c0 * x;
+                if c1 > 0.0 {
+                    let q = self.dest(pl, lo as isize + 1, d);
+                    pred[find(&mut k, q, pl + lo < d.1) * nv + v] += c1 * x;
                 }
             }
         }
@@ -706,19 +746,19 @@ impl SequenceMatcher {
         if prev.is_none() {
             pred.clear();
         }
-        for &(h, _) in &self.hits {
-            let h = h as usize;
-            if slot.pos[h] == 0 {
-                slot.places.push(h as u32);
-                slot.pos[h] = slot.places.len() as u32;
-                pred.extend_from_slice(&pred_bg[..nv]);
-            }
-        }
-        let n = slot.places.len();
         slot.lik.clear();
-        slot.lik.resize(n, slot.l_bg);
+        slot.lik.resize(slot.places.len(), slot.l_bg);
+        // Candidates that are not where the belief moves join with the background's
+        // prediction (a place appears once among the hits).
         for &(h, l) in &self.hits {
-            slot.lik[slot.pos[h as usize] as usize - 1] = l;
+            match slot.places[..slot.sorted].binary_search(&h) {
+                Ok(i) => slot.lik[i] = l,
+                Err(_) => {
+                    slot.places.push(h);
+                    slot.lik.push(l);
+                    pred.extend_from_slice(&pred_bg[..nv]);
+                }
+            }
         }
         let w = slot.weight;
         let mut pbg = *pred_bg;
@@ -747,7 +787,7 @@ impl SequenceMatcher {
         }
         slot.off = poff * slot.l_off;
         self.pred = pred;
-        self.prune(slot);
+        self.prune(slot, PRUNE_SHARE, true);
         // Normalise to total mass 1 (restarting from the prior if it ever degenerates).
         let bg_sum: f64 = slot.bg.iter().map(|&x| x as f64).sum();
         let total = sum_f64(&slot.a) + (r - slot.places.len()) as f64 * bg_sum + slot.off as f64;
@@ -764,11 +804,11 @@ impl SequenceMatcher {
         }
     }
 
-    /// Drops the places that hold too little over the background (see [`PRUNE_SHARE`])
-    /// and sorts the support by place.
-    fn prune(&mut self, slot: &mut Slot) {
+    /// Drops the places that hold too little over the background (see [`PRUNE_SHARE`];
+    /// with `keep_hits`, the frame's candidates stay whatever they hold) and sorts the
+    /// support by place.
+    fn prune(&mut self, slot: &mut Slot, share: f64, keep_hits: bool) {
         let nv = self.nv;
-        let share = PRUNE_SHARE;
         self.order.clear();
         // (excess over the background, index) of the places that are not candidates.
         let mut small = std::mem::take(&mut self.found);
@@ -777,7 +817,7 @@ impl SequenceMatcher {
         for (i, a) in slot.a.chunks_exact(nv).enumerate() {
             let e: f32 = a.iter().zip(&slot.bg).map(|(&x, &b)| (x - b).max(0.0)).sum();
             total += e as f64;
-            if slot.lik[i] > slot.l_bg {
+            if keep_hits && slot.lik[i] > slot.l_bg {
                 self.order.push((i as u32, 0));
             } else {
                 small.push((e, i));
@@ -807,9 +847,6 @@ impl SequenceMatcher {
             o.1 = slot.places[o.0 as usize];
         }
         self.order.sort_unstable_by_key(|o| o.1);
-        for &p in &slot.places {
-            slot.pos[p as usize] = 0;
-        }
         let mut a = std::mem::take(&mut self.tmp);
         a.clear();
         let mut lik = std::mem::take(&mut self.ybuf);
@@ -820,8 +857,8 @@ impl SequenceMatcher {
             a.extend_from_slice(&slot.a[i * nv..(i + 1) * nv]);
             lik.push(slot.lik[i]);
             slot.places.push(pl);
-            slot.pos[pl as usize] = slot.places.len() as u32;
         }
+        slot.sorted = slot.places.len();
         std::mem::swap(&mut slot.a, &mut a);
         std::mem::swap(&mut slot.lik, &mut lik);
         self.tmp = a;
@@ -1050,10 +1087,13 @@ impl SequenceMatcher {
         }
         order[..nm].sort_unstable_by_key(|&k| moves[k]);
         let which = |d: isize| moves[..nm].iter().position(|&m| m == d).unwrap_or(0);
+        // Per speed: the moves its mass takes and their shares.
         let mut im = [(0usize, 0usize, 0usize); MAX_SPEEDS];
-        for (v, e) in im[..nv].iter_mut().enumerate() {
+        let mut cs = [(0f32, 0f32, 0f32); MAX_SPEEDS];
+        for v in 0..nv {
             let (lo, f) = self.step(slot.moved, v);
-            *e = (which(lo as isize), if f > 0.0 { which(lo as isize + 1) } else { 0 }, which(-1));
+            im[v] = (which(lo as isize), if f > 0.0 { which(lo as isize + 1) } else { 0 }, which(-1));
+            cs[v] = ((1.0 - back) * (1.0 - f), (1.0 - back) * f, back);
         }
         let own = which(0);
         let places = &slot.places;
@@ -1081,7 +1121,7 @@ impl SequenceMatcher {
                         0
                     }
                 } else {
-                    slot.pos[q]
+                    slot.idx(q).map_or(0, |i| i as u32 + 1)
                 };
             }
             let at = |m: usize, v: usize| match ix[m] {
@@ -1089,16 +1129,8 @@ impl SequenceMatcher {
                 k => y[(k as usize - 1) * nv + v],
             };
             for (v, tv) in t[..nv].iter_mut().enumerate() {
-                let (_, f) = self.step(slot.moved, v);
-                let (m0, m1, mb) = im[v];
-                let mut x = (1.0 - back) * (1.0 - f) * at(m0, v);
-                if f > 0.0 {
-                    x += (1.0 - back) * f * at(m1, v);
-                }
-                if back > 0.0 {
-                    x += back * at(mb, v);
-                }
-                *tv = x;
+                let ((m0, m1, mb), (c0, c1, cb)) = (im[v], cs[v]);
+                *tv = c0 * at(m0, v) + c1 * at(m1, v) + cb * at(mb, v);
             }
             let dst = &mut next[i * nv..(i + 1) * nv];
             self.mix_t(&t[..nv], dst, stay, add);

@@ -143,8 +143,8 @@ fn set_slot(m: &mut SequenceMatcher, s: usize, a: &[f32], bg: f32, off: f32) {
     slot.clear();
     for j in 0..r {
         slot.places.push(j as u32);
-        slot.pos[j] = j as u32 + 1;
     }
+    slot.sorted = r;
     slot.a = a.to_vec();
     slot.lik = vec![1.0; r];
     slot.bg = vec![bg; nv];
@@ -517,4 +517,39 @@ fn odometry_steers_the_speed_and_wrong_odometry_degrades_gracefully() {
     lying[70..90].iter_mut().for_each(|u| *u = Some(4.0));
     let lied = accuracy(&run_moved(&p, r, &rows, &lying), &path, 10);
     assert!(lied >= without - 0.1, "lying odometry {lied}, without {without}");
+}
+
+/// A map of two drives, A = rows 0..200 and B = rows 200..400, where B's row 250 shows
+/// A's last place: a query along A that drives on past A's end is followed into B
+/// through the link, and without the link the belief never steps from A's end into B's
+/// first rows (which follow A's in row order but are another place).
+#[test]
+fn drives_are_never_crossed_and_links_carry_the_motion_on() {
+    let r = 400;
+    // Along A from 120 to its end (199), then on in B from row 251 (the place after 199).
+    let mut path = drive(120.0, &[(80, 1.0)]);
+    path.extend(drive(251.0, &[(60, 1.0)]));
+    let rows = rows(&path, r, 12, PEAK);
+    let run_with = |links: &[(usize, usize)]| {
+        let mut m = SequenceMatcher::new(&SequenceParams::default(), r, 5).with_drives(&[200]).with_links(links);
+        let mut out = Vec::new();
+        for row in &rows {
+            m.push(Observation::Row(row), &mut out);
+        }
+        m.finish(&mut out);
+        out
+    };
+    let linked = run_with(&[(199, 250)]);
+    let after = accuracy(&linked[82..], &path[82..], 0);
+    assert!(after >= 0.95, "linked: accuracy after the seam {after}");
+    // The belief went across by the link, not by relocalising: no lost frames there.
+    assert!(linked[78..90].iter().all(|x| x.confidence >= 0.5), "linked: confidence at the seam dips");
+    let unlinked = run_with(&[]);
+    for x in &unlinked {
+        assert!(!(200..205).contains(&x.reference), "frame {}: answered {} (B's first rows)", x.frame, x.reference);
+    }
+    // A link from a row that is not a drive's end, or within one drive, is ignored.
+    let m =
+        SequenceMatcher::new(&SequenceParams::default(), r, 5).with_drives(&[200]).with_links(&[(150, 250), (199, 10)]);
+    assert!(m.links.is_empty());
 }

@@ -109,9 +109,10 @@ pub(crate) struct LargeMapBench {
     pub threads: usize,
     /// The process's peak resident memory after this size.
     pub peak_rss_mib: f64,
-    /// The query stream against this map (reported in the bench's `end_to_end`).
+    /// The query stream against this map, as one drive and as two (reported in the
+    /// bench's `end_to_end`).
     #[serde(skip)]
-    pub end_to_end: EndToEnd,
+    pub end_to_end: Vec<EndToEnd>,
 }
 
 /// A query drive streamed against one map size: index search and exact re-rank (one
@@ -120,6 +121,9 @@ pub(crate) struct LargeMapBench {
 #[derive(Debug, Clone, Serialize)]
 pub(crate) struct EndToEnd {
     pub references: usize,
+    /// Drives the map is split into (1: one drive; 2: its halves, linked where the
+    /// first ends at a place the second shows).
+    pub drives: usize,
     pub frames: usize,
     /// The sequence stage's time per frame (M_s), mean and distribution.
     pub sequence_ms_per_frame: f64,
@@ -420,7 +424,10 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
         });
     }
 
-    let end_to_end = stream(&db, &index, seeds)?;
+    let mut end_to_end = vec![stream(&db, &index, seeds, &[])?];
+    // The same map as two drives (its halves): the stage's bookkeeping at a boundary and
+    // the links between them cost nothing measurable per frame.
+    end_to_end.push(stream(&db, &index, seeds, &[references / 2])?);
     let bench = LargeMapBench {
         end_to_end,
         references,
@@ -457,19 +464,17 @@ fn bench_size(seeds: &Seeds, references: usize, dir: &Path) -> Result<LargeMapBe
 /// The end-to-end lines: per map size, the stream's frames/s (and its share of the
 /// smallest map's), M_s and memory.
 fn end_to_end_table(b: &[LargeMapBench]) -> String {
-    let Some(first) = b.first() else { return String::new() };
-    let mut s = format!(
-        "end to end ({} query frames, index 32/256, sequence stage scoring its own places):\n",
-        first.end_to_end.frames
-    );
-    for m in b {
-        let e = &m.end_to_end;
+    let Some(first) = b.first().and_then(|m| m.end_to_end.first()) else { return String::new() };
+    let mut s =
+        format!("end to end ({} query frames, index 32/256, sequence stage scoring its own places):\n", first.frames);
+    for e in b.iter().flat_map(|m| &m.end_to_end) {
         s += &format!(
-            "  R = {:>9}: {:>7.1} frames/s ({:.2} of R = {}), M_s {:.3} ms (median {:.3}), support {:.0} places, \
-             RSS {:.0} MB before, peak {:.0} MB\n",
+            "  R = {:>9}, {} drive(s): {:>7.1} frames/s ({:.2} of R = {}), M_s {:.3} ms (median {:.3}), support {:.0} \
+             places, RSS {:.0} MB before, peak {:.0} MB\n",
             e.references,
+            e.drives,
             e.stream_fps,
-            e.stream_fps / first.end_to_end.stream_fps.max(1e-9),
+            e.stream_fps / first.stream_fps.max(1e-9),
             first.references,
             e.sequence_ms_per_frame,
             e.sequence_ms.median,
@@ -486,7 +491,7 @@ const STREAM_FRAMES: usize = 400;
 
 /// Streams a query drive along the map (one place a frame, from a seeded start) through
 /// the index, the sequence stage and a sink.
-fn stream(db: &Database, index: &Arc<Index>, seeds: &Seeds) -> Result<EndToEnd> {
+fn stream(db: &Database, index: &Arc<Index>, seeds: &Seeds, drives: &[usize]) -> Result<EndToEnd> {
     use crate::answer::Answer;
     use crate::sequence::{SequenceParams, SequenceStage};
     let dim = db.dim;
@@ -502,8 +507,8 @@ fn stream(db: &Database, index: &Arc<Index>, seeds: &Seeds) -> Result<EndToEnd> 
     let mut matcher: BlockMatcher<Answer> =
         BlockMatcher::new(10, BLOCK).with_search(Search::Index(index.clone(), params));
     let mut stage = SequenceStage::new(&SequenceParams::default(), r, 10, BLOCK)
-        .with_drives(&db.drive_starts())
-        .with_links(&crate::map::drive_links(db));
+        .with_drives(drives)
+        .with_links(&crate::map::drive_links_at(db, drives));
     let mut seq_ms = Vec::with_capacity(STREAM_FRAMES);
     let mut support = 0usize;
     let rss_before_mb = rss_mib() * 1.048576;
@@ -541,6 +546,7 @@ fn stream(db: &Database, index: &Arc<Index>, seeds: &Seeds) -> Result<EndToEnd> 
     let wall = t.elapsed().as_secs_f64();
     Ok(EndToEnd {
         references: r,
+        drives: drives.len() + 1,
         frames: answered,
         sequence_ms_per_frame: seq_ms.iter().sum::<f64>() / seq_ms.len().max(1) as f64,
         sequence_ms: Stat::of(&seq_ms),

@@ -219,7 +219,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         stream,
         versus_sample,
         sequence,
-        end_to_end: large_map.iter().map(|m| m.end_to_end.clone()).collect(),
+        end_to_end: large_map.iter().flat_map(|m| m.end_to_end.iter().cloned()).collect(),
         large_map,
         peak_rss_mib: peak_rss_mib(),
     };
