@@ -1253,8 +1253,23 @@ impl SequenceMatcher {
         // drive that stays on the route keeps its confidence.
         let lost = self.recent_off.iter().fold(0f32, |m, &x| m.max(x));
         let trust = if lost >= 0.5 { 1.0 - lost } else { 1.0 };
-        let mut list = Vec::with_capacity(top.len());
+        let mut list = Vec::with_capacity(self.top_k);
         list.extend(top.iter().map(|&(k, _)| (evals[k].0, (evals[k].2 * trust).clamp(0.0, 1.0))));
+        // Fewer maxima than asked (a belief held on a few places): the list goes on with
+        // places of the background, the first ones more than a window from everything
+        // listed, as the full belief's flat stretches would give them.
+        let mut j = 0usize;
+        while list.len() < self.top_k && j < r {
+            let near = evals.partition_point(|e| e.0 + w < j);
+            if let Some(e) = evals.get(near).filter(|e| e.0 <= j + w) {
+                j = e.0 + w + 1;
+                continue;
+            }
+            let d = self.drive(j);
+            let count = (j + w).min(d.1) - j.saturating_sub(w).max(d.0) + 1;
+            list.push((j, ((g_bg * count as f64) as f32 * trust).clamp(0.0, 1.0)));
+            j += 2 * w + 1;
+        }
         let (reference, confidence) = evals.get(best).map_or((0, 0.0), |e| (e.0, (e.2 * trust).clamp(0.0, 1.0)));
         self.top_buf = top;
         self.evals = evals;
